@@ -229,3 +229,26 @@ def collide_kernel(p, q, gap_index, polys, nverts, thickness, center, R_wg, scra
                             scratch_c[i], scratch_p[i])
         collided[i] = c
         region[i] = r
+
+
+@nb.njit(parallel=True, **_jit)
+def observe_kernel(gap_pts_w, p, v, R_wb, cos_half_fov, pts_out, v_body_out, n_visible_out):
+    """Gap points in body FRD (float32 [N, 32, 3]), body velocity [N, 3], and the number
+    of gap points inside the camera cone (angle from body +x <= fov/2) [N]."""
+    for i in nb.prange(p.shape[0]):
+        for k in range(3):
+            v_body_out[i, k] = R_wb[i, 0, k] * v[i, 0] + R_wb[i, 1, k] * v[i, 1] + R_wb[i, 2, k] * v[i, 2]
+        nvis = 0
+        for j in range(gap_pts_w.shape[1]):
+            d0 = gap_pts_w[i, j, 0] - p[i, 0]
+            d1 = gap_pts_w[i, j, 1] - p[i, 1]
+            d2 = gap_pts_w[i, j, 2] - p[i, 2]
+            b0 = R_wb[i, 0, 0] * d0 + R_wb[i, 1, 0] * d1 + R_wb[i, 2, 0] * d2
+            b1 = R_wb[i, 0, 1] * d0 + R_wb[i, 1, 1] * d1 + R_wb[i, 2, 1] * d2
+            b2 = R_wb[i, 0, 2] * d0 + R_wb[i, 1, 2] * d1 + R_wb[i, 2, 2] * d2
+            pts_out[i, j, 0] = b0
+            pts_out[i, j, 1] = b1
+            pts_out[i, j, 2] = b2
+            if b0 >= cos_half_fov * math.sqrt(b0 * b0 + b1 * b1 + b2 * b2):
+                nvis += 1
+        n_visible_out[i] = nvis

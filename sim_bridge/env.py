@@ -1,0 +1,404 @@
+"""The batched gap-flight environment, with Gymnasium's ``VectorEnv`` conventions.
+
+* State lives in arrays with a leading env axis; the step path has no per-env Python
+  loop (physics and collision are one compiled kernel, the rest is NumPy).
+* ``reset(seed=...)`` seeds one ``np.random.Generator`` (tasks) and a second one
+  spawned from it (sensor noise), so switching noise on does not change the tasks.
+* Autoreset mode is ``SAME_STEP`` (``metadata["autoreset_mode"]``): the observation
+  returned for a finished env is already its next episode's first; the last
+  observation of the finished episode is in ``info["final_obs"]`` (arrays, valid where
+  ``info["_final"]``), together with per-episode statistics in ``info["episode"]``.
+* ``terminated`` = success, collision or out of the world box; ``truncated`` = time
+  limit. A trainer bootstraps on truncation only.
+
+Observations (the contract's layouts): ``{"gap_points": [N, 32, 3] float32 body FRD m,
+"proprio": [N, 12] float32}``, and with ``pixels=True`` also ``"image": [N, 2, 128,
+128]`` (depth m, mask). ``privileged()`` gives the critic's state.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gaprt.contract import (
+    ACTION_DIM,
+    CAMERA,
+    CONTROL_DT_S,
+    HOVER_ACTION,
+    IMAGE_SHAPE,
+    N_GAP_POINTS,
+    PROPRIO_DIM,
+    action_to_command,
+    assemble_proprio,
+    command_to_action,
+)
+
+from . import kernels
+from .gapset import GapSet, load_gapset
+from .informed_reset import StateBank
+from .rewards import TERMS, RewardConfig, compute_terms, ideal_task_return
+from .rotations import quat_to_rotmat
+from .tasks import TaskBatch, TaskDistribution, gap_rotation
+from .vehicle import DEFAULT_PARAMS, QuadrotorParams
+
+try:  # Gymnasium is optional: spaces are exposed when it is installed
+    from gymnasium import spaces as _spaces
+except ImportError:  # pragma: no cover
+    _spaces = None
+
+OUTCOMES = ("running", "success", "collision", "out_of_box", "timeout")
+SUCCESS, COLLISION, OUT_OF_BOX, TIMEOUT = 1, 2, 3, 4
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Sensor noise models (all off by default). Gaussian, seeded, per control step."""
+
+    gap_points_m: float = 0.0  # std of each gap point coordinate, m
+    attitude_rad: float = 0.0  # std of roll and pitch, rad
+    velocity_m_s: float = 0.0  # std of body velocity, m/s
+    accel_m_s2: float = 0.0  # std of the accelerometer, m/s^2
+    depth_m: float = 0.0  # std of depth pixels (renderer), m
+    latency_steps: tuple[int, int] = (0, 0)  # observation delay range in control steps (per episode)
+
+    @property
+    def any(self) -> bool:
+        return any(x > 0 for x in (self.gap_points_m, self.attitude_rad, self.velocity_m_s, self.accel_m_s2, self.depth_m)) \
+            or self.latency_steps[1] > 0
+
+
+@dataclass(frozen=True)
+class WorldBox:
+    """Bounds of the world relative to the gap centre, in the un-rolled wall frame, m."""
+
+    behind_m: float = 4.5  # furthest distance in front of the wall (along -normal)
+    past_m: float = 1.5  # furthest distance past the wall
+    lateral_m: float = 2.5  # |horizontal offset|
+    vertical_m: float = 2.0  # |vertical offset|
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    max_episode_steps: int = 250  # 5 s at 50 Hz
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    box: WorldBox = field(default_factory=WorldBox)
+    informed_reset_prob: float = 0.5  # probability of an IR reset when a bank is given
+    roll_bins: int = 1  # task subspaces for sampling (IR datasets bring their own)
+    start_bins: int = 1
+
+
+class GapVecEnv:
+    """``num_envs`` quadrotors, each in front of its own wall with a gap."""
+
+    metadata = {"autoreset_mode": "same_step", "render_modes": []}
+
+    def __init__(self, num_envs: int, gaps: str | GapSet = "hard", config: EnvConfig | None = None,
+                 params: QuadrotorParams = DEFAULT_PARAMS, informed_reset: StateBank | str | None = None,
+                 pixels: bool = False, autoreset: bool = True):
+        self.num_envs = n = int(num_envs)
+        if n < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.gapset = load_gapset(gaps) if isinstance(gaps, str) else gaps
+        self.cfg = config or EnvConfig()
+        self.params = params
+        self.tasks = TaskDistribution(self.gapset, self.cfg.roll_bins, self.cfg.start_bins)
+        self.pixels = bool(pixels)
+        self.autoreset = bool(autoreset)
+        dt = params.physics_dt_s
+        self.n_sub = int(round(CONTROL_DT_S / dt))
+        if abs(self.n_sub * dt - CONTROL_DT_S) > 1e-9 or dt > 0.005 + 1e-12:
+            raise ValueError(f"physics_dt_s {dt} must divide the control period {CONTROL_DT_S} and be <= 5 ms")
+        self._prm = kernels.params_array(params)
+        self._polys, self._nverts = self.gapset.padded_polygons()
+        self._thickness = np.array([g.thickness_m for g in self.gapset.gaps])
+        self._edge_pts = np.stack([g.edge_points(N_GAP_POINTS) for g in self.gapset.gaps])  # [G, 32, 2]
+        self.bank = StateBank.load(informed_reset) if isinstance(informed_reset, str) else informed_reset
+        if self.bank is not None:
+            if self.bank.gap_names != self.gapset.names:
+                raise ValueError(f"informed-reset dataset is for gaps {self.bank.gap_names}, "
+                                 f"the env has {self.gapset.names}")
+            self.bank.restrict(self.cfg.reward.zone_half_length_m, self.cfg.reward.zone_radius_m)
+        self._alloc(n)
+        self._rng = np.random.default_rng()
+        self._noise_rng = np.random.default_rng()
+        if _spaces is not None:
+            self.single_observation_space = _spaces.Dict(self._obs_spaces(None))
+            self.observation_space = _spaces.Dict(self._obs_spaces(n))
+            self.single_action_space = _spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+            self.action_space = _spaces.Box(-1.0, 1.0, (n, ACTION_DIM), np.float32)
+
+    # --- setup ------------------------------------------------------------------------
+    def _obs_spaces(self, n):
+        lead = () if n is None else (n,)
+        d = {"gap_points": _spaces.Box(-np.inf, np.inf, lead + (N_GAP_POINTS, 3), np.float32),
+             "proprio": _spaces.Box(-np.inf, np.inf, lead + (PROPRIO_DIM,), np.float32)}
+        if self.pixels:
+            d["image"] = _spaces.Box(0.0, CAMERA.max_depth_m, lead + IMAGE_SHAPE, np.float32)
+        return d
+
+    def _alloc(self, n):
+        z = lambda *s, dt=np.float64: np.zeros((n, *s), dtype=dt)  # noqa: E731
+        self.p, self.v, self.q, self.w, self.f = z(3), z(3), z(4), z(3), z(4)
+        self.q[:, 0] = 1.0
+        self.accel_body, self.R_wb = z(3), z(3, 3)
+        self.last_action = np.tile(HOVER_ACTION, (n, 1))
+        self.gap_index = z(dt=np.int64)
+        self.roll, self.yaw, self.center, self.R_wg = z(), z(), z(3), z(3, 3)
+        self.gap_pts_w = z(N_GAP_POINTS, 3)
+        self.subspace = z(dt=np.int64)
+        self.steps = z(dt=np.int64)
+        self.xg, self.dist, self.start_dist = z(), z(), z()
+        self.region = z(dt=np.int64)
+        self.collided = z(dt=bool)
+        self.from_bank = z(dt=bool)
+        self.ep_terms = z(len(TERMS))
+        self.latency = z(dt=np.int64)
+        self._scratch_c = z(8, 3)
+        self._scratch_p = z(kernels.MAX_SECTION_POINTS, 2)
+        self._active = np.ones(n, dtype=bool)
+        lmax = self.cfg.noise.latency_steps[1]
+        self._hist_len = lmax + 1
+        self._hist_pts = np.zeros((self._hist_len, n, N_GAP_POINTS, 3), np.float32)
+        self._hist_pro = np.zeros((self._hist_len, n, PROPRIO_DIM), np.float32)
+        self._hist_i = 0
+
+    # --- resets -------------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        """Reset every env. ``options={"tasks": TaskBatch}`` places given tasks (no IR)."""
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+            self._noise_rng = self._rng.spawn(1)[0]
+        mask = np.ones(self.num_envs, dtype=bool)
+        tasks = (options or {}).get("tasks")
+        self._reset_envs(mask, tasks=tasks)
+        return self._observe(np.arange(self.num_envs)), {}
+
+    def _reset_envs(self, mask: np.ndarray, tasks: TaskBatch | None = None) -> None:
+        idx = np.flatnonzero(mask)
+        m = len(idx)
+        if m == 0:
+            return
+        given = tasks is not None
+        if tasks is None:
+            tasks = self.tasks.sample(self._rng, m)
+        elif len(tasks) != m:
+            raise ValueError(f"{len(tasks)} tasks given for {m} envs")
+        self.gap_index[idx] = tasks.gap_index
+        self.roll[idx], self.yaw[idx], self.center[idx] = tasks.roll_rad, tasks.yaw_rad, tasks.center_m
+        self.subspace[idx] = tasks.subspace
+        self.p[idx], self.v[idx], self.q[idx] = tasks.p0_m, tasks.v0_m_s, tasks.q0_wxyz
+        self.w[idx] = 0.0
+        self.f[idx] = self.params.weight_n / 4.0  # hovering motors
+        self.last_action[idx] = HOVER_ACTION
+        self.from_bank[idx] = False
+        if self.bank is not None and self.cfg.informed_reset_prob > 0 and not given:
+            use = self._rng.random(m) < self.cfg.informed_reset_prob
+            if use.any():
+                self._reset_from_bank(idx[use])
+        self.R_wg[idx] = gap_rotation(self.yaw[idx], self.roll[idx])
+        pts = self._edge_pts[self.gap_index[idx]]  # [m, 32, 2] (y^g, z^g)
+        pts_g = np.concatenate([np.zeros(pts.shape[:2] + (1,)), pts], axis=2)
+        self.gap_pts_w[idx] = self.center[idx, None, :] + np.einsum("nij,nkj->nki", self.R_wg[idx], pts_g)
+        self.steps[idx] = 0
+        self.ep_terms[idx] = 0.0
+        self.collided[idx] = False
+        # derived quantities at the start
+        d = self.p[idx] - self.center[idx]
+        self.xg[idx] = np.einsum("ni,ni->n", self.R_wg[idx, :, 0], d)
+        self.dist[idx] = np.linalg.norm(d, axis=1)
+        self.start_dist[idx] = self.dist[idx]
+        self.region[idx] = 0
+        self.R_wb[idx] = quat_to_rotmat(self.q[idx])
+        # specific force of the reset state: hover, or the bank's recorded thrust
+        self.accel_body[idx] = np.array([0.0, 0.0, -self.params.weight_n / self.params.mass_kg])
+        if self.from_bank[idx].any():
+            b = idx[self.from_bank[idx]]
+            self.accel_body[b, 2] = -self.f[b].sum(axis=1) / self.params.mass_kg
+        lo, hi = self.cfg.noise.latency_steps
+        self.latency[idx] = self._noise_rng.integers(lo, hi + 1, size=m) if hi > 0 else 0
+
+    def _reset_from_bank(self, idx: np.ndarray) -> None:
+        b = self.bank
+        traj, rows = b.sample(self._rng, len(idx))
+        self.gap_index[idx] = b.traj_gap_index[traj]
+        self.roll[idx] = b.traj_roll_rad[traj]
+        self.yaw[idx] = b.traj_yaw_rad[traj]
+        self.center[idx] = b.traj_center_m[traj]
+        self.subspace[idx] = b.traj_subspace[traj]
+        self.p[idx] = b.p_m[rows]
+        self.v[idx] = b.v_m_s[rows]
+        q = b.q_wxyz[rows].astype(np.float64)
+        self.q[idx] = q / np.linalg.norm(q, axis=1, keepdims=True)
+        self.w[idx] = b.omega_rad_s[rows]
+        self.f[idx] = (b.twr[rows] * self.params.weight_n / 4.0)[:, None]
+        self.last_action[idx] = HOVER_ACTION
+        self.last_action[idx, 0] = action_to_command_inv_twr(b.twr[rows])
+        self.from_bank[idx] = True
+
+    # --- stepping -----------------------------------------------------------------------
+    def step(self, action: np.ndarray):
+        """Apply normalised actions [N, 4] for one control period (20 ms)."""
+        action = np.asarray(action, dtype=np.float64).reshape(self.num_envs, ACTION_DIM)
+        if not np.all(np.isfinite(action)):
+            raise ValueError("action contains NaN or inf")
+        action = np.clip(action, -1.0, 1.0)
+        cmd = action_to_command(action)
+        collided = np.zeros(self.num_envs, dtype=bool)
+        kernels.step_kernel(self.p, self.v, self.q, self.w, self.f, cmd, self._active, self._prm, self.n_sub,
+                            self.gap_index, self._polys, self._nverts, self._thickness, self.center, self.R_wg,
+                            self._scratch_c, self._scratch_p, collided, self.region, self.accel_body, self.R_wb)
+        self.steps += 1
+        # geometry for rewards and terminations
+        d = self.p - self.center
+        xg_prev, dist_prev = self.xg, self.dist
+        self.xg = np.einsum("ni,ni->n", self.R_wg[:, :, 0], d)
+        self.dist = np.linalg.norm(d, axis=1)
+        pts_b, v_body, n_vis = self._body_quantities()
+        nu_x = self.R_wb[:, :, 0]
+        nu_g = -d / np.maximum(self.dist, 1e-9)[:, None]
+        speed = np.linalg.norm(self.v, axis=1)
+        terms = compute_terms(self.cfg.reward, self.xg, xg_prev, self.dist, dist_prev, action, self.last_action,
+                              HOVER_ACTION, speed, n_vis, N_GAP_POINTS, nu_x, nu_g, self.R_wg[:, :, 0], collided)
+        reward = terms.sum(axis=1)
+        self.ep_terms += terms
+        self.last_action = action
+        self.collided = collided
+        # terminations
+        outcome = np.zeros(self.num_envs, dtype=np.int64)
+        outcome[self._out_of_box(d)] = OUT_OF_BOX
+        outcome[(self.region == 2) & ~collided] = SUCCESS
+        outcome[collided] = COLLISION
+        terminated = outcome > 0
+        truncated = ~terminated & (self.steps >= self.cfg.max_episode_steps)
+        outcome[truncated] = TIMEOUT
+        obs = self._observe(pts_b=pts_b, v_body=v_body)
+        info: dict = {"outcome": outcome}
+        done = terminated | truncated
+        if done.any():
+            info["_final"] = done
+            info["final_obs"] = {k: v.copy() for k, v in obs.items()}
+            info["final_privileged"] = self.privileged()
+            info["episode"] = self._episode_stats(done, outcome)
+            if self.autoreset:
+                self._reset_envs(done)
+                di = np.flatnonzero(done)
+                fresh = self._observe(di)
+                for k in obs:
+                    obs[k][di] = fresh[k]
+        return obs, reward.astype(np.float32), terminated, truncated, info
+
+    def _out_of_box(self, d: np.ndarray) -> np.ndarray:
+        b = self.cfg.box
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        along = c * d[:, 0] + s * d[:, 1]
+        lateral = -s * d[:, 0] + c * d[:, 1]
+        return (along < -b.behind_m) | (along > b.past_m) | (np.abs(lateral) > b.lateral_m) | (np.abs(d[:, 2]) > b.vertical_m)
+
+    def _episode_stats(self, done: np.ndarray, outcome: np.ndarray) -> dict:
+        rc = self.cfg.reward
+        task = self.ep_terms[:, 0] + self.ep_terms[:, 1]
+        return {
+            "return": np.where(done, self.ep_terms.sum(axis=1), 0.0),
+            "normalized_return": np.where(done, task / ideal_task_return(rc, self.start_dist), 0.0),
+            "length": np.where(done, self.steps, 0),
+            "outcome": np.where(done, outcome, 0),
+            "gap_index": self.gap_index.copy(),
+            "subspace": self.subspace.copy(),
+            "from_bank": self.from_bank.copy(),
+            "terms": {name: np.where(done, self.ep_terms[:, i], 0.0) for i, name in enumerate(TERMS)},
+        }
+
+    # --- observations -------------------------------------------------------------------
+    def _body_quantities(self, idx: np.ndarray | None = None):
+        """Gap points in body FRD [n, 32, 3] float32, body velocity [n, 3] and the number of
+        gap points in the camera's field of view [n], for all envs or the envs ``idx``."""
+        if idx is None:
+            gp, p, v, R = self.gap_pts_w, self.p, self.v, self.R_wb
+        else:
+            gp, p, v, R = self.gap_pts_w[idx], self.p[idx], self.v[idx], self.R_wb[idx]
+        n = len(p)
+        pts = np.empty((n, N_GAP_POINTS, 3), np.float32)
+        v_body = np.empty((n, 3))
+        n_vis = np.empty(n, np.int64)
+        kernels.observe_kernel(gp, p, v, R, np.cos(np.deg2rad(CAMERA.fov_deg / 2.0)), pts, v_body, n_vis)
+        return pts, v_body, n_vis
+
+    def _observe(self, idx: np.ndarray | None = None, pts_b: np.ndarray | None = None,
+                 v_body: np.ndarray | None = None) -> dict:
+        """Observations of all envs (``idx=None``: one control step passed, the latency
+        buffer advances) or of the just-reset envs ``idx`` (their buffer is refilled)."""
+        sel = slice(None) if idx is None else idx
+        if pts_b is None:
+            pts_b, v_body, _ = self._body_quantities(idx)
+        pts = pts_b
+        pro = assemble_proprio(self.q[sel], v_body, self.accel_body[sel], self.last_action[sel])
+        nz = self.cfg.noise
+        if nz.any:
+            r, n = self._noise_rng, len(pro)
+            if nz.gap_points_m > 0:
+                pts += r.normal(0.0, nz.gap_points_m, pts.shape).astype(np.float32)
+            if nz.attitude_rad > 0:
+                pro[:, 0:2] += r.normal(0.0, nz.attitude_rad, (n, 2)).astype(np.float32)
+            if nz.velocity_m_s > 0:
+                pro[:, 2:5] += r.normal(0.0, nz.velocity_m_s, (n, 3)).astype(np.float32)
+            if nz.accel_m_s2 > 0:
+                pro[:, 5:8] += r.normal(0.0, nz.accel_m_s2, (n, 3)).astype(np.float32)
+        if self._hist_len > 1:
+            pts, pro = self._delay(pts, pro, idx)
+        obs = {"gap_points": pts, "proprio": pro}
+        if self.pixels:
+            obs["image"] = self.render(idx)
+        return obs
+
+    def _delay(self, pts, pro, idx):
+        """Observation latency: the observation from ``latency`` steps ago, per env."""
+        if idx is None:
+            self._hist_i = (self._hist_i + 1) % self._hist_len
+            self._hist_pts[self._hist_i], self._hist_pro[self._hist_i] = pts, pro
+            rows = np.arange(self.num_envs)
+        else:  # a new episode has no past: fill its whole buffer
+            self._hist_pts[:, idx], self._hist_pro[:, idx] = pts, pro
+            rows = idx
+        j = (self._hist_i - self.latency[rows]) % self._hist_len
+        return self._hist_pts[j, rows], self._hist_pro[j, rows]
+
+    def render(self, idx: np.ndarray | None = None) -> np.ndarray:
+        """Depth + mask frames [N, 2, 128, 128] float32 from the body-mounted fisheye
+        (of the envs ``idx``, or all)."""
+        from .render import render_depth_mask
+
+        s = slice(None) if idx is None else idx
+        img = render_depth_mask(self.p[s], self.q[s], self.center[s], self.R_wg[s], self.gap_index[s],
+                                self._polys, self._nverts, self._thickness)
+        if self.cfg.noise.depth_m > 0:
+            img[:, 0] += self._noise_rng.normal(0.0, self.cfg.noise.depth_m, img[:, 0].shape).astype(np.float32)
+            np.clip(img[:, 0], 0.0, CAMERA.max_depth_m, out=img[:, 0])
+        return img
+
+    def privileged(self) -> np.ndarray:
+        """Critic state [N, 26] float32, in the gap frame: position (3), velocity (3),
+        attitude matrix (9), body rates (3), motor thrust / max (4), gap roll (cos 2ρ,
+        sin 2ρ), time left fraction (1), collided (1)."""
+        d = self.p - self.center
+        pg = np.einsum("nji,nj->ni", self.R_wg, d)
+        vg = np.einsum("nji,nj->ni", self.R_wg, self.v)
+        Rg = np.matmul(np.transpose(self.R_wg, (0, 2, 1)), self.R_wb).reshape(self.num_envs, 9)
+        fm = self.f / self.params.max_motor_thrust_n
+        rollf = np.stack([np.cos(2 * self.roll), np.sin(2 * self.roll)], axis=1)
+        tl = (1.0 - self.steps / self.cfg.max_episode_steps)[:, None]
+        return np.concatenate([pg, vg, Rg, self.w, fm, rollf, tl, self.collided[:, None]], axis=1).astype(np.float32)
+
+    PRIVILEGED_DIM = 26
+
+
+
+def action_to_command_inv_twr(twr: np.ndarray) -> np.ndarray:
+    """Normalised thrust action for a thrust-to-weight ratio (clipped to the contract)."""
+    c = np.zeros((len(twr), 4))
+    c[:, 0] = twr
+    return command_to_action(c)[:, 0]
+
+
+__all__ = ["GapVecEnv", "EnvConfig", "NoiseConfig", "WorldBox", "OUTCOMES"]

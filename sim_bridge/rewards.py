@@ -1,0 +1,89 @@
+"""The paper's reward terms, each weighted in :class:`RewardConfig` and reported per episode.
+
+Notation (paper, Sec. "Reward Function"): x^g is the coordinate along the gap normal,
+origin at the centre of the wall's thickness; p^g the gap centre; l the half-length
+of the traversing zone; nu^x the body x axis; nu^g the unit vector body -> gap centre;
+n^g the gap normal; g_vis the gap points inside the camera's 120° field of view.
+
+Terms, per control step (all "before weighting" values are in the units shown):
+  traverse   I[|x^g| <= l and |p - p^g| <= d and no collision] * (x^g_t - x^g_{t-1})   [m]
+  shaping    I[|x^g| > l] * (|p_{t-1} - p^g| - |p_t - p^g|)                           [m]
+  jerk       -(lambda_mag |a_t - a_hover| + lambda_var |a_t - a_{t-1}|)   (a normalised)
+  aggressive I[|v| > v_max] * (1 - exp(|v| - v_max))    (<= 0; see note)
+  awareness  lambda_vis I[|x^g| > l] |g_vis|/n  - lambda_head I[|x^g| > l] |nu^x - nu^g|
+             - lambda_normal I[|x^g| <= l] |nu^x - n^g|
+  collision  -1 on the step that collides (an addition to the paper's five terms)
+
+Notes where we read the paper:
+* The paper prints the aggressiveness indicator as |v| <= v_max, which would pay a
+  bonus for standing still and nothing above the limit; we read it as |v| > v_max,
+  which makes it the constraint its name says: zero inside the limit, growing
+  negative above it.
+* The action-magnitude penalty is measured from the hover action, so hovering is free.
+* The visibility count is divided by the number of gap points (so lambda_vis is per
+  fully visible gap).
+
+Normalised return (the paper's "Ret", 1.0 = an ideal traversal): the episode's sum of
+the weighted task terms (traverse + shaping) divided by what a straight, ideal flight
+from the start state earns: ``w_shaping * max(|p_0 - p^g| - l, 0) + w_traverse * 2 l``.
+Penalties are reported separately and do not enter it. A success that flies straight
+in scores about 1; hovering scores 0; a crash keeps what it earned on the way in.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+TERMS = ("traverse", "shaping", "jerk", "aggressive", "awareness", "collision")
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    w_traverse: float = 10.0  # weight of the traversing reward (per m along the normal)
+    w_shaping: float = 1.0  # weight of the shaping reward (per m of approach)
+    lambda_mag: float = 0.005  # action-magnitude penalty (per unit of normalised action)
+    lambda_var: float = 0.01  # action-variation penalty
+    w_aggressive: float = 1.0  # weight of the aggressiveness constraint
+    v_max_m_s: float = 4.0  # speed limit of the aggressiveness constraint, m/s
+    lambda_vis: float = 0.005  # visibility reward per step with all gap points in view
+    lambda_heading: float = 0.01  # heading-towards-gap penalty
+    lambda_normal: float = 0.05  # alignment-with-normal penalty while traversing
+    w_collision: float = 1.0  # penalty on the colliding step
+    zone_half_length_m: float = 0.20  # l: |x^g| <= l is the traversing zone (t/2 + 0.15 m)
+    zone_radius_m: float = 0.50  # d: |p - p^g| <= d for the traversing reward
+    awareness: bool = True  # False: the distillation-awareness terms are off (ablation)
+
+
+def compute_terms(cfg: RewardConfig, xg, xg_prev, dist, dist_prev, action, action_prev, hover_action,
+                  speed, n_visible, n_points, nu_x, nu_g, n_g, collided) -> np.ndarray:
+    """Weighted reward terms [N, len(TERMS)] for one control step (see module docstring).
+
+    xg, dist: [N] at t; *_prev at t-1. action, action_prev: [N, 4] normalised.
+    nu_x, nu_g, n_g: [N, 3] unit vectors (world). collided: [N] bool.
+    """
+    l = cfg.zone_half_length_m
+    in_zone = np.abs(xg) <= l
+    out = np.empty((len(xg), len(TERMS)), dtype=np.float64)
+    traversing = in_zone & (dist <= cfg.zone_radius_m) & ~collided
+    out[:, 0] = cfg.w_traverse * np.where(traversing, xg - xg_prev, 0.0)
+    out[:, 1] = cfg.w_shaping * np.where(~in_zone, dist_prev - dist, 0.0)
+    out[:, 2] = -(cfg.lambda_mag * np.linalg.norm(action - hover_action, axis=1)
+                  + cfg.lambda_var * np.linalg.norm(action - action_prev, axis=1))
+    over = speed > cfg.v_max_m_s
+    out[:, 3] = cfg.w_aggressive * np.where(over, 1.0 - np.exp(np.minimum(speed - cfg.v_max_m_s, 20.0)), 0.0)
+    if cfg.awareness:
+        vis = cfg.lambda_vis * n_visible / n_points
+        head = cfg.lambda_heading * np.linalg.norm(nu_x - nu_g, axis=1)
+        normal = cfg.lambda_normal * np.linalg.norm(nu_x - n_g, axis=1)
+        out[:, 4] = np.where(in_zone, -normal, vis - head)
+    else:
+        out[:, 4] = 0.0
+    out[:, 5] = -cfg.w_collision * collided
+    return out
+
+
+def ideal_task_return(cfg: RewardConfig, start_dist) -> np.ndarray:
+    """Task return (traverse + shaping) of an ideal straight traversal from ``start_dist`` m."""
+    l = cfg.zone_half_length_m
+    return cfg.w_shaping * np.maximum(np.asarray(start_dist) - l, 0.0) + cfg.w_traverse * 2.0 * l
