@@ -202,6 +202,7 @@ class GapVecEnv:
         pts_g = np.concatenate([np.zeros(pts.shape[:2] + (1,)), pts], axis=2)
         self.gap_pts_w[idx] = self.center[idx, None, :] + np.einsum("nij,nkj->nki", self.R_wg[idx], pts_g)
         self.steps[idx] = 0
+        self._active[idx] = True
         self.ep_terms[idx] = 0.0
         self.collided[idx] = False
         # derived quantities at the start
@@ -288,6 +289,11 @@ class GapVecEnv:
                 for k in obs:
                     obs[k][di] = fresh[k]
         return obs, reward.astype(np.float32), terminated, truncated, info
+
+    def freeze(self, mask: np.ndarray) -> None:
+        """Stop simulating the envs in ``mask`` (their state stays as it is) until they reset.
+        Used by evaluation without autoreset, so finished episodes cost nothing."""
+        self._active &= ~np.asarray(mask, dtype=bool)
 
     def _out_of_box(self, d: np.ndarray) -> np.ndarray:
         b = self.cfg.box

@@ -9,7 +9,9 @@ distributions (see :class:`PoseDistribution`, :class:`StartDistribution`).
 Gap-plane coordinates (x, y) in the file are as in the paper's Table 1: at zero gap
 roll, x is horizontal (world east for the default wall facing north) and y points up.
 Internally polygons live in the gap frame G = (x^g along the wall normal, in the
-direction of travel; y^g = file x; z^g = -file y, i.e. down), right-handed like FRD.
+direction of travel; y^g = file x; z^g = -file y, i.e. down), right-handed like FRD,
+with its origin at the polygon's area centroid (the paper's "geometric centre of the
+gap", p^g): the file's origin may lie elsewhere (Table 1's triangle has it on its base).
 """
 from __future__ import annotations
 
@@ -96,6 +98,14 @@ def polygon_area(poly: np.ndarray) -> float:
     """Signed area (m^2; > 0 for counter-clockwise in the (y, z) plane as given)."""
     x, y = poly[:, 0], poly[:, 1]
     return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def polygon_centroid(poly: np.ndarray) -> np.ndarray:
+    """Area centroid of a simple polygon [2]."""
+    x, y = poly[:, 0], poly[:, 1]
+    cross = x * np.roll(y, -1) - np.roll(x, -1) * y
+    a = 0.5 * cross.sum()
+    return np.array([((x + np.roll(x, -1)) * cross).sum(), ((y + np.roll(y, -1)) * cross).sum()]) / (6.0 * a)
 
 
 def sample_perimeter(poly: np.ndarray, n: int) -> np.ndarray:
@@ -224,6 +234,7 @@ def _parse_gap(entry, where: str, default_thickness: float) -> Gap:
     if polygon_area(poly) < 0:
         poly = poly[::-1].copy()
         poly = np.roll(poly, 1, axis=0)  # keep the file's first vertex first
+    poly = poly - polygon_centroid(poly)  # the gap frame's origin is the gap's geometric centre
     return Gap(name=name, polygon_m=poly, thickness_m=float(t), kind=kind)
 
 

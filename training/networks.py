@@ -1,0 +1,132 @@
+"""Policy and value networks (torch). Normalisation statistics live inside the modules,
+so they travel with checkpoints and into the exported ONNX graph.
+
+PointPolicy: PointNet-style gap-point encoder (shared MLP per point, global max-pool,
+invariant to point order) fused with the proprioception by an MLP; a Gaussian over
+pre-squash actions, squashed by tanh to [-1, 1].
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from gaprt.contract import ACTION_DIM, COMMAND_HIGH, COMMAND_LOW, PROPRIO_DIM
+
+
+class RunningNorm(nn.Module):
+    """Running mean / variance of a feature vector (Chan's parallel update), stored as
+    buffers. ``forward`` standardises and clips to +/- ``clip``."""
+
+    def __init__(self, dim: int, clip: float = 10.0, eps: float = 1e-4):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("var", torch.ones(dim))
+        self.register_buffer("count", torch.tensor(eps, dtype=torch.float64))
+        self.clip = clip
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        x = x.reshape(-1, self.mean.shape[0]).double()
+        b_mean, b_var, b_n = x.mean(0), x.var(0, unbiased=False), x.shape[0]
+        n = self.count + b_n
+        delta = b_mean - self.mean.double()
+        new_mean = self.mean.double() + delta * b_n / n
+        m2 = self.var.double() * self.count + b_var * b_n + delta.pow(2) * self.count * b_n / n
+        self.mean.copy_(new_mean.float())
+        self.var.copy_((m2 / n).float())
+        self.count.copy_(n)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.clamp((x - self.mean) / torch.sqrt(self.var + 1e-8), -self.clip, self.clip)
+
+
+def mlp(sizes: list[int], act=nn.ELU, out_gain: float | None = None) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        lin = nn.Linear(sizes[i], sizes[i + 1])
+        last = i == len(sizes) - 2
+        nn.init.orthogonal_(lin.weight, gain=(out_gain if (last and out_gain is not None) else math.sqrt(2)))
+        nn.init.zeros_(lin.bias)
+        layers.append(lin)
+        if not last:
+            layers.append(act())
+    return nn.Sequential(*layers)
+
+
+class PointEncoder(nn.Module):
+    """Shared per-point MLP then max over points: [B, P, 3] -> [B, width[-1]]."""
+
+    def __init__(self, widths: tuple[int, ...] = (32, 64)):
+        super().__init__()
+        self.net = mlp([3, *widths])
+        self.out_dim = widths[-1]
+        self.act = nn.ELU()
+
+    def forward(self, pts: torch.Tensor) -> torch.Tensor:
+        return self.act(self.net(pts)).amax(dim=1)
+
+
+class PointPolicy(nn.Module):
+    """Actor: (gap_points [B, 32, 3], proprio [B, 12]) -> pre-squash Gaussian mean [B, 4]."""
+
+    def __init__(self, point_widths=(32, 64), hidden=(128, 128), init_log_std: float = -0.5,
+                 init_action: torch.Tensor | None = None):
+        super().__init__()
+        self.point_norm = RunningNorm(3)
+        self.proprio_norm = RunningNorm(PROPRIO_DIM)
+        self.encoder = PointEncoder(point_widths)
+        self.head = mlp([self.encoder.out_dim + PROPRIO_DIM, *hidden, ACTION_DIM], out_gain=0.01)
+        self.log_std = nn.Parameter(torch.full((ACTION_DIM,), init_log_std))
+        # bias of the mean so that the initial policy hovers (atanh of the hover action)
+        bias = torch.zeros(ACTION_DIM) if init_action is None else torch.atanh(init_action.clamp(-0.999, 0.999))
+        self.register_buffer("mean_bias", bias.float())
+
+    def features(self, pts: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.encoder(self.point_norm(pts)), self.proprio_norm(proprio)], dim=-1)
+
+    def forward(self, pts: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        return self.head(self.features(pts, proprio)) + self.mean_bias
+
+    def update_norms(self, pts: torch.Tensor, proprio: torch.Tensor) -> None:
+        self.point_norm.update(pts.reshape(-1, 3))
+        self.proprio_norm.update(proprio)
+
+
+class ValueNet(nn.Module):
+    """Critic on privileged state (asymmetric actor-critic) plus the geometry one-hot."""
+
+    def __init__(self, state_dim: int, n_geometries: int, hidden=(256, 256)):
+        super().__init__()
+        self.n_geometries = n_geometries
+        self.norm = RunningNorm(state_dim)
+        self.net = mlp([state_dim + n_geometries, *hidden, 1], out_gain=1.0)
+
+    def forward(self, state: torch.Tensor, gap_index: torch.Tensor) -> torch.Tensor:
+        onehot = torch.nn.functional.one_hot(gap_index, self.n_geometries).float()
+        return self.net(torch.cat([self.norm(state), onehot], dim=-1)).squeeze(-1)
+
+
+def squashed_gaussian_logp(mean: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """log pi(a) for a = tanh(u), u ~ N(mean, exp(log_std)); summed over action dims."""
+    var = torch.exp(2 * log_std)
+    logp_u = -((u - mean) ** 2) / (2 * var) - log_std - 0.5 * math.log(2 * math.pi)
+    # log |d tanh(u) / du| = log(1 - tanh(u)^2), computed stably
+    log_det = 2.0 * (math.log(2.0) - u - torch.nn.functional.softplus(-2.0 * u))
+    return (logp_u - log_det).sum(-1)
+
+
+class DeterministicPointPolicy(nn.Module):
+    """What ships: (gap_points, proprio) -> (action in [-1, 1], command in physical units)."""
+
+    def __init__(self, policy: PointPolicy):
+        super().__init__()
+        self.policy = policy
+        self.register_buffer("cmd_mid", torch.tensor((COMMAND_HIGH + COMMAND_LOW) / 2, dtype=torch.float32))
+        self.register_buffer("cmd_half", torch.tensor((COMMAND_HIGH - COMMAND_LOW) / 2, dtype=torch.float32))
+
+    def forward(self, gap_points: torch.Tensor, proprio: torch.Tensor):
+        action = torch.tanh(self.policy(gap_points, proprio))
+        return action, self.cmd_mid + self.cmd_half * action
+

@@ -1,0 +1,289 @@
+"""PPO teacher on gap points, with informed reset. Reads top to bottom (CleanRL style):
+arguments -> env -> networks -> rollout -> GAE -> update -> log / checkpoint.
+
+* Asymmetric actor-critic: the actor sees the contract's observation (gap points +
+  proprioception), the critic sees privileged state (``GapVecEnv.privileged``).
+* Tanh-squashed Gaussian actions; the pre-squash sample ``u`` is stored for the ratio.
+* GAE; bootstrapping on truncation (time limit) with the critic's value of the final
+  state, never on termination (success, collision, out of the box).
+* Observation normalisation whose statistics are buffers of the actor (they travel
+  with checkpoints and into the ONNX graph); updated after each PPO update, so the
+  log-probabilities of a batch stay consistent while it is being learned from.
+* Linear learning-rate schedule, advantage normalisation per minibatch, seeded.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gaprt.contract import HOVER_ACTION
+from sim_bridge.env import COLLISION, SUCCESS, TIMEOUT, EnvConfig, GapVecEnv
+from sim_bridge.rewards import RewardConfig
+
+from .networks import PointPolicy, ValueNet, squashed_gaussian_logp
+
+
+@dataclass
+class PPOArgs:
+    gaps: str = "hard"
+    """gap set: shipped name or TOML file"""
+    ir: str | None = None
+    """informed-reset dataset (.npz from `gaprt-train trajopt`); None = naive PPO"""
+    ir_prob: float = 0.5
+    """probability that a reset starts from the informed-reset dataset"""
+    steps: int = 20_000_000
+    """total environment steps"""
+    num_envs: int = 2048
+    """parallel environments"""
+    num_steps: int = 32
+    """rollout length per env per iteration"""
+    epochs: int = 2
+    """PPO epochs per iteration"""
+    minibatches: int = 4
+    """minibatches per epoch"""
+    lr: float = 5e-4
+    """initial learning rate (linearly annealed to 10%)"""
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_coef: float = 0.2
+    vf_coef: float = 1.0
+    max_grad_norm: float = 1.0
+    target_kl: float = 0.03
+    """stop an iteration's epochs early above this approximate KL"""
+    init_log_std: float = -0.7
+    awareness: bool = True
+    """include the distillation-awareness reward terms"""
+    max_episode_steps: int = 250
+    seed: int = 0
+    out: str = "runs/teacher"
+    checkpoint_every: int = 20
+    """iterations between checkpoints"""
+    torch_threads: int = 2
+    point_widths: tuple[int, ...] = (32, 64)
+    hidden: tuple[int, ...] = (128, 128)
+    critic_hidden: tuple[int, ...] = (256, 256)
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def iterations(self) -> int:
+        return max(1, self.steps // self.batch_size)
+
+
+def make_env(args: PPOArgs) -> GapVecEnv:
+    cfg = EnvConfig(max_episode_steps=args.max_episode_steps, reward=RewardConfig(awareness=args.awareness),
+                    informed_reset_prob=args.ir_prob if args.ir else 0.0)
+    return GapVecEnv(args.num_envs, args.gaps, config=cfg, informed_reset=args.ir)
+
+
+def make_networks(args: PPOArgs, n_geometries: int):
+    actor = PointPolicy(args.point_widths, args.hidden, args.init_log_std,
+                        init_action=torch.tensor(HOVER_ACTION, dtype=torch.float32))
+    critic = ValueNet(GapVecEnv.PRIVILEGED_DIM, n_geometries, args.critic_hidden)
+    return actor, critic
+
+
+def save_checkpoint(path: Path, actor, critic, opt, args: PPOArgs, iteration: int, global_step: int,
+                    wall_s: float) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save({"actor": actor.state_dict(), "critic": critic.state_dict(), "opt": opt.state_dict(),
+                "args": asdict(args), "iteration": iteration, "global_step": global_step, "wall_s": wall_s},
+               tmp)
+    os.replace(tmp, path)  # never leave a half-written checkpoint
+
+
+def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
+    """Run (or resume) PPO. Writes ``out/checkpoint.pt``, ``out/progress.csv``, ``out/args.json``."""
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(args.torch_threads)
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+
+    env = make_env(args)
+    G = len(env.gapset.gaps)
+    actor, critic = make_networks(args, G)
+    opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=args.lr, eps=1e-5)
+    ckpt_path = out / "checkpoint.pt"
+    start_iter, global_step, wall_prev = 0, 0, 0.0
+    if ckpt_path.exists():
+        ck = torch.load(ckpt_path, weights_only=False)
+        actor.load_state_dict(ck["actor"])
+        critic.load_state_dict(ck["critic"])
+        opt.load_state_dict(ck["opt"])
+        start_iter, global_step, wall_prev = ck["iteration"], ck["global_step"], ck["wall_s"]
+        log(f"resumed from {ckpt_path} at iteration {start_iter}, {global_step:,} env steps")
+    (out / "args.json").write_text(json.dumps(asdict(args), indent=2))
+
+    N, T = args.num_envs, args.num_steps
+    obs, _ = env.reset(seed=args.seed + 1000 * start_iter)
+    priv = env.privileged()
+    b_pts = torch.zeros((T, N, 32, 3))
+    b_pro = torch.zeros((T, N, 12))
+    b_priv = torch.zeros((T, N, priv.shape[1]))
+    b_gi = torch.zeros((T, N), dtype=torch.long)
+    b_u = torch.zeros((T, N, 4))
+    b_logp = torch.zeros((T, N))
+    b_rew = torch.zeros((T, N))
+    b_done = torch.zeros((T, N))
+    b_val = torch.zeros((T, N))
+
+    csv_path = out / "progress.csv"
+    fields = ["iteration", "global_step", "wall_s", "env_steps_per_s", "episodes", "success_rate",
+              "collision_rate", "timeout_rate", "normalized_return", "return", "ep_length", "from_bank_frac",
+              "lr", "approx_kl", "clip_frac", "value_loss", "policy_loss", "std"]
+    new_file = not csv_path.exists()
+    csv_f = open(csv_path, "a", newline="")
+    writer = csv.DictWriter(csv_f, fieldnames=fields)
+    if new_file:
+        writer.writeheader()
+
+    t_start = time.perf_counter()
+    last = {}
+    for it in range(start_iter, args.iterations):
+        t_iter = time.perf_counter()
+        frac = 1.0 - it / args.iterations
+        lr = args.lr * (0.1 + 0.9 * frac)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        ep_out, ep_ret, ep_nret, ep_len, ep_bank = [], [], [], [], []
+        # ---- rollout ----
+        with torch.no_grad():
+            std = torch.exp(actor.log_std)
+            for t in range(T):
+                pts = torch.from_numpy(obs["gap_points"])
+                pro = torch.from_numpy(obs["proprio"])
+                pv = torch.from_numpy(priv)
+                gi = torch.from_numpy(env.gap_index)
+                mean = actor(pts, pro)
+                u = mean + std * torch.randn_like(mean)
+                b_pts[t], b_pro[t], b_priv[t], b_gi[t], b_u[t] = pts, pro, pv, gi, u
+                b_logp[t] = squashed_gaussian_logp(mean, actor.log_std, u)
+                b_val[t] = critic(pv, gi)
+                obs, rew, term, trunc, info = env.step(torch.tanh(u).numpy())
+                rew = torch.from_numpy(rew)
+                if trunc.any():  # bootstrap the time limit with the value of the final state
+                    ti = np.flatnonzero(trunc)
+                    fp = torch.from_numpy(info["final_privileged"][ti])
+                    fg = torch.from_numpy(info["episode"]["gap_index"][ti])
+                    rew[ti] += args.gamma * critic(fp, fg)
+                b_rew[t] = rew
+                b_done[t] = torch.from_numpy((term | trunc).astype(np.float32))
+                priv = env.privileged()
+                if "episode" in info:
+                    m = info["_final"]
+                    e = info["episode"]
+                    ep_out.append(e["outcome"][m])
+                    ep_ret.append(e["return"][m])
+                    ep_nret.append(e["normalized_return"][m])
+                    ep_len.append(e["length"][m])
+                    ep_bank.append(e["from_bank"][m])
+            next_val = critic(torch.from_numpy(priv), torch.from_numpy(env.gap_index))
+        # ---- GAE ----
+        adv = torch.zeros((T, N))
+        last_gae = torch.zeros(N)
+        for t in reversed(range(T)):
+            nv = next_val if t == T - 1 else b_val[t + 1]
+            nonterminal = 1.0 - b_done[t]
+            delta = b_rew[t] + args.gamma * nv * nonterminal - b_val[t]
+            last_gae = delta + args.gamma * args.gae_lambda * nonterminal * last_gae
+            adv[t] = last_gae
+        ret = adv + b_val
+        # ---- update ----
+        B = T * N
+        f_pts, f_pro, f_priv = b_pts.reshape(B, 32, 3), b_pro.reshape(B, 12), b_priv.reshape(B, -1)
+        f_gi, f_u, f_logp = b_gi.reshape(B), b_u.reshape(B, 4), b_logp.reshape(B)
+        f_adv, f_ret = adv.reshape(B), ret.reshape(B)
+        mb = B // args.minibatches
+        kls, clips, vls, pls = [], [], [], []
+        stop = False
+        for epoch in range(args.epochs):
+            perm = torch.randperm(B)
+            for k in range(args.minibatches):
+                idx = perm[k * mb:(k + 1) * mb]
+                mean = actor(f_pts[idx], f_pro[idx])
+                logp = squashed_gaussian_logp(mean, actor.log_std, f_u[idx])
+                log_ratio = logp - f_logp[idx]
+                ratio = log_ratio.exp()
+                a = f_adv[idx]
+                a = (a - a.mean()) / (a.std() + 1e-8)
+                pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
+                v = critic(f_priv[idx], f_gi[idx])
+                v_loss = 0.5 * ((v - f_ret[idx]) ** 2).mean()
+                loss = pg_loss + args.vf_coef * v_loss
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(list(actor.parameters()) + list(critic.parameters()), args.max_grad_norm)
+                opt.step()
+                with torch.no_grad():
+                    kls.append(((ratio - 1) - log_ratio).mean().item())
+                    clips.append(((ratio - 1).abs() > args.clip_coef).float().mean().item())
+                    vls.append(v_loss.item())
+                    pls.append(pg_loss.item())
+                if args.target_kl and kls[-1] > args.target_kl:
+                    stop = True
+                    break
+            if stop:
+                break
+        # normalisation statistics follow the data, after the update that used them
+        actor.update_norms(f_pts, f_pro)
+        critic.norm.update(f_priv)
+        global_step += B
+        # ---- log ----
+        outc = np.concatenate(ep_out) if ep_out else np.zeros(0, dtype=np.int64)
+        n_ep = len(outc)
+        wall = wall_prev + time.perf_counter() - t_start
+        row = {
+            "iteration": it + 1, "global_step": global_step, "wall_s": round(wall, 1),
+            "env_steps_per_s": round(B / (time.perf_counter() - t_iter)),
+            "episodes": n_ep,
+            "success_rate": float(np.mean(outc == SUCCESS)) if n_ep else float("nan"),
+            "collision_rate": float(np.mean(outc == COLLISION)) if n_ep else float("nan"),
+            "timeout_rate": float(np.mean(outc == TIMEOUT)) if n_ep else float("nan"),
+            "normalized_return": float(np.mean(np.concatenate(ep_nret))) if n_ep else float("nan"),
+            "return": float(np.mean(np.concatenate(ep_ret))) if n_ep else float("nan"),
+            "ep_length": float(np.mean(np.concatenate(ep_len))) if n_ep else float("nan"),
+            "from_bank_frac": float(np.mean(np.concatenate(ep_bank))) if n_ep else float("nan"),
+            "lr": lr, "approx_kl": float(np.mean(kls)), "clip_frac": float(np.mean(clips)),
+            "value_loss": float(np.mean(vls)), "policy_loss": float(np.mean(pls)),
+            "std": float(torch.exp(actor.log_std).mean()),
+        }
+        writer.writerow(row)
+        csv_f.flush()
+        last = row
+        if progress:
+            log(f"it {it + 1}/{args.iterations} steps {global_step:,} | {row['env_steps_per_s']:,} steps/s | "
+                f"SR {row['success_rate']:.3f} coll {row['collision_rate']:.3f} ret {row['normalized_return']:.3f} "
+                f"len {row['ep_length']:.0f} | kl {row['approx_kl']:.4f} std {row['std']:.3f}")
+        if (it + 1) % args.checkpoint_every == 0 or it + 1 == args.iterations:
+            save_checkpoint(ckpt_path, actor, critic, opt, args, it + 1, global_step, wall)
+    csv_f.close()
+    elapsed = time.perf_counter() - t_start
+    steps_done = global_step - start_iter * args.batch_size if start_iter else global_step
+    return {"env_steps": global_step, "wall_s": wall_prev + elapsed,
+            "env_steps_per_s": steps_done / max(elapsed, 1e-9), "last": last, "checkpoint": str(ckpt_path)}
+
+
+def load_actor(run_dir: str | Path) -> tuple[PointPolicy, dict]:
+    """The actor of a run's checkpoint, with its arguments."""
+    ck = torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False)
+    a = ck["args"]
+    actor = PointPolicy(tuple(a["point_widths"]), tuple(a["hidden"]), a["init_log_std"])
+    actor.load_state_dict(ck["actor"])
+    actor.eval()
+    return actor, ck
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit("use `gaprt-train teacher`")
