@@ -9,7 +9,7 @@ Terms, per control step (all "before weighting" values are in the units shown):
   traverse   I[|x^g| <= l and |p - p^g| <= d and no collision] * (x^g_t - x^g_{t-1})   [m]
   shaping    I[|x^g| > l] * (|p_{t-1} - p^g| - |p_t - p^g|)                           [m]
   jerk       -(lambda_mag |a_t - a_hover| + lambda_var |a_t - a_{t-1}|)   (a normalised)
-  aggressive I[|v| > v_max] * (1 - exp(|v| - v_max))    (<= 0; see note)
+  aggressive I[|v| > v_max] * (1 - exp(min(|v| - v_max, cap)))    (<= 0; see note)
   awareness  lambda_vis I[|x^g| > l] |g_vis|/n  - lambda_head I[|x^g| > l] |nu^x - nu^g|
              - lambda_normal I[|x^g| <= l] |nu^x - n^g|
   collision  -1 on the step that collides (an addition to the paper's five terms)
@@ -18,7 +18,8 @@ Notes where we read the paper:
 * The paper prints the aggressiveness indicator as |v| <= v_max, which would pay a
   bonus for standing still and nothing above the limit; we read it as |v| > v_max,
   which makes it the constraint its name says: zero inside the limit, growing
-  negative above it.
+  negative above it. The exponent is capped (``aggressive_cap_m_s``) so that a vehicle
+  falling out of the world does not produce rewards of -1e3 that swamp the critic.
 * The action-magnitude penalty is measured from the hover action, so hovering is free.
 * The visibility count is divided by the number of gap points (so lambda_vis is per
   fully visible gap).
@@ -44,8 +45,9 @@ class RewardConfig:
     w_shaping: float = 1.0  # weight of the shaping reward (per m of approach)
     lambda_mag: float = 0.005  # action-magnitude penalty (per unit of normalised action)
     lambda_var: float = 0.01  # action-variation penalty
-    w_aggressive: float = 1.0  # weight of the aggressiveness constraint
+    w_aggressive: float = 0.1  # weight of the aggressiveness constraint
     v_max_m_s: float = 4.0  # speed limit of the aggressiveness constraint, m/s
+    aggressive_cap_m_s: float = 3.0  # the exponent saturates this far above v_max (bounded penalty)
     lambda_vis: float = 0.005  # visibility reward per step with all gap points in view
     lambda_heading: float = 0.01  # heading-towards-gap penalty
     lambda_normal: float = 0.05  # alignment-with-normal penalty while traversing
@@ -71,7 +73,7 @@ def compute_terms(cfg: RewardConfig, xg, xg_prev, dist, dist_prev, action, actio
     out[:, 2] = -(cfg.lambda_mag * np.linalg.norm(action - hover_action, axis=1)
                   + cfg.lambda_var * np.linalg.norm(action - action_prev, axis=1))
     over = speed > cfg.v_max_m_s
-    out[:, 3] = cfg.w_aggressive * np.where(over, 1.0 - np.exp(np.minimum(speed - cfg.v_max_m_s, 20.0)), 0.0)
+    out[:, 3] = cfg.w_aggressive * np.where(over, 1.0 - np.exp(np.minimum(speed - cfg.v_max_m_s, cfg.aggressive_cap_m_s)), 0.0)
     if cfg.awareness:
         vis = cfg.lambda_vis * n_visible / n_points
         head = cfg.lambda_heading * np.linalg.norm(nu_x - nu_g, axis=1)

@@ -13,8 +13,8 @@ determine the ``6M x 3`` coefficients uniquely through the banded linear system
 
     A(T) c = b(q, head, tail).
 
-For ``M <= 8`` (a 48x48 system) a dense LU solve is as fast as a banded one in NumPy, so
-:class:`Minco` uses dense LAPACK. :meth:`Minco.backward` is the adjoint of the paper's
+For ``M <= 8`` (a 48x48 system) a dense LU solve is as fast as a banded one, so
+:class:`Minco` uses dense LAPACK (getrf / getrs). :meth:`Minco.backward` is the adjoint of the paper's
 Eq. (gradient propagation): given dJ/dc and the explicit dJ/dT it returns dJ/dq,
 dJ/dT (total), dJ/dhead and dJ/dtail with one extra transposed solve.
 
@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.linalg as sla
+from scipy.linalg import lapack
 
 N_COEF = 6  # quintic pieces
 N_DERIV = 6  # derivative orders 0..5 provided by :func:`basis`
@@ -115,8 +115,13 @@ class Minco:
         A[n - 3:, n - 6:] = BT[M - 1, 0:3]
         b[n - 3:] = tail
         self.A, self.T, self.BT = A, T, BT
-        self.lu = sla.lu_factor(A, check_finite=False)
-        self.c = sla.lu_solve(self.lu, b, check_finite=False).reshape(M, 6, 3)
+        # LAPACK getrf/getrs directly, right-hand side in Fortran order: scipy's lu_solve on a
+        # C-ordered RHS is ~1000x slower here when OpenBLAS threads contend for the cores.
+        self.lu, self.piv, info = lapack.dgetrf(A)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"MINCO system singular (info={info}); durations {T}")
+        x, info = lapack.dgetrs(self.lu, self.piv, np.asfortranarray(b))
+        self.c = np.ascontiguousarray(x).reshape(M, 6, 3)
         return self.c
 
     def backward(self, g_c: np.ndarray, g_T_explicit: np.ndarray):
@@ -127,7 +132,7 @@ class Minco:
         """
         M = self.M
         n = 6 * M
-        G = sla.lu_solve(self.lu, np.asarray(g_c).reshape(n, 3), trans=1, check_finite=False)
+        G, _ = lapack.dgetrs(self.lu, self.piv, np.asfortranarray(np.reshape(g_c, (n, 3))), trans=1)
         g_q = np.empty((M - 1, 3))
         g_T = np.array(g_T_explicit, dtype=np.float64, copy=True)
         # dA/dT_i c: the rows that evaluate piece i at T_i give p_i^{(d+1)}(T_i)

@@ -58,7 +58,7 @@ class PPOArgs:
     max_grad_norm: float = 1.0
     target_kl: float = 0.03
     """stop an iteration's epochs early above this approximate KL"""
-    init_log_std: float = -0.7
+    init_log_std: float = -1.6
     awareness: bool = True
     """include the distillation-awareness reward terms"""
     max_episode_steps: int = 250
@@ -142,7 +142,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
     csv_path = out / "progress.csv"
     fields = ["iteration", "global_step", "wall_s", "env_steps_per_s", "episodes", "success_rate",
               "collision_rate", "timeout_rate", "normalized_return", "return", "ep_length", "from_bank_frac",
-              "lr", "approx_kl", "clip_frac", "value_loss", "policy_loss", "std"]
+              "lr", "approx_kl", "clip_frac", "value_loss", "policy_loss", "std", "rollout_s", "update_s"]
     new_file = not csv_path.exists()
     csv_f = open(csv_path, "a", newline="")
     writer = csv.DictWriter(csv_f, fieldnames=fields)
@@ -201,6 +201,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
             adv[t] = last_gae
         ret = adv + b_val
         # ---- update ----
+        t_update = time.perf_counter()
         B = T * N
         f_pts, f_pro, f_priv = b_pts.reshape(B, 32, 3), b_pro.reshape(B, 12), b_priv.reshape(B, -1)
         f_gi, f_u, f_logp = b_gi.reshape(B), b_u.reshape(B, 4), b_logp.reshape(B)
@@ -224,7 +225,9 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
                 loss = pg_loss + args.vf_coef * v_loss
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
-                torch.nn.utils.clip_grad_norm_(list(actor.parameters()) + list(critic.parameters()), args.max_grad_norm)
+                # clip separately: the critic's gradient must not scale the actor's away
+                torch.nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
+                torch.nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
                 opt.step()
                 with torch.no_grad():
                     kls.append(((ratio - 1) - log_ratio).mean().item())
@@ -257,7 +260,8 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
             "from_bank_frac": float(np.mean(np.concatenate(ep_bank))) if n_ep else float("nan"),
             "lr": lr, "approx_kl": float(np.mean(kls)), "clip_frac": float(np.mean(clips)),
             "value_loss": float(np.mean(vls)), "policy_loss": float(np.mean(pls)),
-            "std": float(torch.exp(actor.log_std).mean()),
+            "std": float(torch.exp(actor.log_std.detach()).mean()),
+            "rollout_s": round(t_update - t_iter, 2), "update_s": round(time.perf_counter() - t_update, 2),
         }
         writer.writerow(row)
         csv_f.flush()
@@ -265,7 +269,8 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         if progress:
             log(f"it {it + 1}/{args.iterations} steps {global_step:,} | {row['env_steps_per_s']:,} steps/s | "
                 f"SR {row['success_rate']:.3f} coll {row['collision_rate']:.3f} ret {row['normalized_return']:.3f} "
-                f"len {row['ep_length']:.0f} | kl {row['approx_kl']:.4f} std {row['std']:.3f}")
+                f"len {row['ep_length']:.0f} | kl {row['approx_kl']:.4f} std {row['std']:.3f} vloss {row['value_loss']:.3f} "
+                f"| rollout {row['rollout_s']}s update {row['update_s']}s")
         if (it + 1) % args.checkpoint_every == 0 or it + 1 == args.iterations:
             save_checkpoint(ckpt_path, actor, critic, opt, args, it + 1, global_step, wall)
     csv_f.close()

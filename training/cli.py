@@ -1,0 +1,176 @@
+"""`gaprt-train`: offline training and evaluation.
+
+Subcommands:
+  teacher   train the PPO teacher on gap points (optionally with informed reset)
+  export    export a run's policy to ONNX with the contract's metadata
+  evaluate  fly a policy (an ONNX model, or a built-in baseline) on seeded episodes
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import fields
+
+# glibc's allocator returns memory to the OS too eagerly for torch's CPU training loop
+# (measured here: ~1.6x faster PPO updates with these); set before torch starts.
+_MALLOC_ENV = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": "100000000000", "MALLOC_TOP_PAD_": "1000000000"}
+
+
+def _reexec_with_malloc_env() -> None:
+    if os.environ.get("GAPRT_NO_REEXEC") or all(os.environ.get(k) == v for k, v in _MALLOC_ENV.items()):
+        return
+    env = {**os.environ, **_MALLOC_ENV}
+    os.execve(sys.executable, [sys.executable, "-m", "training.cli", *sys.argv[1:]], env)
+
+
+def cmd_teacher(args) -> int:
+    from .ppo import PPOArgs, train
+
+    kw = {f.name: getattr(args, f.name) for f in fields(PPOArgs) if hasattr(args, f.name) and f.name != "extra"}
+    pargs = PPOArgs(**kw)
+    if args.ir:
+        from sim_bridge.informed_reset import StateBank
+
+        StateBank.load(args.ir)  # fail now, not after the env is built
+    log_path = os.path.join(pargs.out, "train.log")
+    os.makedirs(pargs.out, exist_ok=True)
+    logf = open(log_path, "a")
+
+    def log(msg: str) -> None:
+        line = f"[{time.strftime('%H:%M:%S')}] {msg}"
+        logf.write(line + "\n")
+        logf.flush()
+        if not args.json:
+            print(line, flush=True)
+
+    if not args.json:
+        print(f"training {pargs.iterations} iterations x {pargs.batch_size:,} steps; log: {log_path}, "
+              f"curves: {os.path.join(pargs.out, 'progress.csv')}", flush=True)
+    res = train(pargs, log=log)
+    logf.close()
+    if args.json:
+        print(json.dumps({"env_steps_per_s": res["env_steps_per_s"], "env_steps": res["env_steps"],
+                          "wall_s": res["wall_s"], "last": res["last"], "checkpoint": res["checkpoint"]}))
+    else:
+        print(f"done: {res['env_steps']:,} env steps, {res['env_steps_per_s']:,.0f} env steps/s end to end; "
+              f"checkpoint {res['checkpoint']}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .export import export_run
+
+    out = export_run(args.run, args.out)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from .evaluate import OnnxEvalPolicy, evaluate
+
+    if (args.model is None) == (args.policy is None):
+        raise SystemExit("gaprt-train evaluate: give exactly one of --model FILE.onnx or --policy NAME")
+    if args.model:
+        policy = OnnxEvalPolicy(args.model, threads=args.threads)
+        label = args.model
+    else:
+        from .baselines import make_baseline
+
+        policy = make_baseline(args.policy, args.gaps)
+        label = args.policy
+
+    t0 = time.perf_counter()
+
+    shown = [0]
+
+    def progress(done, total):  # one line per tenth of the episodes, on stderr
+        if not args.json and (done == total or done - shown[0] >= max(total // 10, 1)):
+            shown[0] = done
+            print(f"  {done}/{total} episodes ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+
+    res = evaluate(policy, args.gaps, episodes=args.episodes, seed=args.seed, batch=args.batch, progress=progress)
+    res = {"policy": label, "gaps": args.gaps, "seed": args.seed, **res, "wall_s": round(time.perf_counter() - t0, 2)}
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"{label} on {args.gaps}: success {res['success_rate']:.3f}  collision {res['collision_rate']:.3f}  "
+              f"timeout {res['timeout_rate']:.3f}  normalized return {res['normalized_return']:.3f}")
+        for name, r in res["per_geometry"].items():
+            print(f"  {name:>14}: success {r['success_rate']:.3f}  collision {r['collision_rate']:.3f}  "
+                  f"n={r['episodes']}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gaprt-train", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    from .ppo import PPOArgs
+
+    d = PPOArgs()
+    p = sub.add_parser("teacher", help="train the PPO teacher on gap points",
+                       description="PPO on gap points (asymmetric actor-critic), with informed reset from a "
+                                   "trajectory-optimizer dataset (--ir). Resumes from OUT/checkpoint.pt if present. "
+                                   "Logs to OUT/train.log and OUT/progress.csv. Long runs: use nohup ... &.")
+    p.add_argument("--gaps", default=d.gaps, help="gap set: shipped name or TOML file (default hard)")
+    p.add_argument("--ir", default=None, help="informed-reset dataset (.npz from `gaprt-train trajopt`); "
+                                              "omit for naive PPO")
+    p.add_argument("--ir-prob", dest="ir_prob", type=float, default=d.ir_prob,
+                   help=f"probability of an informed reset (default {d.ir_prob})")
+    p.add_argument("--steps", type=int, default=d.steps, help=f"total env steps (default {d.steps:,})")
+    p.add_argument("--num-envs", dest="num_envs", type=int, default=d.num_envs, help="parallel envs (default 2048)")
+    p.add_argument("--num-steps", dest="num_steps", type=int, default=d.num_steps, help="rollout length (default 32)")
+    p.add_argument("--epochs", type=int, default=d.epochs, help=f"PPO epochs (default {d.epochs})")
+    p.add_argument("--minibatches", type=int, default=d.minibatches, help=f"minibatches (default {d.minibatches})")
+    p.add_argument("--lr", type=float, default=d.lr, help=f"learning rate (default {d.lr})")
+    p.add_argument("--no-awareness", dest="awareness", action="store_false",
+                   help="train without the distillation-awareness reward terms (ablation)")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed (default 0)")
+    p.add_argument("--out", default=d.out, help="run directory (default runs/teacher)")
+    p.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=d.checkpoint_every,
+                   help="iterations between checkpoints")
+    p.add_argument("--json", action="store_true", help="print one JSON summary (env_steps_per_s end to end)")
+    p.set_defaults(func=cmd_teacher, reexec=True)
+
+    p = sub.add_parser("export", help="export a run to ONNX",
+                       description="Export RUN/checkpoint.pt to ONNX: normalisation and action mapping inside the "
+                                   "graph, outputs in physical units, metadata per the contract.")
+    p.add_argument("run", help="run directory (holds checkpoint.pt)")
+    p.add_argument("--out", required=True, help="output .onnx path")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("evaluate", help="evaluate a policy on seeded episodes",
+                       description="Fly a policy in the built-in simulator on EPISODES seeded episodes (the same "
+                                   "seed gives the same tasks) and print success, collision and timeout rates and "
+                                   "the normalized return, overall and per geometry.")
+    p.add_argument("--model", default=None, help="ONNX policy to evaluate")
+    p.add_argument("--policy", default=None, help="built-in baseline instead of a model: to-pid, hover")
+    p.add_argument("--gaps", default="hard", help="gap set: shipped name or TOML file (default hard)")
+    p.add_argument("--episodes", type=int, default=1000, help="episodes (default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes (default 0)")
+    p.add_argument("--batch", type=int, default=1000, help="episodes simulated at once (default 1000)")
+    p.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_evaluate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if getattr(args, "reexec", False) and argv is None:
+        _reexec_with_malloc_env()
+    from sim_bridge.gapset import GapSetError
+
+    try:
+        return int(args.func(args) or 0)
+    except (GapSetError, FileNotFoundError, ValueError) as e:
+        print(f"gaprt-train: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,108 @@
+"""Evaluate a policy on seeded episodes of the built-in simulator (vectorised over episodes).
+
+The same ``--seed`` gives the same episodes (geometry, roll, start state) whatever the
+policy and the batch size, so two models can be compared on identical tasks.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import numpy as np
+
+from sim_bridge.env import COLLISION, OUT_OF_BOX, SUCCESS, TIMEOUT, EnvConfig, GapVecEnv
+from sim_bridge.gapset import GapSet, load_gapset
+from sim_bridge.tasks import TaskBatch, TaskDistribution
+
+
+class Policy(Protocol):
+    """What evaluation drives: ``reset(n, mask)`` and ``__call__(obs, env) -> actions [n, 4]``."""
+
+    pixels: bool
+
+    def reset(self, n: int, mask: np.ndarray | None = None) -> None: ...
+
+    def __call__(self, obs: dict, env: GapVecEnv) -> np.ndarray: ...
+
+
+@dataclass
+class OnnxEvalPolicy:
+    """Adapts :class:`gaprt.policy.OnnxPolicy` (the runtime's inference code) to evaluation."""
+
+    path: str
+    threads: int = 2
+
+    def __post_init__(self):
+        from gaprt.policy import OnnxPolicy
+
+        self.model = OnnxPolicy(self.path, threads=self.threads)
+        self.pixels = self.model.kind == "pixel"
+
+    def reset(self, n: int, mask=None) -> None:
+        self.model.reset(n, mask)
+
+    def __call__(self, obs: dict, env) -> np.ndarray:
+        return self.model(obs)[0]
+
+
+def sample_episodes(gapset: GapSet, episodes: int, seed: int) -> TaskBatch:
+    """The evaluation tasks for ``seed``: uniform over the whole task distribution."""
+    return TaskDistribution(gapset).sample(np.random.default_rng(seed), episodes)
+
+
+def _take(tasks: TaskBatch, sl: slice) -> TaskBatch:
+    return TaskBatch(**{k: getattr(tasks, k)[sl] for k in tasks.__dataclass_fields__})
+
+
+def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int = 0, batch: int = 1000,
+             config: EnvConfig | None = None, progress: Callable[[int, int], None] | None = None) -> dict:
+    """Fly ``episodes`` seeded episodes; return success / collision / timeout rates and the
+    normalised return, overall and per geometry."""
+    gapset = load_gapset(gaps) if isinstance(gaps, str) else gaps
+    cfg = config or EnvConfig()
+    cfg = EnvConfig(**{**cfg.__dict__, "informed_reset_prob": 0.0})
+    tasks = sample_episodes(gapset, episodes, seed)
+    outcome = np.zeros(episodes, dtype=np.int64)
+    nret = np.zeros(episodes)
+    length = np.zeros(episodes, dtype=np.int64)
+    done_count = 0
+    for start in range(0, episodes, batch):
+        sl = slice(start, min(start + batch, episodes))
+        n = sl.stop - sl.start
+        env = GapVecEnv(n, gapset, config=cfg, pixels=getattr(policy, "pixels", False), autoreset=False)
+        obs, _ = env.reset(seed=seed + start, options={"tasks": _take(tasks, sl)})
+        policy.reset(n)
+        finished = np.zeros(n, dtype=bool)
+        for _ in range(cfg.max_episode_steps):
+            act = policy(obs, env)
+            obs, _, term, trunc, info = env.step(act)
+            new = (term | trunc) & ~finished
+            if new.any():
+                e = info["episode"]
+                outcome[sl][new] = e["outcome"][new]
+                nret[sl][new] = e["normalized_return"][new]
+                length[sl][new] = e["length"][new]
+                finished |= new
+                env.freeze(new)
+                done_count += int(new.sum())
+                if progress:
+                    progress(done_count, episodes)
+            if finished.all():
+                break
+    return summarize(outcome, nret, length, tasks.gap_index, gapset.names)
+
+
+def summarize(outcome, nret, length, gap_index, names) -> dict:
+    def block(m):
+        k = max(int(m.sum()), 1)
+        return {"episodes": int(m.sum()),
+                "success_rate": float((outcome[m] == SUCCESS).sum() / k),
+                "collision_rate": float((outcome[m] == COLLISION).sum() / k),
+                "timeout_rate": float((outcome[m] == TIMEOUT).sum() / k),
+                "out_of_box_rate": float((outcome[m] == OUT_OF_BOX).sum() / k),
+                "normalized_return": float(nret[m].mean()) if m.any() else float("nan"),
+                "mean_steps": float(length[m].mean()) if m.any() else float("nan")}
+
+    res = block(np.ones(len(outcome), dtype=bool))
+    res["per_geometry"] = {name: block(gap_index == i) for i, name in enumerate(names)}
+    return res
