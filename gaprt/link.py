@@ -244,9 +244,9 @@ def open_mavlink(link: str | LinkSpec, source_system: int, source_component: int
 
 def local_port(conn) -> int | None:
     """The local port a network pymavlink connection is bound to (None before it has one)."""
-    sock = getattr(conn, "port", None)
+    sock = getattr(conn, "listen", None)  # tcpin: the listening socket
     if not isinstance(sock, socket.socket):
-        sock = getattr(conn, "listen", None)
+        sock = getattr(conn, "port", None)
     if not isinstance(sock, socket.socket):
         return None
     try:

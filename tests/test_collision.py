@@ -272,3 +272,20 @@ def test_kernel_matches_reference_random_poses(gs):
     # the sample covers every case
     assert ref_c.sum() > 50 and (~ref_c & (ref_r == 1)).sum() > 20
     assert set(np.unique(ref_r)) == {0, 1, 2}
+
+
+def test_per_gap_thickness():
+    """A user set with a thin (0.10 m) and a thick (0.40 m) wall: a body 1 cm in front of the
+    thin slab, off the gap, is free there but inside the thick one (collision)."""
+    from sim_bridge.gapset import parse_gapset
+
+    gs = parse_gapset('[[gap]]\nname = "thin"\nvertices_cm = [[25, 10], [-25, 10], [-25, -10], [25, -10]]\n'
+                      '[[gap]]\nname = "thick"\nthickness_m = 0.4\n'
+                      'vertices_cm = [[25, 10], [-25, 10], [-25, -10], [25, -10]]\n', source="<two>")
+    pos = [-0.05 - HX - 0.01, 0.5, 0.0]
+    assert check(gs, "thin", pos) == (False, 0)
+    assert check(gs, "thick", pos) == (True, 1)
+    # centred in the thick gap's slab, aligned: free; 1 mm over its side: collision
+    assert check(gs, "thick", [0.0, 0.25 - HY - MM, 0.0]) == (False, 1)
+    assert check(gs, "thick", [0.0, 0.25 - HY + MM, 0.0]) == (True, 1)
+    assert check(gs, "thick", [0.2 + HX + MM, 3.0, 0.0]) == (False, 2)

@@ -311,6 +311,16 @@ def test_pentagram_turns_one_way():
     assert check_convex(v) == "is self-intersecting (its boundary winds 2 times)"
 
 
+@pytest.mark.xfail(reason="gapset._finite_numbers converts TOML booleans with np.asarray(..., float64): "
+                          "thickness_m = true loads as a 1 m wall, roll_deg = [false, true] as [0, 1]", strict=True)
+@pytest.mark.parametrize("body", [_foo("vertices_cm = [[0, 0], [10, 0], [0, 10]]\nthickness_m = true"),
+                                  _foo("vertices_cm = [[0, 0], [true, 0], [0, 10]]"),
+                                  GOOD_GAP + "\n[pose]\nroll_deg = [false, true]\n"],
+                         ids=["thickness", "vertex", "pose"])
+def test_booleans_are_not_numbers(tmp_path, body):
+    _bad(tmp_path, body)
+
+
 def test_too_many_vertices(tmp_path):
     ang = np.linspace(0, 2 * np.pi, ELLIPSE_SAMPLES + 2)[:-1]
     v = [[float(10 * np.cos(a)), float(10 * np.sin(a))] for a in ang]

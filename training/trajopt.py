@@ -52,6 +52,8 @@ Public API: :class:`TrajOptConfig`, :class:`TaskSpec`, :class:`Trajectory`,
 """
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import time
 from dataclasses import dataclass, field, replace
 
@@ -66,6 +68,55 @@ from sim_bridge.tasks import TaskBatch, gap_rotation
 
 from .flatness import flat_backward, flat_forward
 from .minco import Minco, T_to_tau, basis, jerk_energy, tau_to_T
+
+
+# --- BLAS threads ------------------------------------------------------------------------------
+def _openblas_libs() -> list:
+    """(get, set) ctypes functions of every OpenBLAS loaded in this process (numpy's and
+    scipy's each bundle one). Linux only; empty elsewhere or if none is found."""
+    out = []
+    try:
+        with open("/proc/self/maps") as f:
+            paths = sorted({ln.split()[-1] for ln in f if ln.split()[-1].startswith("/")})
+        paths = [p for p in paths if "openblas" in p.rsplit("/", 1)[-1].lower() and ".so" in p.rsplit("/", 1)[-1]]
+    except OSError:
+        return out
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for pre in ("", "scipy_"):
+            for suf in ("", "64_"):
+                get, set_ = f"{pre}openblas_get_num_threads{suf}", f"{pre}openblas_set_num_threads{suf}"
+                if hasattr(lib, get) and hasattr(lib, set_):
+                    out.append((getattr(lib, get), getattr(lib, set_)))
+    return out
+
+
+@contextlib.contextmanager
+def blas_threads(n: int = 1):
+    """Temporarily limit OpenBLAS to ``n`` threads (restored on exit).
+
+    The optimiser's linear algebra is tiny (<= 48x48); multi-threaded OpenBLAS then only
+    spins idle worker threads, which doubles the CPU time and, on a loaded 2-core machine,
+    made one cost evaluation ~10x slower. :func:`solve` runs inside ``blas_threads(1)``
+    (``TrajOptConfig.single_thread_blas``); setting ``OPENBLAS_NUM_THREADS=1`` does the same.
+    """
+    libs = _openblas_libs()
+    old = []
+    for get, set_ in libs:
+        try:
+            old.append(get())
+            set_(int(n))
+        except Exception:  # pragma: no cover - exotic builds
+            old.append(None)
+    try:
+        yield
+    finally:
+        for (get, set_), k in zip(libs, old):
+            if k is not None:
+                set_(int(k))
 
 
 # --- configuration and task -------------------------------------------------------------------
@@ -101,6 +152,7 @@ class TrajOptConfig:
     max_iter: int = 400
     nominal_speeds_m_s: tuple[float, ...] = (2.0, 1.5, 2.8)  # initial-guess speeds, one per try
     check_dt_s: float = 0.002  # fine resampling for the exact checks, s
+    single_thread_blas: bool = True  # run the solve with OpenBLAS limited to 1 thread
 
 
 @dataclass(frozen=True)
@@ -481,6 +533,11 @@ def solve(task: TaskSpec | TaskBatch, gap: Gap, config: TrajOptConfig | None = N
     if isinstance(task, TaskBatch):
         task = TaskSpec.from_batch(task, index)
     cfg = replace(config or TrajOptConfig(), **overrides)
+    with blas_threads(1) if cfg.single_thread_blas else contextlib.nullcontext():
+        return _solve(task, gap, cfg)
+
+
+def _solve(task: TaskSpec, gap: Gap, cfg: TrajOptConfig) -> SolveResult:
     t0 = time.perf_counter()
     prob = _Problem(task, gap, cfg)
     best, iters = None, 0
