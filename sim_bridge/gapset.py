@@ -135,14 +135,13 @@ def check_convex(poly: np.ndarray) -> str | None:
     edges = np.roll(poly, -1, axis=0) - poly
     if np.any(np.linalg.norm(edges, axis=1) < 1e-12):
         return "has repeated consecutive vertices"
-    area = polygon_area(poly)
     scale = max(float(np.ptp(poly[:, 0])), float(np.ptp(poly[:, 1])), 1e-12)
-    if abs(area) < 1e-9 * max(scale * scale, 1e-12) or abs(area) < 1e-12:
-        return "has zero area"
-    cross = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
-    tol = 1e-12 * scale * scale
-    sign = np.sign(area)
-    if np.any(cross * sign < -tol):
+    nxt = np.roll(edges, -1, axis=0)
+    cross = edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0]
+    tol = 1e-9 * scale * scale
+    if np.all(np.abs(cross) <= tol):
+        return "has zero area (its vertices are collinear)"
+    if np.any(cross > tol) and np.any(cross < -tol):
         return "is not convex (or its vertices are not in order around the boundary)"
     # all turns the same way; a star (e.g. a pentagram) turns that way too but winds more than once
     ang = np.arctan2(edges[:, 1], edges[:, 0])
@@ -159,7 +158,15 @@ _GAP_KEYS = {"name", "vertices_cm", "ellipse_cm", "thickness_m"}
 _TOP_KEYS = {"name", "description", "thickness_m", "gap", "pose", "start"}
 
 
+def _has_bool(value) -> bool:
+    if isinstance(value, bool):
+        return True
+    return isinstance(value, (list, tuple)) and any(_has_bool(v) for v in value)
+
+
 def _finite_numbers(value, where: str, shape_hint: str) -> np.ndarray:
+    if _has_bool(value):
+        raise GapSetError(f"{where}: expected {shape_hint} of numbers, got a boolean in {value!r}")
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
@@ -198,13 +205,13 @@ def _table(cls, data, where: str):
 def _parse_gap(entry, where: str, default_thickness: float) -> Gap:
     if not isinstance(entry, dict):
         raise GapSetError(f"{where}: expected a table, got {entry!r}")
-    unknown = set(entry) - _GAP_KEYS
-    if unknown:
-        raise GapSetError(f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(_GAP_KEYS)}")
     name = entry.get("name")
     if not isinstance(name, str) or not name:
         raise GapSetError(f"{where}: needs a non-empty string 'name'")
     where = f"{where} ({name!r})"
+    unknown = set(entry) - _GAP_KEYS
+    if unknown:
+        raise GapSetError(f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(_GAP_KEYS)}")
     thickness = entry.get("thickness_m", default_thickness)
     t = _finite_numbers(thickness, f"{where}.thickness_m", "a number")
     if t.shape != () or not t > 0:

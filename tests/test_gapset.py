@@ -278,16 +278,11 @@ def test_unknown_key_in_entry(tmp_path):
         f"bad.toml: {ENTRY}: unknown key(s) ['colour']" in msg, msg
 
 
-@pytest.mark.xfail(reason="gapset._parse_gap checks unknown keys before it reads the entry's name, so "
-                          "the message says \"gap #2\" instead of \"gap #2 ('foo')\" like every other "
-                          "entry error", strict=True)
 def test_unknown_key_in_entry_names_the_gap(tmp_path):
     msg = _bad(tmp_path, _foo("vertices_cm = [[0, 0], [10, 0], [0, 10]]\ncolour = 'red'"))
     assert f"bad.toml: {ENTRY}: unknown key(s) ['colour']" in msg, msg
 
 
-@pytest.mark.xfail(reason="gapset.check_convex reports a self-intersecting bow tie whose signed area "
-                          "cancels to 0 as 'has zero area' (its area is not zero)", strict=True)
 def test_symmetric_bowtie_is_reported_as_self_intersecting(tmp_path):
     msg = _bad(tmp_path, _foo("vertices_cm = [[0, 0], [10, 10], [10, 0], [0, 10]]"))
     assert f"{ENTRY}.vertices_cm: polygon" in msg
@@ -311,8 +306,6 @@ def test_pentagram_turns_one_way():
     assert check_convex(v) == "is self-intersecting (its boundary winds 2 times)"
 
 
-@pytest.mark.xfail(reason="gapset._finite_numbers converts TOML booleans with np.asarray(..., float64): "
-                          "thickness_m = true loads as a 1 m wall, roll_deg = [false, true] as [0, 1]", strict=True)
 @pytest.mark.parametrize("body", [_foo("vertices_cm = [[0, 0], [10, 0], [0, 10]]\nthickness_m = true"),
                                   _foo("vertices_cm = [[0, 0], [true, 0], [0, 10]]"),
                                   GOOD_GAP + "\n[pose]\nroll_deg = [false, true]\n"],

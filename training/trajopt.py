@@ -140,7 +140,7 @@ class TrajOptConfig:
     rate_scale_rad_s: float = 0.5
     speed_scale_m_s: float = 0.5
     end_scale_m: float = 0.05
-    margin_m: float = 0.01  # safety margin inside every polygon half-plane, m
+    margin_m: float = 0.005  # safety margin inside every polygon half-plane, m
     band_full_m: float = 0.02  # slab band extension at full penalty weight, m (>= edge_spacing_m)
     band_ramp_m: float = 0.02  # C^1 fade-out beyond it, m
     edge_spacing_m: float = 0.02  # spacing of the body-edge samples, m
@@ -149,7 +149,10 @@ class TrajOptConfig:
     speed_max_m_s: float = 4.0
     end_past_wall_m: float = 0.6  # end position at least this far past the wall's far face
     max_polygon_vertices: int = 32
-    max_iter: int = 400
+    max_iter: int = 400  # L-BFGS iterations of the main stage, per try
+    check_every: int = 10  # main stage: run the exact checks every this many iterations ...
+    check_penalty_below: float = 1.0  # ... when the penalty terms sum below this
+    polish_iter: int = 400  # stop this many iterations after the first passing check
     nominal_speeds_m_s: tuple[float, ...] = (2.0, 1.5, 2.8)  # initial-guess speeds, one per try
     check_dt_s: float = 0.002  # fine resampling for the exact checks, s
     single_thread_blas: bool = True  # run the solve with OpenBLAS limited to 1 thread
@@ -352,6 +355,7 @@ class _Problem:
         self.frac = np.concatenate([np.arange(k + 1) / k for k in Ks])  # [S] fraction of T_piece
         self.onehot = (self.piece[None, :] == np.arange(M)[:, None]).astype(np.float64)  # [M, S]
         self.n_eval = 0
+        self.gap_target_yz = _polygon_centroid(gap.polygon_m)  # initial crossing point (y^g, z^g)
 
     # layout of x: q [(M-1)*3], tau [M], e [3], vf [3]
     def unpack(self, x):
@@ -433,6 +437,8 @@ class _Problem:
         g_e = g_e + self.R_wg.T @ g_tail[0]
         grad = self.pack(g_q + g_qm, g_Tt * dT, g_e, g_tail[1])
         cost = cost_jerk + cost_time + cost_speed + cost_twr + cost_rate + cost_coll + cost_end
+        self.last_x = x
+        self.last_penalty = cost_speed + cost_twr + cost_rate + cost_coll + cost_end
         if terms is not None:
             terms.update(jerk=cost_jerk, time=cost_time, speed=cost_speed, twr=cost_twr, rate=cost_rate,
                          collision=cost_coll, end=cost_end)
@@ -450,7 +456,8 @@ class _Problem:
             return 0.0, g_R
         Rgb = np.einsum("ji,sjk->sik", self.R_wg, R[sel])  # body -> gap
         pg = pc[sel] @ self.R_wg
-        Pg = pg[:, None, :] + np.einsum("sij,kj->ski", Rgb, self.body)  # [ns, P, 3]
+        body = self.body
+        Pg = pg[:, None, :] + np.einsum("sij,kj->ski", Rgb, body)  # [ns, P, 3]
         xx = Pg[..., 0]
         ax = np.abs(xx)
         m = ax < band
@@ -471,7 +478,7 @@ class _Problem:
         gsub[m, 0] = cfg.w_collision * pen * dw
         gsub[m, 1:] = (3.0 * cfg.w_collision / cfg.collision_scale_m) * wgt[:, None] * (V2 @ self.poly_n)
         gD[sel, 0] += gsub.sum(axis=1) @ self.R_wg.T
-        g_Rgb = np.einsum("ski,kj->sij", gsub, self.body)
+        g_Rgb = np.einsum("ski,kj->sij", gsub, body)
         g_R[sel] = np.einsum("ij,sjk->sik", self.R_wg, g_Rgb)
         return cost, g_R
 
@@ -481,7 +488,7 @@ class _Problem:
         post-gap waypoint -> end (gap frame), durations from a nominal speed ``v_nom`` (m/s)."""
         cfg = self.cfg
         s0 = (self.head[0] - self.center) @ self.R_wg
-        yz = _polygon_centroid(gap.polygon_m)
+        yz = self.gap_target_yz
         off = self.x_clear + 0.05
         pre, mid, post = np.array([-off, *yz]), np.array([0.0, *yz]), np.array([off, *yz])
         end_g = np.array([self.h + cfg.end_past_wall_m + 0.1, *yz])
@@ -540,28 +547,49 @@ def solve(task: TaskSpec | TaskBatch, gap: Gap, config: TrajOptConfig | None = N
 def _solve(task: TaskSpec, gap: Gap, cfg: TrajOptConfig) -> SolveResult:
     t0 = time.perf_counter()
     prob = _Problem(task, gap, cfg)
-    best, iters = None, 0
-    for k, v_nom in enumerate(cfg.nominal_speeds_m_s):
-        x0 = prob.initial_guess(v_nom, gap)
-        res = minimize(prob.fun, x0, jac=True, method="L-BFGS-B",
-                       options=dict(maxiter=cfg.max_iter, maxcor=20, ftol=1e-12, gtol=1e-6))
+    lbfgs = dict(maxcor=20, ftol=1e-12, gtol=1e-6)
+    best, iters, tries = None, 0, 0
+    for v_nom in cfg.nominal_speeds_m_s:
+        tries += 1
+        x = prob.initial_guess(v_nom, gap)
+        state = dict(nit=0, first_ok=None, best=None)
+
+        def monitor(intermediate_result):
+            state["nit"] += 1
+            n = state["nit"]
+            if n % cfg.check_every or prob.last_penalty > cfg.check_penalty_below:
+                return
+            xk = intermediate_result.x
+            chk = _check(prob.trajectory(xk), gap, task.center, task.R_wg, cfg)
+            if chk["ok"]:
+                if state["best"] is None or intermediate_result.fun < state["best"][0]:
+                    state["best"] = (float(intermediate_result.fun), xk.copy())
+                if state["first_ok"] is None:
+                    state["first_ok"] = n
+                if n - state["first_ok"] >= cfg.polish_iter:
+                    raise StopIteration
+
+        res = minimize(prob.fun, x, jac=True, method="L-BFGS-B", callback=monitor,
+                       options=dict(lbfgs, maxiter=cfg.max_iter))
         iters += int(res.nit)
-        traj = prob.trajectory(res.x)
-        chk = _check(traj, gap, task.center, task.R_wg, cfg)
-        terms: dict = {}
-        prob.fun(res.x, terms)
-        cand = (chk["ok"], -chk["max_violation"], -float(res.fun))
-        if best is None or cand > best[0]:
-            best = (cand, res, traj, chk, terms, k + 1)
-        if chk["ok"]:
+        xs = [res.x] + ([state["best"][1]] if state["best"] is not None else [])
+        for xc in xs:
+            traj = prob.trajectory(xc)
+            chk = _check(traj, gap, task.center, task.R_wg, cfg)
+            terms: dict = {}
+            f, _ = prob.fun(xc, terms)
+            cand = (chk["ok"], -chk["max_violation"], -f)
+            if best is None or cand > best[0]:
+                best = (cand, f, traj, chk, terms, str(res.message))
+        if best[3]["ok"]:
             break
-    _, res, traj, chk, terms, tries = best
+    _, f, traj, chk, terms, msg = best
     return SolveResult(converged=chk["ok"], max_violation_m=chk["max_violation"], duration_s=traj.duration,
-                       iterations=iters, cost=float(res.fun), trajectory=traj,
+                       iterations=iters, cost=f, trajectory=traj,
                        min_clearance_m=chk["min_clearance"], twr_range=chk["twr_range"],
                        max_rate_rad_s=chk["max_rate"], max_speed_m_s=chk["max_speed"],
                        end_region=chk["end_region"], tries=tries, solve_time_s=time.perf_counter() - t0,
-                       message=str(res.message), cost_terms=terms)
+                       message=msg, cost_terms=terms)
 
 
 # --- replay ----------------------------------------------------------------------------------------
