@@ -71,6 +71,7 @@ from __future__ import annotations
 
 import json
 import math
+from contextlib import contextmanager
 import random
 import select
 import socket
@@ -84,6 +85,7 @@ from dataclasses import dataclass, fields
 from enum import Enum
 from typing import Callable, TextIO
 
+import numba
 import numpy as np
 
 from gaprt import __version__ as GAPRT_VERSION
@@ -97,7 +99,6 @@ from gaprt.contract import (
     HOVER_ACTION,
     action_to_command,
     command_to_action,
-    quat_to_roll_pitch,
     twr_to_mavlink_thrust,
 )
 from gaprt.link import LinkSpec, local_port, mavlink_dialect, open_mavlink, parse_link
@@ -281,9 +282,32 @@ def level_hold_command(R_wb: np.ndarray, v_ned: np.ndarray, vz_target_m_s: float
     return np.clip(cmd, COMMAND_LOW, COMMAND_HIGH)
 
 
+@contextmanager
+def single_thread_numba():
+    """Run numba's parallel kernels on the calling thread: for one vehicle, waking worker
+    threads costs more than it saves (milliseconds per step on a loaded machine)."""
+    n = numba.get_num_threads()
+    if n != 1:
+        numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if n != 1:
+            numba.set_num_threads(n)
+
+
+def _euler(q: np.ndarray) -> tuple[float, float, float]:
+    """ZYX roll, pitch, yaw (rad) of body FRD w.r.t. world NED from w-x-y-z (the contract's
+    quat_to_roll_pitch, scalar, plus yaw)."""
+    w, x, y, z = (float(v) for v in q)
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
 def _yaw(q: np.ndarray) -> float:
-    w, x, y, z = q
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return _euler(q)[2]
 
 
 def _finite(*vals) -> bool:
@@ -414,7 +438,8 @@ class Autopilot:
     # --- episodes ----------------------------------------------------------------------------
     def _place_episode(self) -> None:
         self.ep_seed = episode_seed(self.cfg.seed, self.episode)
-        self.obs, _ = self.env.reset(seed=self.ep_seed)
+        with single_thread_numba():
+            self.obs, _ = self.env.reset(seed=self.ep_seed)
         self.ep_steps = 0
         self.ep_failsafe = False
         self.ep_start_us: int | None = None
@@ -512,7 +537,8 @@ class Autopilot:
             self._send(self.heartbeat())
         action = self._control_action()
         self.applied_action = action
-        obs, _, _, _, info = self.env.step(action[None])
+        with single_thread_numba():
+            obs, _, _, _, info = self.env.step(action[None])
         self.obs = obs
         self.ep_steps += 1
         outcome = int(info["outcome"][0])
@@ -543,7 +569,7 @@ class Autopilot:
                 if self._targets_us(msg.target_system, getattr(msg, "target_component", None), False):
                     self.counters.setpoints_unsupported += 1
                     self.statustext(mavlink.MAV_SEVERITY_WARNING,
-                                    f"{kind} unsupported: use SET_ATTITUDE_TARGET", key="sp_unsupported")
+                                    f"{kind} refused", key="sp_unsupported")
                 return False
             self.counters.ignored_messages += 1
             return False
@@ -579,7 +605,7 @@ class Autopilot:
         if not (mask & _MASK_ATTITUDE_IGNORE) or (mask & _MASK_MUST_BE_CLEAR):
             self.counters.setpoints_bad_mask += 1
             self.statustext(mavlink.MAV_SEVERITY_WARNING,
-                            f"SET_ATTITUDE_TARGET mask 0x{mask:02x} refused: need 0x80", key="sp_mask")
+                            f"SET_ATTITUDE_TARGET mask 0x{mask:02x}: need 0x80", key="sp_mask")
             return False
         p, q, r, thrust = msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate, msg.thrust
         if not _finite(p, q, r, thrust):
@@ -834,7 +860,8 @@ class Autopilot:
             return None
         nxt = self._cam_next_us + self._cam_interval_us
         self._cam_next_us = nxt if nxt > self.sim_us else self.sim_us + self._cam_interval_us
-        img = self.env.render()[0]
+        with single_thread_numba():
+            img = self.env.render()[0]
         pts = self.obs["gap_points"][0] if self.cfg.gap_points else None
         frame = encode_frame(self.camera_seq, self.sim_us, img[0], img[1], pts, CAMERA)
         self.camera_seq += 1
@@ -861,8 +888,7 @@ class Autopilot:
 
     def _msg_attitude(self):
         e = self.env
-        roll, pitch = quat_to_roll_pitch(e.q[0])
-        return self._enc.attitude_encode(self.time_boot_ms, float(roll), float(pitch), _yaw(e.q[0]), *e.w[0])
+        return self._enc.attitude_encode(self.time_boot_ms, *_euler(e.q[0]), *e.w[0])
 
     def _msg_attitude_quaternion(self):
         e = self.env

@@ -18,7 +18,81 @@ class HoverPolicy:
         return np.tile(HOVER_ACTION, (len(obs["proprio"]), 1))
 
 
-BASELINES = {"hover": lambda gaps: HoverPolicy()}
+def _solve_one(args):
+    import os
+
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from .trajopt import TaskSpec, solve
+
+    spec, gap = args
+    res = solve(spec, gap)
+    return res.trajectory, res.converged
+
+
+class ToPidPolicy:
+    """The paper's model-based baseline "TO+PID": at the start of each episode the
+    whole-body trajectory optimizer plans from the actual start state to past the wall
+    (solved in parallel over episodes), then the SE(3) tracking controller follows the
+    plan with the policy's commands and limits. ``lookahead_s`` shifts the reference
+    forward to compensate the rate loop's and the motors' lag."""
+
+    pixels = False
+
+    def __init__(self, gaps, workers: int | None = None, lookahead_s: float = 0.04):
+        import os
+
+        from sim_bridge.gapset import load_gapset
+
+        self.gapset = load_gapset(gaps) if isinstance(gaps, str) else gaps
+        self.workers = workers or os.cpu_count() or 1
+        self.lookahead_s = lookahead_s
+        self.converged = np.zeros(0, dtype=bool)
+
+    def reset(self, n: int, mask=None) -> None:
+        self._ref = None
+        self._k = 0
+
+    def _plan(self, env) -> None:
+        import multiprocessing as mp
+
+        from gaprt.contract import CONTROL_DT_S
+
+        from .tracking import SE3TrackingController
+        from .trajopt import TaskSpec
+
+        n = env.num_envs
+        jobs = [(TaskSpec(p0=env.p[i].copy(), v0=env.v[i].copy(), center=env.center[i].copy(),
+                          roll_rad=float(env.roll[i]), yaw_rad=float(env.yaw[i])),
+                 self.gapset.gaps[int(env.gap_index[i])]) for i in range(n)]
+        with mp.get_context("fork").Pool(self.workers) as pool:
+            out = pool.map(_solve_one, jobs, chunksize=4)
+        self.converged = np.array([c for _, c in out])
+        S = env.cfg.max_episode_steps + 1
+        ts = np.arange(S) * CONTROL_DT_S + self.lookahead_s
+        keys = ("p", "v", "a", "R", "omega")
+        ref = {k: np.zeros((S, n) + ((3, 3) if k == "R" else (3,))) for k in keys}
+        for i, (traj, _) in enumerate(out):
+            smp = traj.sample(ts)
+            past = ts > traj.duration  # after the plan ends: coast along its final velocity
+            for k in keys:
+                ref[k][:, i] = smp[k]
+            ref["p"][past, i] = smp["p"][past] + (ts[past] - traj.duration)[:, None] * smp["v"][past]
+            ref["a"][past, i] = 0.0
+            ref["omega"][past, i] = 0.0
+        self._ref = ref
+        self._ctl = SE3TrackingController(n)
+
+    def __call__(self, obs: dict, env) -> np.ndarray:
+        if self._ref is None:
+            self._plan(env)
+        k = min(self._k, len(self._ref["p"]) - 1)
+        r = self._ref
+        act = self._ctl.action(env.p, env.v, env.R_wb, r["p"][k], r["v"][k], r["a"][k], r["R"][k], r["omega"][k])
+        self._k += 1
+        return act
+
+
+BASELINES = {"hover": lambda gaps: HoverPolicy(), "to-pid": lambda gaps: ToPidPolicy(gaps)}
 
 
 def make_baseline(name: str, gaps: str):

@@ -1,6 +1,7 @@
 """`gaprt-train`: offline training and evaluation.
 
 Subcommands:
+  trajopt   solve one whole-body trajectory per task subspace: the informed-reset dataset
   teacher   train the PPO teacher on gap points (optionally with informed reset)
   export    export a run's policy to ONNX with the contract's metadata
   evaluate  fly a policy (an ONNX model, or a built-in baseline) on seeded episodes
@@ -60,6 +61,28 @@ def cmd_teacher(args) -> int:
     return 0
 
 
+def cmd_trajopt(args) -> int:
+    from .ir_dataset import build, plot_example
+
+    if args.plot:
+        res = plot_example(args.gaps, args.plot, seed=args.seed)
+        print(json.dumps(res) if args.json else f"wrote {args.plot} ({res['gap']} rolled {res['roll_deg']:.0f}°, "
+              f"converged {res['converged']}, {res['duration_s']:.2f} s)")
+        if not args.out:
+            return 0
+    if not args.out:
+        raise ValueError("gaprt-train trajopt: --out PATH is required (or --plot alone)")
+    rep = build(args.gaps, args.roll_bins, args.start_bins, args.out, seed=args.seed, workers=args.workers,
+                progress=not args.json, limit=args.limit)
+    if args.json:
+        print(json.dumps(rep.as_dict()))
+    else:
+        print(f"wrote {rep.out}: {rep.solved}/{rep.subspaces} subspaces solved ({rep.solved_fraction:.1%}), "
+              f"{rep.states:,} states, {rep.trajectories_per_s:.1f} trajectories/s, worst violation "
+              f"{rep.worst_violation_m * 100:.2f} cm")
+    return 0
+
+
 def cmd_export(args) -> int:
     from .export import export_run
 
@@ -108,6 +131,23 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gaprt-train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("trajopt", help="build the informed-reset dataset with the trajectory optimizer",
+                       description="Solve one whole-body SE(3) trajectory per task subspace (every geometry x "
+                                   "ROLL_BINS gap-roll bins x START_BINS start-state cells), in parallel, resumable "
+                                   "(finished subspaces are kept in OUT.parts/), and write the states along the solved "
+                                   "ones as the informed-reset dataset (.npz). --plot draws one solution.")
+    p.add_argument("--gaps", default="hard", help="gap set: shipped name or TOML file (default hard)")
+    p.add_argument("--roll-bins", dest="roll_bins", type=int, default=40, help="gap-roll bins J (default 40)")
+    p.add_argument("--start-bins", dest="start_bins", type=int, default=8, help="start-state cells K (default 8)")
+    p.add_argument("--out", default=None, help="output dataset (.npz)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the tasks drawn per subspace (default 0)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="solver processes (default: cores)")
+    p.add_argument("--limit", type=int, default=None, help="solve only the first N subspaces (for trials)")
+    p.add_argument("--plot", default=None, help="draw one solution through a rolled gap to this PNG")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON summary: solved_fraction, trajectories_per_s, worst_violation_m")
+    p.set_defaults(func=cmd_trajopt)
 
     from .ppo import PPOArgs
 

@@ -47,6 +47,7 @@ def flat_forward(a: np.ndarray, j: np.ndarray, yaw: float):
     x = np.cross(y, z)
     twr = F / GRAVITY_M_S2
     alpha = x @ xc
+    alpha = np.where(np.abs(alpha) < 1e-6, np.where(alpha < 0, -1e-6, 1e-6), alpha)  # ~90 deg pitch guard
     beta = z @ xc
     yj, xj = _dot(y, j), _dot(x, j)
     wx = yj / F

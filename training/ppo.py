@@ -47,7 +47,7 @@ class PPOArgs:
     """rollout length per env per iteration"""
     epochs: int = 2
     """PPO epochs per iteration"""
-    minibatches: int = 4
+    minibatches: int = 8
     """minibatches per epoch"""
     lr: float = 5e-4
     """initial learning rate (linearly annealed to 10%)"""
@@ -67,9 +67,9 @@ class PPOArgs:
     checkpoint_every: int = 20
     """iterations between checkpoints"""
     torch_threads: int = 2
-    point_widths: tuple[int, ...] = (32, 64)
+    point_widths: tuple[int, ...] = (16, 32)
     hidden: tuple[int, ...] = (128, 128)
-    critic_hidden: tuple[int, ...] = (256, 256)
+    critic_hidden: tuple[int, ...] = (128, 128)
     extra: dict = field(default_factory=dict)
 
     @property

@@ -9,15 +9,27 @@ Frames and units: world NED, body FRD, SI units (m, s, rad), quaternions w-x-y-z
 world; the gap frame G has x^g along the wall normal (direction of travel), y^g / z^g in the
 wall plane, ``p_g = R_wg^T (p - center)`` (:func:`sim_bridge.tasks.gap_rotation`).
 
-Decision variables
-------------------
-``M - 1`` intermediate waypoints (world, m), ``M`` unconstrained time variables ``tau``
-(durations ``T = tau_to_T(tau)``, Wang's C^2 map), the end position as an offset ``e`` in the
-gap frame from ``center + R_wg (t/2 + end_past_wall_m, 0, 0)`` (penalised for ``e_x < 0``, so
-the end lies in the F^1 half-space at least ``end_past_wall_m`` past the far face), and the
-end velocity (world, m/s, free, only speed-limited). Start: the task's p0, v0 and zero
-acceleration; end acceleration zero. Yaw is constant and equal to the gap yaw (the body
-faces the wall normal).
+Trajectory and decision variables
+---------------------------------
+``M = n_before + 2 + n_after`` quintic pieces (default 2 + 2 + 1 = 5): approach pieces from
+the start to a pre-gap waypoint ``q_pre``, two crossing pieces ``q_pre -> q_mid -> q_post``
+(``q_mid`` starts at the gap, on the polygon centroid), and exit pieces to the end. The
+decision vector holds the ``M - 1`` intermediate waypoints (world, m), ``M`` unconstrained
+time variables ``tau`` (durations ``T = tau_to_T(tau)``, Wang's C^2 map), the end position as
+an offset ``e`` in the gap frame from ``center + R_wg (t/2 + end_past_wall_m, 0, 0)``
+(penalised for ``e_x < 0``: the end lies in the F^1 half-space at least ``end_past_wall_m``
+past the far face) and the end velocity (world, m/s; free, only speed-limited). Start: the
+task's p0, v0 and zero acceleration; end acceleration zero. Yaw is constant and equal to the
+gap yaw (the body faces the wall normal); roll and pitch come from the flatness map, so the
+gap-aligned roll at the crossing is found by the optimiser (no attitude hint is given).
+
+Polytope assignment: ``q_pre`` is penalised unless its x^g <= ``-x_clear`` and ``q_post``
+unless x^g >= ``x_clear``, ``x_clear = t/2 + band_full_m + band_ramp_m + r_body`` (r_body the
+collider's half-diagonal): the body is wholly in F^0 at ``q_pre`` and wholly in F^1 at
+``q_post``, so the slab is crossed during the two crossing pieces, which carry
+``samples_crossing`` samples each (about 1.3 cm of travel along x^g per sample by default,
+below ``band_full_m``, so no body point skips the penalised band between two samples).
+Every piece is still checked by the whole-body penalty.
 
 Cost
 ----
@@ -44,11 +56,23 @@ move with T), chained through the flatness map and the MINCO adjoint:
   Polygons with many vertices (ellipses) are replaced by an inscribed sub-polygon of at
   most ``max_polygon_vertices`` of their vertices (conservative).
 
-The exact checks (:func:`section_clearance`, :func:`replay_ok`) use the full polygon.
+Solve
+-----
+L-BFGS from a straight-line initial guess (start -> q_pre -> polygon centroid -> q_post ->
+end, durations from a nominal speed). Every ``check_every`` iterations, once the penalty
+terms are small, the iterate is checked exactly on a fine resampling (``check_dt_s``):
+exact slab-section clearance with the full polygon (:func:`section_clearance`), command
+limits, speed and the end region; the first passing iterate (plus ``polish_iter``) ends the
+try. Failing tries restart from the next nominal speed. A solution is "solved" when
+:func:`replay_ok` passes (5 ms kinematic replay with :func:`sim_bridge.reference.collides`).
+
+Performance: the linear algebra is tiny, so :func:`solve` limits OpenBLAS to one thread
+while it runs (:func:`blas_threads`); run one solver per core for parallel throughput.
 
 Public API: :class:`TrajOptConfig`, :class:`TaskSpec`, :class:`Trajectory`,
 :class:`SolveResult`, :func:`solve`, :func:`replay_ok`, :func:`replay_report`,
-:func:`section_clearance`, :func:`plot_solution`.
+:func:`section_clearance`, :func:`body_edge_points`, :func:`blas_threads`,
+:func:`plot_solution`.
 """
 from __future__ import annotations
 
@@ -60,7 +84,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.optimize import minimize
 
-from gaprt.contract import BODY_RATE_MAX_RAD_S, COLLIDER_SIZE_M, GRAVITY_NED, TWR_MAX, TWR_MIN
+from gaprt.contract import BODY_RATE_MAX_RAD_S, COLLIDER_SIZE_M, TWR_MAX, TWR_MIN
 from sim_bridge import reference
 from sim_bridge.gapset import Gap
 from sim_bridge.rotations import rotmat_to_quat
@@ -130,6 +154,7 @@ class TrajOptConfig:
     samples_crossing: int = 24  # K of each of the two crossing pieces
     w_jerk: float = 1e-3  # weight of int |jerk|^2 (s^5/m^2)
     rho_T: float = 1.0  # weight of the total duration (1/s)
+    # penalties: w_* * sum over samples of relu(violation / *_scale)^3
     w_collision: float = 100.0
     w_twr: float = 100.0
     w_rate: float = 100.0
@@ -149,10 +174,10 @@ class TrajOptConfig:
     speed_max_m_s: float = 4.0
     end_past_wall_m: float = 0.6  # end position at least this far past the wall's far face
     max_polygon_vertices: int = 32
-    max_iter: int = 400  # L-BFGS iterations of the main stage, per try
-    check_every: int = 10  # main stage: run the exact checks every this many iterations ...
+    max_iter: int = 400  # L-BFGS iterations per try
+    check_every: int = 10  # run the exact checks every this many iterations ...
     check_penalty_below: float = 1.0  # ... when the penalty terms sum below this
-    polish_iter: int = 400  # stop this many iterations after the first passing check
+    polish_iter: int = 0  # stop this many iterations after the first passing check
     nominal_speeds_m_s: tuple[float, ...] = (2.0, 1.5, 2.8)  # initial-guess speeds, one per try
     check_dt_s: float = 0.002  # fine resampling for the exact checks, s
     single_thread_blas: bool = True  # run the solve with OpenBLAS limited to 1 thread
@@ -572,7 +597,9 @@ def _solve(task: TaskSpec, gap: Gap, cfg: TrajOptConfig) -> SolveResult:
         res = minimize(prob.fun, x, jac=True, method="L-BFGS-B", callback=monitor,
                        options=dict(lbfgs, maxiter=cfg.max_iter))
         iters += int(res.nit)
-        xs = [res.x] + ([state["best"][1]] if state["best"] is not None else [])
+        xs = [res.x]
+        if state["best"] is not None and not np.array_equal(state["best"][1], res.x):
+            xs.append(state["best"][1])
         for xc in xs:
             traj = prob.trajectory(xc)
             chk = _check(traj, gap, task.center, task.R_wg, cfg)

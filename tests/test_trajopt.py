@@ -1,0 +1,238 @@
+"""Whole-body trajectory optimiser: MINCO, flatness, gradients, solve/replay."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gaprt.contract import GRAVITY_M_S2, quat_to_roll_pitch
+from sim_bridge import reference
+from sim_bridge.gapset import load_gapset
+from sim_bridge.rotations import quat_from_euler, quat_to_rotmat, rot_z, rotmat_to_quat
+from sim_bridge.tasks import TaskDistribution
+from training.flatness import flat_backward, flat_forward
+from training.minco import Minco, basis, jerk_energy, tau_to_T, T_to_tau
+from training.trajopt import (SolveResult, TaskSpec, Trajectory, TrajOptConfig, _Problem, plot_solution,
+                              replay_ok, replay_report, section_clearance, solve)
+
+
+@pytest.fixture(scope="module")
+def hard():
+    return load_gapset("hard")
+
+
+def _gap(gs, name):
+    return next(g for g in gs.gaps if g.name == name)
+
+
+# --- MINCO --------------------------------------------------------------------------------------
+def test_minco_boundary_conditions_and_continuity():
+    rng = np.random.default_rng(0)
+    M = 5
+    head, tail = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+    q = rng.normal(size=(M - 1, 3))
+    T = rng.uniform(0.2, 1.5, size=M)
+    c = Minco(M).build(head, tail, q, T)
+    D0 = np.einsum("dn,mnj->mdj", basis(np.array(0.0)), c)  # [M, 6, 3] at the piece starts
+    DT = np.einsum("mdn,mnj->mdj", basis(T), c)  # at the piece ends
+    np.testing.assert_allclose(D0[0, :3], head, atol=1e-9)
+    np.testing.assert_allclose(DT[-1, :3], tail, atol=1e-9)
+    np.testing.assert_allclose(DT[:-1, 0], q, atol=1e-9)
+    np.testing.assert_allclose(D0[1:, 0], q, atol=1e-9)
+    np.testing.assert_allclose(DT[:-1, 1:5], D0[1:, 1:5], atol=1e-7)  # v, a, jerk, snap continuous
+
+
+def test_minco_adjoint_and_energy_gradient():
+    """d(E + <W, c>)/d(q, T, tail) through the MINCO map vs. central differences."""
+    rng = np.random.default_rng(1)
+    M = 4
+    head, tail = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+    q, T = rng.normal(size=(M - 1, 3)), rng.uniform(0.3, 1.2, size=M)
+    W = rng.normal(size=(M, 6, 3))
+
+    def f(q, T, tail):
+        m = Minco(M)
+        c = m.build(head, tail, q, T)
+        E, gcE, gTE = jerk_energy(c, T)
+        return E + np.sum(W * c), m, gcE + W, gTE
+
+    _, m, g_c, g_T = f(q, T, tail)
+    g_q, g_Tt, _, g_tail = m.backward(g_c, g_T)
+    h = 1e-6
+    for name, arr, g in (("q", q, g_q), ("T", T, g_Tt), ("tail", tail, g_tail)):
+        num = np.zeros_like(arr)
+        for idx in np.ndindex(arr.shape):
+            ap, am = arr.copy(), arr.copy()
+            ap[idx] += h
+            am[idx] -= h
+            args_p = {**dict(q=q, T=T, tail=tail), name: ap}
+            args_m = {**dict(q=q, T=T, tail=tail), name: am}
+            num[idx] = (f(**args_p)[0] - f(**args_m)[0]) / (2 * h)
+        assert np.max(np.abs(num - g)) <= 1e-5 * np.max(np.abs(num)), name
+
+
+def test_time_map_roundtrip():
+    tau = np.linspace(-3, 3, 13)
+    T, dT = tau_to_T(tau)
+    assert np.all(T > 0)
+    np.testing.assert_allclose(T_to_tau(T), tau, atol=1e-9)
+    h = 1e-6
+    np.testing.assert_allclose(dT, (tau_to_T(tau + h)[0] - tau_to_T(tau - h)[0]) / (2 * h), rtol=1e-6)
+
+
+# --- flatness ----------------------------------------------------------------------------------
+def test_flatness_hover_and_yaw():
+    R, twr, w, _ = flat_forward(np.zeros((1, 3)), np.zeros((1, 3)), 0.0)
+    np.testing.assert_allclose(R[0], np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(twr, [1.0])
+    np.testing.assert_allclose(w, 0.0, atol=1e-12)
+    R, _, _, _ = flat_forward(np.zeros((1, 3)), np.zeros((1, 3)), 0.7)
+    np.testing.assert_allclose(R[0], rot_z(0.7), atol=1e-12)
+
+
+def test_flatness_constant_lateral_acceleration_gives_roll():
+    ay = 5.0  # m/s^2 east
+    R, twr, w, _ = flat_forward(np.array([[0.0, ay, 0.0]]), np.zeros((1, 3)), 0.0)
+    roll, pitch = quat_to_roll_pitch(rotmat_to_quat(R))
+    assert roll[0] == pytest.approx(np.arctan2(ay, GRAVITY_M_S2), abs=1e-12)  # roll right to go right
+    assert pitch[0] == pytest.approx(0.0, abs=1e-12)
+    assert twr[0] == pytest.approx(np.hypot(ay, GRAVITY_M_S2) / GRAVITY_M_S2)
+    # accelerating forward pitches the nose down
+    R, _, _, _ = flat_forward(np.array([[3.0, 0.0, 0.0]]), np.zeros((1, 3)), 0.0)
+    _, pitch = quat_to_roll_pitch(rotmat_to_quat(R))
+    assert pitch[0] == pytest.approx(-np.arctan2(3.0, GRAVITY_M_S2), abs=1e-12)
+
+
+def test_flatness_body_rates_match_attitude_differences():
+    rng = np.random.default_rng(2)
+    c = rng.normal(size=(6, 3)) * np.array([1, 1, 2, 1.5, 0.8, 0.3])[:, None]
+    yaw = 0.4
+    ts = np.linspace(0.05, 0.95, 19)
+    h = 1e-5
+
+    def att(t):
+        D = basis(t) @ c
+        return flat_forward(D[:, 2], D[:, 3], yaw)
+
+    R, _, w, _ = att(ts)
+    dR = (att(ts + h)[0] - att(ts - h)[0]) / (2 * h)
+    W = np.einsum("sji,sjk->sik", R, dR)  # R^T R' = [w]x
+    w_fd = np.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], axis=1)
+    np.testing.assert_allclose(w, w_fd, atol=1e-6)
+
+
+def test_flatness_adjoint():
+    rng = np.random.default_rng(3)
+    a, j = rng.normal(size=(7, 3)) * 4, rng.normal(size=(7, 3)) * 10
+    gR, gt, gw = rng.normal(size=(7, 3, 3)), rng.normal(size=7), rng.normal(size=(7, 3))
+
+    def L(a, j):
+        R, twr, w, _ = flat_forward(a, j, 0.3)
+        return np.sum(gR * R) + np.sum(gt * twr) + np.sum(gw * w)
+
+    _, _, _, cache = flat_forward(a, j, 0.3)
+    ga, gj = flat_backward(cache, gR, gt, gw)
+    h = 1e-6
+    for arr, g, which in ((a, ga, 0), (j, gj, 1)):
+        num = np.zeros_like(arr)
+        for idx in np.ndindex(arr.shape):
+            ap, am = arr.copy(), arr.copy()
+            ap[idx] += h
+            am[idx] -= h
+            num[idx] = (L(ap, j) - L(am, j)) / (2 * h) if which == 0 else (L(a, ap) - L(a, am)) / (2 * h)
+        np.testing.assert_allclose(g, num, rtol=1e-5, atol=1e-6)
+
+
+# --- total cost gradient -----------------------------------------------------------------------------
+@pytest.mark.parametrize("gap_name,roll_deg", [("rectangle", 60.0), ("ellipse", -30.0)])
+def test_total_cost_gradient_matches_finite_differences(hard, gap_name, roll_deg):
+    gap = _gap(hard, gap_name)
+    task = TaskSpec(p0=np.array([-2.0, 0.3, -2.2]), v0=np.array([0.3, 0.0, 0.0]), center=np.array([0.0, 0.0, -2.0]),
+                    roll_rad=np.deg2rad(roll_deg), yaw_rad=0.2)
+    prob = _Problem(task, gap, TrajOptConfig())
+    rng = np.random.default_rng(4)
+    x = prob.initial_guess(2.0, gap) + rng.normal(0.0, 0.02, size=prob.initial_guess(2.0, gap).shape)
+    terms: dict = {}
+    f, g = prob.fun(x, terms)
+    assert terms["collision"] > 0 and terms["rate"] > 0  # the penalties under test are active
+    num = np.zeros_like(x)
+    for k in range(len(x)):
+        h = 1e-6 * max(1.0, abs(x[k]))
+        e = np.zeros_like(x)
+        e[k] = h
+        num[k] = (prob.fun(x + e)[0] - prob.fun(x - e)[0]) / (2 * h)
+    M = prob.M
+    groups = {"waypoints": slice(0, 3 * (M - 1)), "time": slice(3 * (M - 1), 4 * M - 3),
+              "end": slice(4 * M - 3, len(x))}
+    for name, sl in groups.items():
+        err = np.max(np.abs(num[sl] - g[sl])) / np.max(np.abs(num[sl]))
+        assert err < 1e-4, (name, err)
+
+
+# --- exact geometry ----------------------------------------------------------------------------------
+def test_section_clearance_agrees_with_reference(hard):
+    rng = np.random.default_rng(5)
+    for gap in hard.gaps:
+        cg = []
+        for _ in range(150):
+            q = quat_from_euler(*rng.uniform(-1.6, 1.6, 3) * np.array([1.0, 0.3, 0.3]))
+            p = np.array([rng.uniform(-0.25, 0.25), rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1)])
+            cg.append(reference.corners_gap_frame(p, q, np.zeros(3), np.eye(3)))
+        cg = np.array(cg)
+        clr = section_clearance(cg, gap.polygon_m, gap.thickness_m)
+        ref = np.array([reference.collides(c, gap.polygon_m, gap.thickness_m) for c in cg])
+        assert np.array_equal(clr >= 0.0, ref), gap.name
+        assert ref.any() and (~ref).any()
+
+
+# --- solve ----------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def rolled_rectangle(hard):
+    gap = _gap(hard, "rectangle")
+    task = TaskSpec(p0=np.array([-2.0, 0.2, -2.1]), v0=np.array([0.2, 0.0, 0.0]), center=np.array([0.0, 0.0, -2.0]),
+                    roll_rad=np.deg2rad(60.0), yaw_rad=0.0)
+    return task, gap, solve(task, gap)
+
+
+def test_solve_rolled_rectangle_replays_into_F1_with_roll_aligned(rolled_rectangle, tmp_path):
+    task, gap, res = rolled_rectangle
+    assert isinstance(res, SolveResult) and isinstance(res.trajectory, Trajectory)
+    assert res.converged and res.max_violation_m == 0.0 and res.end_region == 2
+    rep = replay_report(res, gap, task.center, task.R_wg)
+    assert rep["ok"] and rep["collisions"] == 0 and rep["end_region"] == 2
+    assert replay_ok(res, gap, task.center, task.R_wg)
+    lo, hi = res.twr_range
+    assert 0.56 <= lo and hi <= 2.8 and res.max_rate_rad_s <= 5.0
+    # body roll at the wall crossing, modulo the box's 180 deg symmetry
+    traj = res.trajectory
+    ts = np.arange(0.0, traj.duration, 0.002)
+    s = traj.sample(ts)
+    xg = (s["p"] - task.center) @ task.R_wg[:, 0]
+    k = int(np.argmax(xg >= 0.0))
+    roll, _ = quat_to_roll_pitch(s["q"][k])
+    d = (np.rad2deg(roll) - 60.0 + 90.0) % 180.0 - 90.0
+    assert abs(d) < 25.0, np.rad2deg(roll)
+    # trajectory sampling: start state, yaw faces the wall normal, quaternion matches R
+    s0 = traj.sample([0.0])
+    np.testing.assert_allclose(s0["p"][0], task.p0, atol=1e-9)
+    np.testing.assert_allclose(s0["v"][0], task.v0, atol=1e-9)
+    np.testing.assert_allclose(s0["a"][0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(quat_to_rotmat(s["q"][::50]), s["R"][::50], atol=1e-9)
+    out = tmp_path / "sol.png"
+    plot_solution(res, gap, task.center, task.R_wg, out)
+    assert out.stat().st_size > 10_000
+
+
+def test_replay_detects_collisions(rolled_rectangle):
+    """The same trajectory through a gap rolled the other way must collide."""
+    task, gap, res = rolled_rectangle
+    other = TaskSpec(p0=task.p0, v0=task.v0, center=task.center, roll_rad=-task.roll_rad, yaw_rad=0.0)
+    assert not replay_ok(res, gap, other.center, other.R_wg)
+
+
+def test_solve_random_hard_tasks(hard):
+    batch = TaskDistribution(hard).sample(np.random.default_rng(7), 4)
+    for i in range(len(batch)):
+        gap = hard.gaps[batch.gap_index[i]]
+        res = solve(batch, gap, index=i)
+        assert res.converged, (gap.name, np.rad2deg(batch.roll_rad[i]))
+        assert replay_ok(res, gap, batch.center_m[i], batch.R_wg[i])
