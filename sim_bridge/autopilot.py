@@ -71,7 +71,6 @@ from __future__ import annotations
 
 import json
 import math
-from contextlib import contextmanager
 import random
 import select
 import socket
@@ -81,6 +80,7 @@ import time
 from array import array
 from collections import Counter as _Counter
 from collections import deque
+from contextlib import contextmanager
 from dataclasses import dataclass, fields
 from enum import Enum
 from typing import Callable, TextIO
@@ -394,6 +394,10 @@ class Autopilot:
 
     def _send(self, msg) -> None:
         self._outbox.append(msg)
+
+    def queue(self, msgs) -> None:
+        """Append messages (e.g. streams, a heartbeat) to the outbox, after what is queued."""
+        self._outbox.extend(msgs)
 
     def take_outbox(self) -> list:
         out, self._outbox = self._outbox, []
@@ -1094,7 +1098,7 @@ class AutopilotServer:
                 self._log_once("tx", f"send failed: {exc}")
 
     def _send_now(self, msgs) -> None:
-        self.ap._outbox.extend(msgs)
+        self.ap.queue(msgs)
         self._flush()
 
     def _emit_results(self) -> None:
@@ -1149,10 +1153,10 @@ class AutopilotServer:
                     continue
                 if valid and self.lockstep:
                     self._last_sp_wall_ns = time.monotonic_ns()
-                    if not self.ap.free_running:
+                    if not self.ap.free_running and not self.ap.done:
                         self._period(None)
             self._flush()
-            if time.monotonic_ns() >= budget_end_ns:
+            if self.ap.done or time.monotonic_ns() >= budget_end_ns:
                 return
 
     # --- the control period ---------------------------------------------------------------------

@@ -11,6 +11,7 @@ drop counters. SIGINT / SIGTERM stop it cleanly (the summary is still printed).
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import signal
@@ -183,6 +184,8 @@ def run(args: argparse.Namespace) -> int:
                 server.stop()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 old[sig] = signal.signal(sig, on_signal)
+        gc.collect()
+        gc.freeze()  # keep the start-up objects (numba, numpy) out of later collections: no multi-ms GC pauses
         try:
             summary = server.run()
         finally:

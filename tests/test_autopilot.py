@@ -686,12 +686,6 @@ def test_lockstep_episode_cli_reports_json(tmp_path):
     assert summary["control_periods_per_s"] > 0 and summary["counters"]["dropped_total"] == 0
 
 
-def _frame(msg, seq: int = 0) -> bytes:
-    enc = mavlink.MAVLink(None, 77, 1)
-    enc.seq = seq
-    return bytes(msg.pack(enc)) if not isinstance(msg, bytes) else msg
-
-
 def test_fault_injection_keeps_flying_and_counts():
     with serving() as (c, server, out):
         addr = c.server_address()

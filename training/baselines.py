@@ -33,12 +33,17 @@ class ToPidPolicy:
     """The paper's model-based baseline "TO+PID": at the start of each episode the
     whole-body trajectory optimizer plans from the actual start state to past the wall
     (solved in parallel over episodes), then the SE(3) tracking controller follows the
-    plan with the policy's commands and limits. ``lookahead_s`` shifts the reference
-    forward to compensate the rate loop's and the motors' lag."""
+    plan with the policy's commands and limits. The reference is read ahead of time to
+    compensate the lags: ``lookahead_s`` for position/velocity/acceleration/attitude (the
+    control period's zero-order hold and the motors), ``rate_lookahead_s`` for the body-rate
+    feed-forward (the rate loop, ~2ζ/ωn = 50 ms, plus the hold). Tuned on 200 seeded 'hard'
+    episodes over lookaheads {0.02, 0.04} x {0.05, 0.07} s and gains kr {5, 8, 12},
+    kp {4, 8}, kv/kp {0.6, 0.9}: the defaults were best (19.5% success there)."""
 
     pixels = False
 
-    def __init__(self, gaps, workers: int | None = None, lookahead_s: float = 0.04):
+    def __init__(self, gaps, workers: int | None = None, lookahead_s: float = 0.02, rate_lookahead_s: float = 0.07,
+                 gains=None):
         import os
 
         from sim_bridge.gapset import load_gapset
@@ -46,6 +51,10 @@ class ToPidPolicy:
         self.gapset = load_gapset(gaps) if isinstance(gaps, str) else gaps
         self.workers = workers or os.cpu_count() or 1
         self.lookahead_s = lookahead_s
+        self.rate_lookahead_s = rate_lookahead_s
+        from .tracking import TrackingGains
+
+        self.gains = gains or TrackingGains()
         self.converged = np.zeros(0, dtype=bool)
 
     def reset(self, n: int, mask=None) -> None:
@@ -73,6 +82,7 @@ class ToPidPolicy:
         ref = {k: np.zeros((S, n) + ((3, 3) if k == "R" else (3,))) for k in keys}
         for i, (traj, _) in enumerate(out):
             smp = traj.sample(ts)
+            smp["omega"] = traj.sample(ts - self.lookahead_s + self.rate_lookahead_s)["omega"]
             past = ts > traj.duration  # after the plan ends: coast along its final velocity
             for k in keys:
                 ref[k][:, i] = smp[k]
@@ -80,7 +90,7 @@ class ToPidPolicy:
             ref["a"][past, i] = 0.0
             ref["omega"][past, i] = 0.0
         self._ref = ref
-        self._ctl = SE3TrackingController(n)
+        self._ctl = SE3TrackingController(n, self.gains)
 
     def __call__(self, obs: dict, env) -> np.ndarray:
         if self._ref is None:

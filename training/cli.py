@@ -5,6 +5,7 @@ Subcommands:
   teacher   train the PPO teacher on gap points (optionally with informed reset)
   export    export a run's policy to ONNX with the contract's metadata
   evaluate  fly a policy (an ONNX model, or a built-in baseline) on seeded episodes
+  report    learning curves (PNG) and a Markdown table from runs and evaluations
 """
 from __future__ import annotations
 
@@ -73,7 +74,7 @@ def cmd_trajopt(args) -> int:
     if not args.out:
         raise ValueError("gaprt-train trajopt: --out PATH is required (or --plot alone)")
     rep = build(args.gaps, args.roll_bins, args.start_bins, args.out, seed=args.seed, workers=args.workers,
-                progress=not args.json, limit=args.limit)
+                progress=True, limit=args.limit)
     if args.json:
         print(json.dumps(rep.as_dict()))
     else:
@@ -124,6 +125,20 @@ def cmd_evaluate(args) -> int:
         for name, r in res["per_geometry"].items():
             print(f"  {name:>14}: success {r['success_rate']:.3f}  collision {r['collision_rate']:.3f}  "
                   f"n={r['episodes']}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .report import write_report
+
+    evals = {}
+    for item in args.eval or []:
+        name, sep, path = item.partition("=")
+        if not sep:
+            raise ValueError(f"--eval expects NAME=FILE.json, got {item!r}")
+        evals[name] = path
+    out = write_report(args.runs, args.out, evals)
+    print(f"wrote {out / 'curves.png'} and {out / 'README.md'}")
     return 0
 
 
@@ -196,6 +211,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("report", help="learning curves and tables",
+                       description="Plot success rate and normalized return vs env steps for training runs "
+                                   "(their progress.csv), with evaluation results (TO+PID as a level line) "
+                                   "and write a Markdown table.")
+    p.add_argument("--runs", nargs="+", required=True, help="run directories")
+    p.add_argument("--eval", nargs="*", help="NAME=FILE.json evaluation results (gaprt-train evaluate --json)")
+    p.add_argument("--out", default="report", help="output directory (default report/)")
+    p.set_defaults(func=cmd_report)
     return parser
 
 

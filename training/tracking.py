@@ -10,8 +10,9 @@ gives: collective thrust-to-weight + body rates (FRD), clipped to the contract, 
   twr    = -f_des · z_body / g                       (collective, projected on the body axis)
   ω_cmd  = ω_ref - K_R e_R,   e_R = ½ vee(R_desᵀ R - Rᵀ R_des)                (body FRD)
 
-Gains (tuned on the built-in simulator, see tests/test_tracking.py): Kp = 8 /s²,
-Kv = 5 /s, Ki = 1 /s³ (with anti-windup clamp), K_R = 10 /s. Batched over envs, NumPy.
+Gains (tuned with the TO+PID baseline on seeded 'hard' episodes, see
+:class:`training.baselines.ToPidPolicy`): Kp = 8 /s², Kv = 7.2 /s, Ki = 1 /s³ (with an
+anti-windup clamp and integration only within 5 cm), K_R = 8 /s. Batched over envs, NumPy.
 """
 from __future__ import annotations
 
@@ -25,10 +26,11 @@ from gaprt.contract import BODY_RATE_MAX_RAD_S, GRAVITY_NED, GRAVITY_M_S2, TWR_M
 @dataclass(frozen=True)
 class TrackingGains:
     kp: float = 8.0  # position, 1/s^2
-    kv: float = 5.0  # velocity, 1/s
+    kv: float = 7.2  # velocity, 1/s
     ki: float = 1.0  # integral of position error, 1/s^3
     i_limit_m_s: float = 1.0  # anti-windup: |ki * integral| <= this, m/s^2
-    kr: float = 10.0  # attitude, 1/s
+    i_zone_m: float = 0.05  # integrate only while the position error is inside this, m (per axis)
+    kr: float = 8.0  # attitude, 1/s
 
 
 def _vee(M: np.ndarray) -> np.ndarray:
@@ -55,7 +57,7 @@ class SE3TrackingController:
         thrust direction is ambiguous, the attitude."""
         g = self.g
         e_p = p_ref - p
-        self.integral += e_p * self.dt
+        self.integral += np.where(np.abs(e_p) < g.i_zone_m, e_p, 0.0) * self.dt  # conditional integration
         lim = g.i_limit_m_s / max(g.ki, 1e-9)
         np.clip(self.integral, -lim, lim, out=self.integral)
         a_cmd = a_ref + g.kp * e_p + g.kv * (v_ref - v) + g.ki * self.integral

@@ -1,0 +1,87 @@
+"""CLI smoke runs with tiny budgets: trajopt dataset -> teacher with IR (and resume) ->
+export -> evaluate -> report; each step checks what the previous one wrote."""
+import csv
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from training.cli import main  # noqa: E402
+
+
+def _run(capsys, *argv):
+    rc = main(list(argv))
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    return tmp_path_factory.mktemp("train")
+
+
+def test_trajopt_builds_a_resumable_dataset(workdir, capsys):
+    out = workdir / "ir.npz"
+    rc, o, _ = _run(capsys, "trajopt", "--gaps", "hard", "--roll-bins", "2", "--start-bins", "1",
+                    "--out", str(out), "--limit", "2", "--workers", "2", "--json")
+    assert rc == 0
+    rep = json.loads(o)
+    assert rep["subspaces"] == 2 and rep["solved_fraction"] == 1.0 and rep["worst_violation_m"] == 0.0
+    rc, o, _ = _run(capsys, "trajopt", "--gaps", "hard", "--roll-bins", "2", "--start-bins", "1",
+                    "--out", str(out), "--limit", "3", "--workers", "2", "--json")
+    rep = json.loads(o)
+    assert rep["subspaces"] == 3  # two were resumed from OUT.parts, one solved now
+    from sim_bridge.informed_reset import StateBank
+
+    bank = StateBank.load(out)
+    assert bank.n_trajectories == 3 and bank.gapset == "hard"
+    assert set(bank.traj_subspace.tolist()) == {0, 1, 2}
+    assert bank.n_states > 50 and np.all(np.isfinite(bank.p_m))
+
+
+def test_teacher_trains_resumes_and_exports(workdir, capsys):
+    run = workdir / "run"
+    base = ["teacher", "--gaps", "hard", "--ir", str(workdir / "ir.npz"), "--num-envs", "64", "--num-steps", "8",
+            "--minibatches", "2", "--out", str(run), "--checkpoint-every", "1", "--json"]
+    rc, o, _ = _run(capsys, *base, "--steps", str(64 * 8 * 2))
+    assert rc == 0 and json.loads(o)["env_steps"] == 64 * 8 * 2
+    rc, o, _ = _run(capsys, *base, "--steps", str(64 * 8 * 3))
+    assert json.loads(o)["env_steps"] == 64 * 8 * 3  # resumed: one more iteration only
+    rows = list(csv.DictReader(open(run / "progress.csv")))
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
+    assert float(rows[-1]["from_bank_frac"]) > 0 or rows[-1]["from_bank_frac"] == "nan"
+    assert "resumed from" in (run / "train.log").read_text()
+    rc, o, _ = _run(capsys, "export", str(run), "--out", str(workdir / "p.onnx"))
+    assert rc == 0 and (workdir / "p.onnx").is_file()
+
+
+def test_evaluate_model_and_report(workdir, capsys):
+    rc, o, _ = _run(capsys, "evaluate", "--model", str(workdir / "p.onnx"), "--gaps", "hard", "--episodes", "20",
+                    "--seed", "4", "--json")
+    assert rc == 0
+    res = json.loads(o)
+    assert res["episodes"] == 20 and set(res["per_geometry"]) == {"rectangle", "rhombus", "triangle", "ellipse",
+                                                                   "parallelogram"}
+    assert sum(r["episodes"] for r in res["per_geometry"].values()) == 20
+    rc2, o2, _ = _run(capsys, "evaluate", "--model", str(workdir / "p.onnx"), "--gaps", "hard", "--episodes", "20",
+                      "--seed", "4", "--batch", "7", "--json")
+    r2 = json.loads(o2)
+    assert r2["success_rate"] == res["success_rate"] and r2["normalized_return"] == pytest.approx(res["normalized_return"])
+    (workdir / "ev.json").write_text(o)
+    rc, o, _ = _run(capsys, "report", "--runs", str(workdir / "run"), "--eval", f"teacher={workdir / 'ev.json'}",
+                    "--out", str(workdir / "report"))
+    assert rc == 0
+    assert (workdir / "report" / "curves.png").stat().st_size > 10_000
+    md = (workdir / "report" / "README.md").read_text()
+    assert "| run |" in md and "teacher" in md
+
+
+def test_bad_inputs_fail_clearly(workdir, capsys):
+    rc, _, err = _run(capsys, "evaluate", "--model", str(workdir / "missing.onnx"), "--episodes", "2")
+    assert rc == 2 and "missing.onnx" in err
+    rc, _, err = _run(capsys, "teacher", "--ir", str(workdir / "nope.npz"), "--out", str(workdir / "x"), "--steps", "1")
+    assert rc == 2 and "no informed-reset dataset" in err
+    rc, _, err = _run(capsys, "evaluate", "--policy", "warp-drive", "--episodes", "2")
+    assert rc == 2 and "unknown baseline 'warp-drive'" in err

@@ -1,0 +1,93 @@
+"""Learning curves and tables from training runs, like the paper's results figure.
+
+``gaprt-train report --runs runs/a runs/b ... --out report/`` reads each run's
+``progress.csv`` (written during training) and ``args.json``, and optionally evaluation
+results (``--eval NAME=FILE.json``, from ``gaprt-train evaluate --json``; a file whose
+``policy`` is ``to-pid`` is drawn as the TO+PID level). It writes ``curves.png`` (success
+rate and normalized return vs env steps, one column per gap set) and ``README.md`` (a table).
+"""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def read_run(run: str | Path) -> dict:
+    run = Path(run)
+    prog = run / "progress.csv"
+    if not prog.is_file():
+        raise FileNotFoundError(f"{run}: no progress.csv (is this a training run directory?)")
+    with open(prog) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ValueError(f"{prog}: empty")
+    args = json.loads((run / "args.json").read_text()) if (run / "args.json").is_file() else {}
+    cols = {k: np.array([float(r[k]) if r[k] not in ("", "nan") else np.nan for r in rows]) for k in rows[0]}
+    label = args.get("extra", {}).get("label") or (("PPO+IR" if args.get("ir") else "PPO")
+                                                   + ("" if args.get("awareness", True) else " w/o DA"))
+    return {"name": run.name, "label": label, "gaps": args.get("gaps", "?"), "cols": cols, "args": args}
+
+
+def _smooth(y: np.ndarray, k: int = 5) -> np.ndarray:
+    if len(y) < k:
+        return y
+    yy = np.where(np.isnan(y), np.nanmean(y) if np.isfinite(y).any() else 0.0, y)
+    return np.convolve(np.pad(yy, (k - 1, 0), mode="edge"), np.ones(k) / k, mode="valid")
+
+
+def write_report(runs: list[str], out: str | Path, evals: dict[str, str] | None = None) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = [read_run(r) for r in runs]
+    ev = {name: json.loads(Path(p).read_text()) for name, p in (evals or {}).items()}
+    gapsets = sorted({d["gaps"] for d in data} | {e.get("gaps", "?") for e in ev.values()})
+    fig, axes = plt.subplots(2, len(gapsets), figsize=(5.5 * len(gapsets), 7), squeeze=False)
+    for c, gs in enumerate(gapsets):
+        for r, (key, title) in enumerate([("success_rate", "success rate"), ("normalized_return", "normalized return")]):
+            ax = axes[r, c]
+            for d in (d for d in data if d["gaps"] == gs):
+                x = d["cols"]["global_step"] / 1e6
+                ax.plot(x, _smooth(d["cols"][key]), label=f"{d['label']} ({d['name']})")
+            for name, e in ev.items():
+                if e.get("gaps") == gs and e.get("policy") == "to-pid":
+                    ax.axhline(e[key], color="k", ls="--", lw=1, label="TO+PID")
+            ax.set_title(f"{gs}: {title} (training episodes)")
+            ax.set_xlabel("env steps (millions)")
+            ax.grid(alpha=0.3)
+            if key == "success_rate":
+                ax.set_ylim(-0.02, 1.02)
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "curves.png", dpi=110)
+    plt.close(fig)
+
+    lines = ["# Training report", "", "![learning curves](curves.png)", "",
+             "## Runs (last iteration, stochastic training episodes)", "",
+             "| run | method | gaps | env steps | wall (min) | success | normalized return | 97% success reached at |",
+             "|---|---|---|---|---|---|---|---|"]
+    for d in data:
+        c = d["cols"]
+        hit = np.flatnonzero(_smooth(c["success_rate"]) >= 0.97)
+        reached = (f"{int(c['global_step'][hit[0]]):,} steps, {c['wall_s'][hit[0]] / 60:.1f} min" if len(hit)
+                   else "not reached")
+        lines.append(f"| {d['name']} | {d['label']} | {d['gaps']} | {int(c['global_step'][-1]):,} | "
+                     f"{c['wall_s'][-1] / 60:.1f} | {c['success_rate'][-1]:.3f} | {c['normalized_return'][-1]:.3f} "
+                     f"| {reached} |")
+    if ev:
+        lines += ["", "## Evaluations (deterministic policy, seeded episodes)", "",
+                  "| name | policy | gaps | episodes | success | collision | timeout | normalized return |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for name, e in ev.items():
+            lines.append(f"| {name} | {e.get('policy')} | {e.get('gaps')} | {e.get('episodes')} | "
+                         f"{e['success_rate']:.3f} | {e['collision_rate']:.3f} | {e['timeout_rate']:.3f} | "
+                         f"{e['normalized_return']:.3f} |")
+    (out / "README.md").write_text("\n".join(lines) + "\n")
+    return out
