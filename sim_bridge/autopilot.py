@@ -99,6 +99,7 @@ from gaprt.contract import (
     HOVER_ACTION,
     action_to_command,
     command_to_action,
+    mavlink_thrust_to_twr,
     twr_to_mavlink_thrust,
 )
 from gaprt.link import LinkSpec, local_port, mavlink_dialect, open_mavlink, parse_link
@@ -617,7 +618,7 @@ class Autopilot:
             self.statustext(mavlink.MAV_SEVERITY_WARNING, "SET_ATTITUDE_TARGET NaN/inf dropped",
                             key="sp_nonfinite")
             return False
-        twr = float(np.clip(thrust, 0.0, 1.0)) / self.hover_thrust
+        twr = float(mavlink_thrust_to_twr(thrust, self.hover_thrust))  # clips thrust to 0..1 first
         cmd = np.array([twr, p, q, r], dtype=np.float64)
         if not (0.0 <= thrust <= 1.0) or np.any(cmd < COMMAND_LOW - 1e-9) or np.any(cmd > COMMAND_HIGH + 1e-9):
             self.counters.setpoints_clipped += 1
@@ -1010,6 +1011,7 @@ class AutopilotServer:
 
     ALLOWED_UNSIGNED = (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_RADIO_STATUS)
     DRAIN_BUDGET_NS = 5_000_000  # longest stretch spent reading input before looking at the clock
+    MAX_TIMING_SAMPLES = 1 << 22  # timing statistics cover the first ~23 h of periods (32 MiB)
 
     def __init__(self, autopilot: Autopilot, mavlink_link: str | LinkSpec, camera_link: str | LinkSpec | None = None,
                  lockstep: bool = False, signing_key: bytes | None = None, camera_latency_ms: float = 0.0,
@@ -1162,7 +1164,7 @@ class AutopilotServer:
     # --- the control period ---------------------------------------------------------------------
     def _period(self, deadline_ns: int | None) -> None:
         start = time.monotonic_ns()
-        if deadline_ns is not None:
+        if deadline_ns is not None and len(self._lateness_ns) < self.MAX_TIMING_SAMPLES:
             self._lateness_ns.append(start - deadline_ns)
             if self._t_last_period is not None and not self.lockstep:
                 self._period_err_ns.append(abs(start - self._t_last_period - PERIOD_NS))

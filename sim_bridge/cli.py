@@ -131,13 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_bench)
 
-    try:
-        from . import serve
-    except ImportError as e:  # pragma: no cover - only while the bridge is missing
-        serve = None
-        _serve_error = str(e)
-    if serve is not None:
-        serve.add_parser(sub)
+    from . import serve
+
+    serve.add_parser(sub)
     return parser
 
 

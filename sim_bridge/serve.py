@@ -55,6 +55,13 @@ def _nonneg_int(text: str) -> int:
     return v
 
 
+def _system_id(text: str) -> int:
+    v = _positive_int(text)
+    if v > 255:
+        raise argparse.ArgumentTypeError(f"a MAVLink system id is 1..255, got {v}")
+    return v
+
+
 def _float_in(lo: float, hi: float, what: str, lo_open: bool = False):
     def parse(text: str) -> float:
         try:
@@ -117,7 +124,7 @@ def configure_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
                    help="stop after N finished episodes (default: run until stopped)")
     w.add_argument("--duration", type=_float_in(0.0, 1e9, "duration (s)", lo_open=True), default=None,
                    metavar="S", help="stop after S seconds of wall time (default: no limit)")
-    w.add_argument("--system-id", type=_positive_int, default=1, metavar="ID",
+    w.add_argument("--system-id", type=_system_id, default=1, metavar="ID",
                    help="MAVLink system id of the vehicle (default 1, component 1)")
     o = p.add_argument_group("output")
     o.add_argument("--results", default=None, metavar="FILE",

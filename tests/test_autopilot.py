@@ -851,6 +851,12 @@ def test_cli_help_and_bad_arguments(capsys):
     with pytest.raises(SystemExit):
         serve.main(["--camera-rate", "60"])
     assert "camera rate (Hz) must be in (0, 50]" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        serve.main(["--system-id", "300"])
+    assert "a MAVLink system id is 1..255, got 300" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        serve.main(["--episodes", "0"])
+    assert "must be >= 1, got 0" in capsys.readouterr().err
 
 
 def test_cli_bad_signing_key(tmp_path, capsys):
