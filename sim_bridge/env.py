@@ -234,8 +234,9 @@ class GapVecEnv:
         self.q[idx] = q / np.linalg.norm(q, axis=1, keepdims=True)
         self.w[idx] = b.omega_rad_s[rows]
         self.f[idx] = (b.twr[rows] * self.params.weight_n / 4.0)[:, None]
-        self.last_action[idx] = HOVER_ACTION
-        self.last_action[idx, 0] = action_to_command_inv_twr(b.twr[rows])
+        # the last action is the command that produced this state: the trajectory's thrust and rates
+        cmd = np.concatenate([b.twr[rows, None], b.omega_rad_s[rows]], axis=1).astype(np.float64)
+        self.last_action[idx] = command_to_action(cmd)
         self.from_bank[idx] = True
 
     # --- stepping -----------------------------------------------------------------------
@@ -398,13 +399,6 @@ class GapVecEnv:
 
     PRIVILEGED_DIM = 26
 
-
-
-def action_to_command_inv_twr(twr: np.ndarray) -> np.ndarray:
-    """Normalised thrust action for a thrust-to-weight ratio (clipped to the contract)."""
-    c = np.zeros((len(twr), 4))
-    c[:, 0] = twr
-    return command_to_action(c)[:, 0]
 
 
 __all__ = ["GapVecEnv", "EnvConfig", "NoiseConfig", "WorldBox", "OUTCOMES"]
