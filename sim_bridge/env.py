@@ -37,7 +37,7 @@ from gaprt.contract import (
 from . import kernels
 from .gapset import GapSet, load_gapset
 from .informed_reset import StateBank
-from .rewards import TERMS, RewardConfig, compute_terms, ideal_task_return
+from .rewards import TERMS, RewardConfig, compute_terms, ideal_task_return, task_progress
 from .rotations import quat_to_rotmat
 from .tasks import TaskBatch, TaskDistribution, gap_rotation
 from .vehicle import DEFAULT_PARAMS, QuadrotorParams
@@ -85,6 +85,8 @@ class EnvConfig:
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     box: WorldBox = field(default_factory=WorldBox)
     informed_reset_prob: float = 0.5  # probability of an IR reset when a bank is given
+    informed_reset_focus_s: float | None = None  # None: uniform along trajectories (paper); else weight
+    # states by exp(-time to the traversing zone / focus): more starts near the gap
     roll_bins: int = 1  # task subspaces for sampling (IR datasets bring their own)
     start_bins: int = 1
 
@@ -149,7 +151,8 @@ class GapVecEnv:
         self.gap_pts_w = z(N_GAP_POINTS, 3)
         self.subspace = z(dt=np.int64)
         self.steps = z(dt=np.int64)
-        self.xg, self.dist, self.start_dist = z(), z(), z()
+        self.xg, self.dist, self.start_dist, self.shape_dist = z(), z(), z(), z()
+        self.ep_task = z()
         self.region = z(dt=np.int64)
         self.collided = z(dt=bool)
         self.from_bank = z(dt=bool)
@@ -204,11 +207,13 @@ class GapVecEnv:
         self.steps[idx] = 0
         self._active[idx] = True
         self.ep_terms[idx] = 0.0
+        self.ep_task[idx] = 0.0
         self.collided[idx] = False
         # derived quantities at the start
         d = self.p[idx] - self.center[idx]
         self.xg[idx] = np.einsum("ni,ni->n", self.R_wg[idx, :, 0], d)
         self.dist[idx] = np.linalg.norm(d, axis=1)
+        self.shape_dist[idx] = self._shaping_distance(self.xg[idx], self.dist[idx])
         self.start_dist[idx] = self.dist[idx]
         self.region[idx] = 0
         self.R_wb[idx] = quat_to_rotmat(self.q[idx])
@@ -222,7 +227,7 @@ class GapVecEnv:
 
     def _reset_from_bank(self, idx: np.ndarray) -> None:
         b = self.bank
-        traj, rows = b.sample(self._rng, len(idx))
+        traj, rows = b.sample(self._rng, len(idx), focus_s=self.cfg.informed_reset_focus_s)
         self.gap_index[idx] = b.traj_gap_index[traj]
         self.roll[idx] = b.traj_roll_rad[traj]
         self.yaw[idx] = b.traj_yaw_rad[traj]
@@ -254,17 +259,20 @@ class GapVecEnv:
         self.steps += 1
         # geometry for rewards and terminations
         d = self.p - self.center
-        xg_prev, dist_prev = self.xg, self.dist
+        xg_prev, dist_prev, shape_prev = self.xg, self.dist, self.shape_dist
         self.xg = np.einsum("ni,ni->n", self.R_wg[:, :, 0], d)
         self.dist = np.linalg.norm(d, axis=1)
+        self.shape_dist = self._shaping_distance(self.xg, self.dist)
         pts_b, v_body, n_vis = self._body_quantities()
         nu_x = self.R_wb[:, :, 0]
         nu_g = -d / np.maximum(self.dist, 1e-9)[:, None]
         speed = np.linalg.norm(self.v, axis=1)
         terms = compute_terms(self.cfg.reward, self.xg, xg_prev, self.dist, dist_prev, action, self.last_action,
-                              HOVER_ACTION, speed, n_vis, N_GAP_POINTS, nu_x, nu_g, self.R_wg[:, :, 0], collided)
+                              HOVER_ACTION, speed, n_vis, N_GAP_POINTS, nu_x, nu_g, self.R_wg[:, :, 0], collided,
+                              self.shape_dist, shape_prev)
         reward = terms.sum(axis=1)
         self.ep_terms += terms
+        self.ep_task += task_progress(self.cfg.reward, self.xg, xg_prev, self.dist, dist_prev, collided)
         self.last_action = action
         self.collided = collided
         # terminations
@@ -291,6 +299,12 @@ class GapVecEnv:
                     obs[k][di] = fresh[k]
         return obs, reward.astype(np.float32), terminated, truncated, info
 
+    def _shaping_distance(self, xg: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        k = self.cfg.reward.shaping_lateral_weight
+        if k == 1.0:
+            return dist
+        return np.sqrt(xg * xg + k * np.maximum(dist * dist - xg * xg, 0.0))
+
     def freeze(self, mask: np.ndarray) -> None:
         """Stop simulating the envs in ``mask`` (their state stays as it is) until they reset.
         Used by evaluation without autoreset, so finished episodes cost nothing."""
@@ -305,7 +319,7 @@ class GapVecEnv:
 
     def _episode_stats(self, done: np.ndarray, outcome: np.ndarray) -> dict:
         rc = self.cfg.reward
-        task = self.ep_terms[:, 0] + self.ep_terms[:, 1]
+        task = self.ep_task
         return {
             "return": np.where(done, self.ep_terms.sum(axis=1), 0.0),
             "normalized_return": np.where(done, task / ideal_task_return(rc, self.start_dist), 0.0),

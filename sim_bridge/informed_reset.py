@@ -41,6 +41,7 @@ class StateBank:
     omega_rad_s: np.ndarray
     twr: np.ndarray
     eligible: np.ndarray | None = None  # [S] bool, set by ``restrict``
+    time_to_zone_s: np.ndarray | None = None  # [S] time until the trajectory enters the zone, set by ``restrict``
 
     @property
     def n_trajectories(self) -> int:
@@ -97,14 +98,31 @@ class StateBank:
         xg = np.einsum("ni,ni->n", R[:, :, 0], d)
         in_zone = (np.abs(xg) <= zone_half_length_m) & (np.linalg.norm(d, axis=1) <= zone_radius_m)
         self.eligible = ~in_zone & (xg < 0.0)
+        # time (control periods of 20 ms) until each trajectory first reaches x^g >= -l
+        from gaprt.contract import CONTROL_DT_S
+
+        reached = xg >= -zone_half_length_m
+        idx = np.arange(self.n_states)
+        hit = np.flatnonzero(reached)
+        first_hit = np.full(self.n_trajectories, np.iinfo(np.int64).max)
+        np.minimum.at(first_hit, traj[hit], hit)
+        first = np.where(first_hit == np.iinfo(np.int64).max, self.traj_offset[1:], first_hit)
+        self.time_to_zone_s = np.maximum(first[traj] - idx, 0) * CONTROL_DT_S
         if not self.eligible.any():
             raise ValueError("no informed-reset state lies outside the traversing zone")
 
-    def sample(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self, rng: np.random.Generator, n: int, focus_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Pick ``n`` (trajectory index, state row) pairs: a uniformly chosen trajectory, then
-        a uniformly chosen eligible state on it."""
+        a uniformly chosen eligible state on it (the paper). With ``focus_s``, states are
+        instead weighted by exp(-time_to_zone / focus_s): more starts close to the gap."""
         if self.eligible is None:
             raise RuntimeError("call restrict() before sample()")
+        if focus_s:
+            rows = np.flatnonzero(self.eligible)
+            w = np.exp(-self.time_to_zone_s[rows] / focus_s)
+            pick = rows[rng.choice(len(rows), size=n, p=w / w.sum())]
+            traj = np.searchsorted(self.traj_offset, pick, side="right") - 1
+            return traj, pick
         rows = np.flatnonzero(self.eligible)
         traj_of_row = np.repeat(np.arange(self.n_trajectories), np.diff(self.traj_offset))[rows]
         counts = np.bincount(traj_of_row, minlength=self.n_trajectories)

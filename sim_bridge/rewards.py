@@ -7,7 +7,8 @@ n^g the gap normal; g_vis the gap points inside the camera's 120° field of view
 
 Terms, per control step (all "before weighting" values are in the units shown):
   traverse   I[|x^g| <= l and |p - p^g| <= d and no collision] * (x^g_t - x^g_{t-1})   [m]
-  shaping    I[|x^g| > l] * (|p_{t-1} - p^g| - |p_t - p^g|)                           [m]
+  shaping    I[|x^g| > l] * (D_{t-1} - D_t),  D = sqrt(x_g^2 + k (y_g^2 + z_g^2))     [m]
+             (k = 1: the paper's |p - p^g|; k > 1 pays more for closing the lateral offset)
   jerk       -(lambda_mag |a_t - a_hover| + lambda_var |a_t - a_{t-1}|)   (a normalised)
   aggressive I[|v| > v_max] * (1 - exp(min(|v| - v_max, cap)))    (<= 0; see note)
   awareness  lambda_vis I[|x^g| > l] |g_vis|/n  - lambda_head I[|x^g| > l] |nu^x - nu^g|
@@ -25,7 +26,8 @@ Notes where we read the paper:
   fully visible gap).
 
 Normalised return (the paper's "Ret", 1.0 = an ideal traversal): the episode's sum of
-the weighted task terms (traverse + shaping) divided by what a straight, ideal flight
+the weighted task terms (traverse + shaping, the latter always with the paper's Euclidean
+distance, :func:`task_progress`) divided by what a straight, ideal flight
 from the start state earns: ``w_shaping * max(|p_0 - p^g| - l, 0) + w_traverse * 2 l``.
 Penalties are reported separately and do not enter it. A success that flies straight
 in scores about 1; hovering scores 0; a crash keeps what it earned on the way in.
@@ -54,22 +56,27 @@ class RewardConfig:
     w_collision: float = 1.0  # penalty on the colliding step
     zone_half_length_m: float = 0.20  # l: |x^g| <= l is the traversing zone (t/2 + 0.15 m)
     zone_radius_m: float = 0.50  # d: |p - p^g| <= d for the traversing reward
+    shaping_lateral_weight: float = 1.0  # k: shaping distance sqrt(x_g^2 + k (y_g^2 + z_g^2)); 1 = paper
     awareness: bool = True  # False: the distillation-awareness terms are off (ablation)
 
 
 def compute_terms(cfg: RewardConfig, xg, xg_prev, dist, dist_prev, action, action_prev, hover_action,
-                  speed, n_visible, n_points, nu_x, nu_g, n_g, collided) -> np.ndarray:
+                  speed, n_visible, n_points, nu_x, nu_g, n_g, collided, shape_dist=None,
+                  shape_dist_prev=None) -> np.ndarray:
     """Weighted reward terms [N, len(TERMS)] for one control step (see module docstring).
 
     xg, dist: [N] at t; *_prev at t-1. action, action_prev: [N, 4] normalised.
-    nu_x, nu_g, n_g: [N, 3] unit vectors (world). collided: [N] bool.
+    nu_x, nu_g, n_g: [N, 3] unit vectors (world). collided: [N] bool. shape_dist(_prev): the
+    shaping distance (``shaping_lateral_weight``); defaults to ``dist`` (the paper's).
     """
     l = cfg.zone_half_length_m
     in_zone = np.abs(xg) <= l
     out = np.empty((len(xg), len(TERMS)), dtype=np.float64)
     traversing = in_zone & (dist <= cfg.zone_radius_m) & ~collided
     out[:, 0] = cfg.w_traverse * np.where(traversing, xg - xg_prev, 0.0)
-    out[:, 1] = cfg.w_shaping * np.where(~in_zone, dist_prev - dist, 0.0)
+    if shape_dist is None:
+        shape_dist, shape_dist_prev = dist, dist_prev
+    out[:, 1] = cfg.w_shaping * np.where(~in_zone, shape_dist_prev - shape_dist, 0.0)
     out[:, 2] = -(cfg.lambda_mag * np.linalg.norm(action - hover_action, axis=1)
                   + cfg.lambda_var * np.linalg.norm(action - action_prev, axis=1))
     over = speed > cfg.v_max_m_s
@@ -83,6 +90,16 @@ def compute_terms(cfg: RewardConfig, xg, xg_prev, dist, dist_prev, action, actio
         out[:, 4] = 0.0
     out[:, 5] = -cfg.w_collision * collided
     return out
+
+
+def task_progress(cfg: RewardConfig, xg, xg_prev, dist, dist_prev, collided) -> np.ndarray:
+    """The paper's task terms (traverse + shaping with the Euclidean distance), weighted:
+    what the normalised return counts, whatever the shaping variant used for training."""
+    l = cfg.zone_half_length_m
+    in_zone = np.abs(xg) <= l
+    traversing = in_zone & (dist <= cfg.zone_radius_m) & ~collided
+    return (cfg.w_traverse * np.where(traversing, xg - xg_prev, 0.0)
+            + cfg.w_shaping * np.where(~in_zone, dist_prev - dist, 0.0))
 
 
 def ideal_task_return(cfg: RewardConfig, start_dist) -> np.ndarray:

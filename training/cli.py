@@ -176,12 +176,19 @@ def build_parser() -> argparse.ArgumentParser:
                                               "omit for naive PPO")
     p.add_argument("--ir-prob", dest="ir_prob", type=float, default=d.ir_prob,
                    help=f"probability of an informed reset (default {d.ir_prob})")
+    p.add_argument("--ir-focus", dest="ir_focus_s", type=float, default=d.ir_focus_s,
+                   help="weight informed-reset states by exp(-time to the gap / FOCUS s); default: uniform (paper)")
     p.add_argument("--steps", type=int, default=d.steps, help=f"total env steps (default {d.steps:,})")
     p.add_argument("--num-envs", dest="num_envs", type=int, default=d.num_envs, help="parallel envs (default 2048)")
     p.add_argument("--num-steps", dest="num_steps", type=int, default=d.num_steps, help="rollout length (default 32)")
     p.add_argument("--epochs", type=int, default=d.epochs, help=f"PPO epochs (default {d.epochs})")
     p.add_argument("--minibatches", type=int, default=d.minibatches, help=f"minibatches (default {d.minibatches})")
     p.add_argument("--lr", type=float, default=d.lr, help=f"learning rate (default {d.lr})")
+    p.add_argument("--init-log-std", dest="init_log_std", type=float, default=d.init_log_std,
+                   help=f"initial log std of the pre-squash Gaussian (default {d.init_log_std})")
+    p.add_argument("--shaping-lateral-weight", dest="shaping_lateral_weight", type=float,
+                   default=d.shaping_lateral_weight,
+                   help="k in the shaping distance sqrt(x^2 + k r_lat^2); 1 = the paper's (default 1)")
     p.add_argument("--no-awareness", dest="awareness", action="store_false",
                    help="train without the distillation-awareness reward terms (ablation)")
     p.add_argument("--seed", type=int, default=d.seed, help="seed (default 0)")

@@ -56,16 +56,18 @@ def mlp(sizes: list[int], act=nn.ELU, out_gain: float | None = None) -> nn.Seque
 
 
 class PointEncoder(nn.Module):
-    """Shared per-point MLP then max over points: [B, P, 3] -> [B, width[-1]]."""
+    """Shared per-point MLP then max over points, plus the mean of the points (the gap's
+    centroid, a direct cue for aiming): [B, P, 3] -> [B, width[-1] + 3]. Both pools are
+    symmetric functions, so the encoding does not depend on the order of the points."""
 
     def __init__(self, widths: tuple[int, ...] = (32, 64)):
         super().__init__()
         self.net = mlp([3, *widths])
-        self.out_dim = widths[-1]
+        self.out_dim = widths[-1] + 3
         self.act = nn.ELU()
 
     def forward(self, pts: torch.Tensor) -> torch.Tensor:
-        return self.act(self.net(pts)).amax(dim=1)
+        return torch.cat([self.act(self.net(pts)).amax(dim=1), pts.mean(dim=1)], dim=-1)
 
 
 class PointPolicy(nn.Module):

@@ -39,6 +39,8 @@ class PPOArgs:
     """informed-reset dataset (.npz from `gaprt-train trajopt`); None = naive PPO"""
     ir_prob: float = 0.5
     """probability that a reset starts from the informed-reset dataset"""
+    ir_focus_s: float | None = None
+    """weight informed-reset states by exp(-time to the gap / focus); None = uniform (paper)"""
     steps: int = 20_000_000
     """total environment steps"""
     num_envs: int = 2048
@@ -58,9 +60,11 @@ class PPOArgs:
     max_grad_norm: float = 1.0
     target_kl: float = 0.03
     """stop an iteration's epochs early above this approximate KL"""
-    init_log_std: float = -1.6
+    init_log_std: float = -2.3
     awareness: bool = True
     """include the distillation-awareness reward terms"""
+    shaping_lateral_weight: float = 1.0
+    """k of the shaping distance sqrt(x^2 + k r_lateral^2); 1 = the paper's Euclidean distance"""
     max_episode_steps: int = 250
     seed: int = 0
     out: str = "runs/teacher"
@@ -82,8 +86,9 @@ class PPOArgs:
 
 
 def make_env(args: PPOArgs) -> GapVecEnv:
-    cfg = EnvConfig(max_episode_steps=args.max_episode_steps, reward=RewardConfig(awareness=args.awareness),
-                    informed_reset_prob=args.ir_prob if args.ir else 0.0)
+    cfg = EnvConfig(max_episode_steps=args.max_episode_steps, reward=RewardConfig(awareness=args.awareness,
+                                                                              shaping_lateral_weight=args.shaping_lateral_weight),
+                    informed_reset_prob=args.ir_prob if args.ir else 0.0, informed_reset_focus_s=args.ir_focus_s)
     return GapVecEnv(args.num_envs, args.gaps, config=cfg, informed_reset=args.ir)
 
 
