@@ -112,7 +112,6 @@ def cmd_fly(args) -> int:
     if args.rate is not None and args.rate != contract.CONTROL_RATE_HZ:
         print(f"gaprt fly: warning: the loop runs at {args.rate:g} Hz; the policy was trained at "
               f"{contract.CONTROL_RATE_HZ:g} Hz", file=sys.stderr)
-    say = (lambda text: None) if args.quiet else None
 
     def on_episode(r: dict) -> None:
         if not args.json:
@@ -120,7 +119,7 @@ def cmd_fly(args) -> int:
             print(f"episode {r['episode']}: {r['outcome']}{steps}" +
                   (f" (failsafe: {r['failsafe']})" if r.get("failsafe") else ""), flush=True)
 
-    kw = {} if say is None else {"say": say}
+    kw = {"say": None} if args.quiet else {}
     with _sigterm_as_interrupt():
         summary = fly(args.model, args.mavlink, args.camera, cfg, signing_key=args.signing_key, log_dir=args.log,
                       target_system=args.target_system, on_episode=on_episode, **kw)

@@ -108,6 +108,10 @@ def run_demo(model: str | None = None, episodes: int = 3, gaps: str = "hard", lo
     return summary
 
 
+def _p(stats: dict) -> str:
+    return f"{stats['p50']} / {stats['p99']} / {stats['max']}"
+
+
 def report_lines(s: dict) -> list[str]:
     """The human summary of a demo run."""
     lat = s["latency_us"]
@@ -115,9 +119,8 @@ def report_lines(s: dict) -> list[str]:
     lines = [f"success rate {s['success_rate'] * 100:.0f}% ({s['outcomes'].get('success', 0)}/{n})"
              if n else "no episode finished",
              f"outcomes {s['outcomes']}",
-             "latency (µs, p50 / p99 / max): "
-             f"frame -> setpoint {lat['frame_to_send']['p50']} / {lat['frame_to_send']['p99']} / {lat['frame_to_send']['max']}; "
-             f"inference {lat['inference']['p50']} / {lat['inference']['p99']} / {lat['inference']['max']}",
+             "latency (µs, p50 / p99 / max): frame -> setpoint " + _p(lat["frame_to_send"])
+             + "; inference " + _p(lat["inference"]),
              f"deadline misses {s['deadline_misses']} of {s['ticks']} ticks ({s['mode']} at {s['rate_hz']:g} Hz)",
              f"flight log {s['log']}" + (f"; picture {s['picture']}" if s.get("picture") else "")]
     return lines

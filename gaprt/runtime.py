@@ -45,12 +45,18 @@ Timing. Real time: ticks on ``time.monotonic_ns()`` with absolute deadlines at t
 (the model's control rate unless ``rate_hz``); while waiting the loop reads its sockets,
 so every input is stamped when it arrives. The deadlines keep a fixed period; their phase
 is held ``phase_margin_ms`` after the 95th percentile of the recent IMU arrival phases
-(set at once when the sensors first pass the health gate, then followed by at most 0.25 ms
-per tick), so a tick follows the newest sample instead of waiting up to a period for it. A tick that starts a period or
-more late skips the ticks it missed (counted). Lockstep (``lockstep=True``): a tick
-runs on each new HIGHRES_IMU sample (as PX4's rate loop runs on gyro samples) -- the
-autopilot advances one period per setpoint, so evaluation runs as fast as both sides
-allow, with the same code.
+(set at once when the sensors first pass the health gate, then followed by at most
+0.25 ms per tick), so a tick follows the newest sample instead of waiting up to a period
+for it. A tick that starts a period or more late skips the ticks it missed (counted as
+deadline misses). Lockstep (``lockstep=True``): a tick runs on each new HIGHRES_IMU
+sample (as PX4's rate loop runs on gyro samples) -- the autopilot advances one period per
+setpoint, so evaluation runs as fast as both sides allow, with the same code; durations
+in flight (failsafe levelling, the flight time limit) count autopilot time, so they mean
+the same in both modes.
+
+Latency stamps (the flight log's ``lat_*`` columns): inputs are stamped when the loop reads
+them from their socket (it reads while it waits), the setpoint when its datagram is handed
+to the kernel.
 """
 from __future__ import annotations
 
@@ -237,6 +243,7 @@ class Runtime:
         self._woke_imu = False
         self._phase_cmds = 0
         self._offboard_seen = False
+        self._hb_prev: tuple | None = None
         self._t = _Tick()
         self._t.clear()
         self._fds = [link.fileno(), camera.fileno()]
@@ -247,7 +254,8 @@ class Runtime:
         self.t_start_ns = time.monotonic_ns()
         mode = "lockstep (a tick per IMU sample)" if self.cfg.lockstep else f"real time at {self.rate_hz:g} Hz"
         self._event("start", f"{self.kind} policy {getattr(self.policy, 'path', '?')}; MAVLink "
-                             f"{getattr(self.link.spec, 'direction', '?')}; camera {self.camera.spec.direction}; {mode}")
+                             f"{getattr(self.link.spec, 'direction', '?')}; "
+                             f"camera {self.camera.spec.direction}; {mode}")
         self._enter(Phase.CONNECT, f"waiting for a heartbeat from system {self.link.target_system}")
         interrupts = 0
         while self.phase not in TERMINAL:
@@ -394,7 +402,7 @@ class Runtime:
 
     def _on_heartbeat(self, s) -> None:
         self._woke = True
-        prev = getattr(self, "_hb_prev", None)
+        prev = self._hb_prev
         cur = (s.armed, s.mode)
         if prev != cur:
             self._event("heartbeat", f"{'armed' if s.armed else 'disarmed'}, {mode_name(s.mode)}")
@@ -486,7 +494,8 @@ class Runtime:
             c = self.link.counters
             hint = ""
             if c.unsigned_refused:
-                hint = f"; {c.unsigned_refused} unsigned/badly signed messages refused (is the autopilot signing with this key?)"
+                hint = (f"; {c.unsigned_refused} unsigned/badly signed messages refused "
+                        "(is the autopilot signing with this key?)")
             elif c.other_system:
                 hint = f"; {c.other_system} messages from other system ids ignored (wrong --target-system?)"
             elif c.bad_data:
@@ -554,7 +563,8 @@ class Runtime:
         why = self._sensor_problem()
         if why is not None:
             self._enter(Phase.HEALTH, why)
-        elif self._phase_sends >= self.cfg.prime_setpoints and (self.cfg.lockstep or self._elapsed_s() >= self.cfg.prime_s):
+        elif self._phase_sends >= self.cfg.prime_setpoints and \
+                (self.cfg.lockstep or self._elapsed_s() >= self.cfg.prime_s):
             self._acks.pop(CMD_ARM, None)
             self.link.arm(True)
             self._arm_sent = True
@@ -631,7 +641,9 @@ class Runtime:
             self._event("handback", f"the autopilot left OFFBOARD ({mode_name(s.mode)}): it has control")
             self._enter(Phase.WAIT_END, "the autopilot took over")
             return None
-        flown_s = flight_s if self.imu is None or self._flight_t0_us is None else (self.imu.t_us - self._flight_t0_us) / 1e6
+        flown_s = flight_s
+        if self.imu is not None and self._flight_t0_us is not None:
+            flown_s = (self.imu.t_us - self._flight_t0_us) / 1e6
         if flown_s > self.cfg.max_flight_s:  # autopilot time: the same limit in lockstep
             return self._enter_failsafe(None, f"flight time limit {self.cfg.max_flight_s:g} s")
         if self.cfg.lockstep and not t.woke_on_imu and self._flight_ticks > 0:
@@ -659,7 +671,8 @@ class Runtime:
             command = np.asarray(command, dtype=np.float64).reshape(-1)[:4]
             if action.shape != (4,) or command.shape != (4,) or not (np.all(np.isfinite(action))
                                                                     and np.all(np.isfinite(command))):
-                raise ValueError(f"non-finite or mis-shaped output: action {action.tolist()}, command {command.tolist()}")
+                raise ValueError(f"non-finite or mis-shaped output: action {action.tolist()}, "
+                                 f"command {command.tolist()}")
         except Exception as exc:  # any inference failure is a fault, handled by the failsafe
             t.t_inf_ns = time.monotonic_ns()
             return self._enter_failsafe(Fault.INFERENCE, f"policy failed: {type(exc).__name__}: {exc}")

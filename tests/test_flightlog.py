@@ -70,7 +70,8 @@ def test_load_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such flight log"):
         load_log(tmp_path / "nothing")
     np.savez(tmp_path / "other.npz", a=np.zeros(3))
-    with pytest.raises(ValueError, match=r"not a gaprt flight log \(missing \['columns', 'events', 'meta', 'table'\]\)"):
+    with pytest.raises(ValueError,
+                       match=r"not a gaprt flight log \(missing \['columns', 'events', 'meta', 'table'\]\)"):
         load_log(tmp_path / "other.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="cannot read as a flight log"):

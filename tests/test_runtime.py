@@ -24,7 +24,6 @@ pytest.importorskip("numba")
 from gaprt.contract import COMMAND_HIGH, COMMAND_LOW, HOVER_ACTION  # noqa: E402
 from gaprt.flightlog import COL  # noqa: E402
 from gaprt.runtime import FlyConfig, Phase, Runtime, load_policy, open_io  # noqa: E402
-from gaprt.safety import SafetyConfig  # noqa: E402
 from sim_bridge.autopilot import Autopilot, AutopilotConfig, AutopilotServer, Px4Mode  # noqa: E402
 from sim_bridge.env import EnvConfig, GapVecEnv  # noqa: E402
 

@@ -2,6 +2,7 @@
 
 The graph holds the observation normalisation and the action mapping; outputs are
 ``action`` (normalised, [-1, 1]) and ``command`` (thrust-to-weight, body rates rad/s).
+The pixel student also takes ``h_in`` and returns ``h_out`` (its GRU state).
 """
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gaprt.contract import N_GAP_POINTS, ONNX_METADATA_KEY, PROPRIO_DIM, ModelMetadata
+from gaprt.contract import IMAGE_SHAPE, N_GAP_POINTS, ONNX_METADATA_KEY, PROPRIO_DIM, ModelMetadata
 
 from .networks import DeterministicPointPolicy, PointPolicy
 
@@ -46,8 +47,62 @@ def torch_point_reference(actor: PointPolicy, pts: np.ndarray, pro: np.ndarray) 
     return a.numpy(), c.numpy()
 
 
+def export_pixel_policy(student, out: str | Path, training: dict) -> Path:
+    """Write ``out`` (.onnx) from a :class:`training.student.PixelPolicy`.
+
+    Inputs ``image [B, 2, 128, 128]`` (depth m, mask), ``proprio [B, 12]``, ``h_in [1, B, H]``;
+    outputs ``action`` (normalised), ``command`` (physical) and ``h_out`` (the GRU state to
+    feed back as the next ``h_in``; zeros at an episode start). Depth scaling, proprio
+    normalisation and the action mapping are inside the graph; the metadata carries the
+    camera model and the recurrent-state names (``ModelMetadata.for_kind("pixel")``).
+    """
+    import copy
+
+    import onnx
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model = copy.deepcopy(student).cpu().eval()
+    img = torch.zeros(1, *IMAGE_SHAPE)
+    pro = torch.zeros(1, PROPRIO_DIM)
+    h = torch.zeros(1, 1, model.hidden)
+    torch.onnx.export(model, (img, pro, h), str(out), input_names=["image", "proprio", "h_in"],
+                      output_names=["action", "command", "h_out"],
+                      dynamic_axes={"image": {0: "batch"}, "proprio": {0: "batch"}, "h_in": {1: "batch"},
+                                    "action": {0: "batch"}, "command": {0: "batch"}, "h_out": {1: "batch"}},
+                      opset_version=17, dynamo=False)
+    m = onnx.load(str(out))
+    meta = ModelMetadata.for_kind("pixel", hidden=model.hidden, training=training)
+    entry = m.metadata_props.add()
+    entry.key, entry.value = ONNX_METADATA_KEY, meta.to_json()
+    onnx.checker.check_model(m)
+    onnx.save(m, str(out))
+    return out
+
+
+def torch_pixel_reference(student, image: np.ndarray, proprio: np.ndarray, h: np.ndarray):
+    """The torch student's (action, command, h_out) for one step, to compare with the ONNX graph."""
+    with torch.no_grad():
+        a, c, h_out = student.eval()(torch.from_numpy(image), torch.from_numpy(proprio), torch.from_numpy(h))
+    return a.numpy(), c.numpy(), h_out.numpy()
+
+
+def is_distill_run(run_dir: str | Path) -> bool:
+    """True when ``run_dir/checkpoint.pt`` is a distillation (pixel student) checkpoint."""
+    path = Path(run_dir) / "checkpoint.pt"
+    if not path.exists():
+        return False
+    return "student" in torch.load(path, weights_only=False, map_location="cpu")
+
+
 def export_run(run_dir: str | Path, out: str | Path) -> Path:
-    """Export the teacher of ``run_dir`` (its checkpoint.pt) to ``out``."""
+    """Export the policy of ``run_dir`` (its checkpoint.pt) to ``out``: the PPO teacher
+    (point policy), or the pixel student of a distillation run (``gaprt-train distill``)."""
+    if is_distill_run(run_dir):
+        from .distill import load_student, training_metadata
+
+        student, ck = load_student(run_dir)
+        return export_pixel_policy(student, out, training_metadata(ck, run_dir))
     from .ppo import load_actor
 
     actor, ck = load_actor(run_dir)

@@ -99,6 +99,14 @@ def make_networks(args: PPOArgs, n_geometries: int):
     return actor, critic
 
 
+def _rate(outcome: np.ndarray, from_bank: np.ndarray | None, bank: bool) -> float:
+    """Success rate of the episodes that started from the informed-reset bank (or not)."""
+    if from_bank is None:
+        return float("nan")
+    m = from_bank == bank
+    return float(np.mean(outcome[m] == SUCCESS)) if m.any() else float("nan")
+
+
 def save_checkpoint(path: Path, actor, critic, opt, args: PPOArgs, iteration: int, global_step: int,
                     wall_s: float) -> None:
     tmp = path.with_suffix(".tmp")
@@ -146,11 +154,14 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
 
     csv_path = out / "progress.csv"
     fields = ["iteration", "global_step", "wall_s", "env_steps_per_s", "episodes", "success_rate",
-              "collision_rate", "timeout_rate", "normalized_return", "return", "ep_length", "from_bank_frac",
+              "collision_rate", "timeout_rate", "normalized_return", "return", "ep_length", "from_bank_frac", "success_rate_bank", "success_rate_random",
               "lr", "approx_kl", "clip_frac", "value_loss", "policy_loss", "std", "rollout_s", "update_s"]
     new_file = not csv_path.exists()
+    if not new_file:  # a run resumed by a newer version keeps the columns its file started with
+        with open(csv_path, newline="") as f:
+            fields = next(csv.reader(f), fields)
     csv_f = open(csv_path, "a", newline="")
-    writer = csv.DictWriter(csv_f, fieldnames=fields)
+    writer = csv.DictWriter(csv_f, fieldnames=fields, extrasaction="ignore")
     if new_file:
         writer.writeheader()
 
@@ -263,6 +274,8 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
             "return": float(np.mean(np.concatenate(ep_ret))) if n_ep else float("nan"),
             "ep_length": float(np.mean(np.concatenate(ep_len))) if n_ep else float("nan"),
             "from_bank_frac": float(np.mean(np.concatenate(ep_bank))) if n_ep else float("nan"),
+            "success_rate_bank": _rate(outc, np.concatenate(ep_bank) if n_ep else None, True),
+            "success_rate_random": _rate(outc, np.concatenate(ep_bank) if n_ep else None, False),
             "lr": lr, "approx_kl": float(np.mean(kls)), "clip_frac": float(np.mean(clips)),
             "value_loss": float(np.mean(vls)), "policy_loss": float(np.mean(pls)),
             "std": float(torch.exp(actor.log_std.detach()).mean()),
@@ -273,7 +286,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         last = row
         if progress:
             log(f"it {it + 1}/{args.iterations} steps {global_step:,} | {row['env_steps_per_s']:,} steps/s | "
-                f"SR {row['success_rate']:.3f} coll {row['collision_rate']:.3f} ret {row['normalized_return']:.3f} "
+                f"SR {row['success_rate']:.3f} (IR {row['success_rate_bank']:.3f}) coll {row['collision_rate']:.3f} ret {row['normalized_return']:.3f} "
                 f"len {row['ep_length']:.0f} | kl {row['approx_kl']:.4f} std {row['std']:.3f} vloss {row['value_loss']:.3f} "
                 f"| rollout {row['rollout_s']}s update {row['update_s']}s")
         if (it + 1) % args.checkpoint_every == 0 or it + 1 == args.iterations:

@@ -1,0 +1,718 @@
+"""Online distillation of the point teacher into the pixel student: behaviour cloning, then
+DAgger (paper, Sec. "Online Distillation via Supervised Learning"). Reads top to bottom
+(CleanRL style): arguments -> envs + teachers -> chunk buffer -> collection -> training ->
+loop (log / checkpoint / resume) -> CLI.
+
+* The teacher is an exported ONNX point policy run through :class:`gaprt.policy.OnnxPolicy`
+  (the runtime's inference code) on ``obs["gap_points"]`` / ``obs["proprio"]``; the very
+  same env steps give the student its ``obs["image"]`` / ``obs["proprio"]``
+  (``GapVecEnv(pixels=True)``). A unified student (``teacher2`` / ``gaps2``) runs half the
+  envs on each gap set, each half labelled by its own teacher.
+* Iteration 0 is behaviour cloning: the teacher drives every env (beta = 1), the states
+  are recorded with the teacher's action as the label, and the student is pre-trained.
+  Iterations 1..D are DAgger: at each episode start, per env, the teacher drives with
+  probability beta (``beta0 * beta_decay ** (i - 1)``, floored at ``beta_min``), else the
+  student drives; the teacher labels every visited state; the data are aggregated into
+  the buffer (capacity-capped, the oldest chunks are dropped) and the student is retrained
+  on the whole buffer.
+* Loss: MSE between the student's squashed (normalised, [-1, 1]) action and the
+  teacher's normalised action. Not on pre-squash values: the teacher's saturated actions
+  have no finite atanh, and the normalised action is what reaches the vehicle.
+* Truncated BPTT over chunks of ``chunk_len`` consecutive steps of one env. The chunks tile
+  each env's step stream, episode boundaries included: each chunk stores the student's
+  GRU state at its first step as it was computed during collection (R2D2's "stored
+  state"; zero at an episode start) and per-step episode-start flags; training zeroes the
+  state before each flagged step, so no gradient or memory crosses an episode boundary.
+  Steps never written (a reserved chunk that collection did not fill) are masked out.
+* Images are stored compactly (depth uint16 mm + mask uint8 = 48 KiB per sample) and
+  converted to float per batch.
+* The proprioception normalisation (a buffer of the student) is updated with each
+  iteration's new data before that iteration's training.
+* Checkpoint (``out/checkpoint.pt``, after every iteration): the student (with its norm
+  statistics), the optimizer, the iteration, counters and the arguments. The buffer is
+  NOT checkpointed (at 48 KiB a sample it is GBs); on resume it is refilled by one
+  collection pass (``refill_steps``, teacher-labelled, driven with the resumed iteration's
+  beta) before the interrupted iteration runs again.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gaprt.contract import ACTION_DIM, CAMERA, HOVER_ACTION, IMAGE_SHAPE, PROPRIO_DIM
+from sim_bridge.env import COLLISION, SUCCESS, TIMEOUT, EnvConfig, GapVecEnv, NoiseConfig
+from sim_bridge.rewards import RewardConfig
+
+from .student import PixelPolicy, chunk_loss
+
+
+# --- arguments -------------------------------------------------------------------------------
+@dataclass
+class DistillArgs:
+    teacher: str = "models/point_hard.onnx"
+    """teacher: exported ONNX point policy (gaprt-train export of a PPO run)"""
+    gaps: str = "hard"
+    """gap set the teacher flies: shipped name or TOML file"""
+    teacher2: str | None = None
+    """second teacher for a unified student (None: one teacher)"""
+    gaps2: str | None = None
+    """gap set of the second teacher (half of the envs)"""
+    num_envs: int = 64
+    """parallel envs (split in halves with teacher2)"""
+    chunk_len: int = 32
+    """L: steps per training chunk (truncated BPTT length)"""
+    bc_steps: int = 32_768
+    """env steps (samples) the teacher drives for behaviour cloning (iteration 0)"""
+    bc_epochs: int = 4
+    """epochs over the buffer in the behaviour-cloning iteration"""
+    dagger_iterations: int = 20
+    """DAgger iterations after behaviour cloning"""
+    steps_per_iter: int = 16_384
+    """env steps (samples) collected per DAgger iteration"""
+    capacity: int = 65_536
+    """buffer capacity in samples (48 KiB each); the oldest chunks are dropped"""
+    epochs: int = 2
+    """epochs over the buffer per DAgger iteration"""
+    batch: int = 16
+    """chunks per gradient step (batch * chunk_len samples)"""
+    lr: float = 5e-4
+    max_grad_norm: float = 1.0
+    beta0: float = 0.5
+    """probability that the teacher drives an episode in the first DAgger iteration"""
+    beta_decay: float = 0.5
+    """beta is multiplied by this every DAgger iteration"""
+    beta_min: float = 0.0
+    refill_steps: int | None = None
+    """samples collected to refill the buffer on resume (None: bc_steps)"""
+    max_episode_steps: int = 250
+    noise: dict = field(default_factory=dict)
+    """sensor noise (sim_bridge.env.NoiseConfig fields), e.g. {"depth_m": 0.02, "latency_steps": [0, 2]}"""
+    awareness: bool | None = None
+    """reward config of the envs (only the logged raw return depends on it; the normalised
+    return does not). None: the teacher's own setting, from its metadata"""
+    hidden: int = 128
+    """GRU hidden size"""
+    channels: tuple[int, ...] = (16, 32, 64, 64)
+    feature_dim: int = 128
+    head: tuple[int, ...] = (128,)
+    seed: int = 0
+    out: str = "runs/student"
+    torch_threads: int = 2
+    teacher_threads: int = 1
+
+    @property
+    def iterations(self) -> int:
+        """Total iterations: behaviour cloning (iteration 0) plus DAgger."""
+        return 1 + self.dagger_iterations
+
+    def beta(self, iteration: int) -> float:
+        """Probability that the teacher drives an episode started in ``iteration`` (0 = BC)."""
+        if iteration == 0:
+            return 1.0
+        return max(self.beta_min, self.beta0 * self.beta_decay ** (iteration - 1))
+
+    def steps_per_env(self, samples: int) -> int:
+        """Steps per env for a collection of at least ``samples``: a multiple of ``chunk_len``."""
+        L = self.chunk_len
+        return max(1, math.ceil(samples / (self.num_envs * L))) * L
+
+
+def gap_label(gaps: str) -> str:
+    return Path(gaps).stem if gaps.endswith(".toml") else gaps
+
+
+# --- envs and teachers ------------------------------------------------------------------------
+@dataclass
+class Group:
+    """Envs on one gap set, labelled by one teacher."""
+
+    label: str
+    env: GapVecEnv
+    teacher: object  # gaprt.policy.OnnxPolicy (point)
+    sl: slice  # this group's rows in the concatenated batch
+
+
+def load_teacher(path: str, threads: int = 1):
+    """The teacher: an ONNX *point* policy through the runtime's OnnxPolicy."""
+    from gaprt.policy import OnnxPolicy
+
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"{path}: no such teacher model (export a PPO run with `gaprt-train export`)")
+    pol = OnnxPolicy(path, threads=threads)
+    if pol.kind != "point":
+        raise ValueError(f"{path}: the teacher must be a point policy, this one is {pol.kind!r}")
+    return pol
+
+
+def make_groups(args: DistillArgs) -> list[Group]:
+    if (args.teacher2 is None) != (args.gaps2 is None):
+        raise ValueError("--teacher2 and --gaps2 go together")
+    specs = [(args.teacher, args.gaps)] + ([(args.teacher2, args.gaps2)] if args.teacher2 else [])
+    if args.num_envs < len(specs):
+        raise ValueError(f"num_envs {args.num_envs} < {len(specs)} teachers")
+    teachers = [load_teacher(t, args.teacher_threads) for t, _ in specs]  # fail before building envs
+    aware = args.awareness
+    if aware is None:
+        aware = bool(teachers[0].meta.get("training", {}).get("awareness_reward", True))
+    cfg = EnvConfig(max_episode_steps=args.max_episode_steps, reward=RewardConfig(awareness=aware),
+                    noise=_noise_config(args.noise), informed_reset_prob=0.0)
+    sizes = [args.num_envs // len(specs)] * len(specs)
+    sizes[0] += args.num_envs - sum(sizes)
+    groups, start = [], 0
+    for (_, gaps), teacher, n in zip(specs, teachers, sizes):
+        env = GapVecEnv(n, gaps, config=cfg, pixels=True)
+        groups.append(Group(gap_label(gaps), env, teacher, slice(start, start + n)))
+        start += n
+    if len(groups) == 2 and groups[0].label == groups[1].label:
+        groups[1].label += "_2"
+    return groups
+
+
+def _noise_config(noise: dict) -> NoiseConfig:
+    kw = dict(noise or {})
+    if "latency_steps" in kw:
+        kw["latency_steps"] = tuple(int(x) for x in kw["latency_steps"])
+    known = {f.name for f in fields(NoiseConfig)}
+    bad = sorted(set(kw) - known)
+    if bad:
+        raise ValueError(f"unknown noise setting(s) {bad}; known: {sorted(known)}")
+    return NoiseConfig(**kw)
+
+
+# --- the chunk buffer -------------------------------------------------------------------------
+class ChunkBuffer:
+    """Ring buffer of training chunks (``chunk_len`` consecutive steps of one env).
+
+    Per chunk: depth [L, H, W] uint16 (mm), mask [L, H, W] uint8, proprio [L, 12], label
+    [L, 4] (the teacher's normalised action), start [L] (episode starts: the GRU state is
+    zeroed before that step), valid [L] (written steps), h0 [hidden] (the student's GRU
+    state at the chunk's first step, as computed during collection). When full, new chunks
+    overwrite the oldest."""
+
+    def __init__(self, capacity_samples: int, chunk_len: int, hidden: int):
+        self.L = int(chunk_len)
+        self.capacity = max(1, int(capacity_samples) // self.L)  # chunks
+        C, L = self.capacity, self.L
+        _, H, W = IMAGE_SHAPE
+        self.depth = np.zeros((C, L, H, W), np.uint16)  # zeros: pages are only touched when written
+        self.mask = np.zeros((C, L, H, W), np.uint8)
+        self.proprio = np.zeros((C, L, PROPRIO_DIM), np.float32)
+        self.label = np.zeros((C, L, ACTION_DIM), np.float32)
+        self.start = np.zeros((C, L), bool)
+        self.valid = np.zeros((C, L), bool)
+        self.h0 = np.zeros((C, hidden), np.float32)
+        self.ptr = 0  # next chunk to write
+        self.size = 0  # chunks held
+        self.added = 0  # chunks ever reserved
+
+    @property
+    def samples(self) -> int:
+        return int(self.valid[:self.size].sum())
+
+    @staticmethod
+    def bytes_per_sample() -> int:
+        _, H, W = IMAGE_SHAPE
+        return H * W * (2 + 1) + 4 * (PROPRIO_DIM + ACTION_DIM) + 2
+
+    def check_fits(self, n: int) -> None:
+        if n > self.capacity:
+            raise ValueError(f"one collection needs {n} chunks of {self.L} steps, the buffer holds "
+                             f"{self.capacity}: raise the capacity to >= {n * self.L} samples")
+
+    def reserve(self, n: int) -> np.ndarray:
+        """Claim the next ``n`` chunks (dropping the oldest when full); they start empty."""
+        self.check_fits(n)
+        slots = (self.ptr + np.arange(n)) % self.capacity
+        self.ptr = int((self.ptr + n) % self.capacity)
+        self.size = min(self.size + n, self.capacity)
+        self.added += n
+        self.valid[slots] = False
+        self.start[slots] = False
+        self.h0[slots] = 0.0
+        return slots
+
+    def write(self, slots: np.ndarray, j: int, image: np.ndarray, proprio: np.ndarray, label: np.ndarray,
+              start: np.ndarray) -> None:
+        """Write step ``j`` of the chunks ``slots`` (one per env): image [n, 2, H, W] float (depth m)."""
+        self.depth[slots, j] = np.rint(image[:, 0] * (1.0 / CAMERA.depth_scale_m)).astype(np.uint16)
+        self.mask[slots, j] = image[:, 1] > 0.5
+        self.proprio[slots, j] = proprio
+        self.label[slots, j] = label
+        self.start[slots, j] = start
+        self.valid[slots, j] = True
+
+    def add(self, image, proprio, label, start, valid=None, h0=None) -> np.ndarray:
+        """Append whole chunks: image [n, L, 2, H, W], proprio [n, L, 12], label [n, L, 4],
+        start [n, L] (and optional valid [n, L], h0 [n, hidden]). Returns their slots."""
+        n = len(image)
+        slots = self.reserve(n)
+        for j in range(self.L):
+            self.write(slots, j, image[:, j], proprio[:, j], label[:, j], start[:, j])
+        if valid is not None:
+            self.valid[slots] = valid
+        if h0 is not None:
+            self.h0[slots] = h0
+        return slots
+
+    def get(self, idx: np.ndarray) -> dict:
+        """Torch tensors of the chunks ``idx``: image [B, L, 2, H, W] float32 (depth m, mask),
+        proprio, label, start, valid, h0 [1, B, hidden]."""
+        idx = np.sort(np.asarray(idx))  # sequential reads
+        d, m = self.depth[idx], self.mask[idx]
+        image = torch.empty((len(idx), self.L, *IMAGE_SHAPE), dtype=torch.float32)
+        torch.mul(torch.from_numpy(d.astype(np.float32)), CAMERA.depth_scale_m, out=image[:, :, 0])
+        image[:, :, 1] = torch.from_numpy(m)
+        return {"image": image, "proprio": torch.from_numpy(self.proprio[idx]),
+                "label": torch.from_numpy(self.label[idx]), "start": torch.from_numpy(self.start[idx]),
+                "valid": torch.from_numpy(self.valid[idx]), "h0": torch.from_numpy(self.h0[idx]).unsqueeze(0)}
+
+    def held(self) -> np.ndarray:
+        """Indices of the chunks that hold at least one sample."""
+        return np.flatnonzero(self.valid[:self.size].any(axis=1))
+
+
+# --- collection -------------------------------------------------------------------------------
+class Collector:
+    """Steps the envs with the teacher / student mixture, labels every state with the teacher,
+    and writes chunks into the buffer. The student's GRU state and who drives each env
+    persist across calls (the envs keep running between iterations)."""
+
+    def __init__(self, groups: list[Group], hidden: int, rng: np.random.Generator):
+        self.groups = groups
+        self.N = sum(g.env.num_envs for g in groups)
+        self.rng = rng
+        self.h = torch.zeros(1, self.N, hidden)
+        self.start = np.ones(self.N, bool)  # the next step is the first of an episode
+        self.student_drives = np.zeros(self.N, bool)
+        self.group_of = np.concatenate([np.full(g.env.num_envs, i) for i, g in enumerate(groups)])
+        self.render = [0.0, 0]  # seconds, frames
+        for g in groups:
+            self._time_render(g.env)
+        self.obs = None
+
+    def _time_render(self, env: GapVecEnv) -> None:
+        orig, acc = env.render, self.render
+
+        def timed(idx=None):
+            t = time.perf_counter()
+            img = orig(idx)
+            acc[0] += time.perf_counter() - t
+            acc[1] += len(img)
+            return img
+
+        env.render = timed  # the env calls self.render(...) for its observations
+
+    def reset(self, seed: int, beta: float) -> None:
+        self.obs = [g.env.reset(seed=seed + 7919 * i)[0] for i, g in enumerate(self.groups)]
+        self.start[:] = True
+        self.h.zero_()
+        self.student_drives[:] = self.rng.random(self.N) >= beta
+
+    def _cat(self, key: str) -> np.ndarray:
+        return self.obs[0][key] if len(self.obs) == 1 else np.concatenate([o[key] for o in self.obs])
+
+    @torch.no_grad()
+    def collect(self, student: PixelPolicy, buffer: ChunkBuffer, steps_per_env: int, beta: float) -> dict:
+        """Run ``steps_per_env`` (a multiple of ``buffer.L``) steps of every env, drivers drawn with
+        probability ``beta`` of the teacher at each episode start. Returns statistics."""
+        L, N = buffer.L, self.N
+        if steps_per_env % L:
+            raise ValueError(f"steps_per_env {steps_per_env} is not a multiple of chunk_len {L}")
+        if self.obs is None:
+            raise RuntimeError("Collector.reset() first")
+        student.eval()
+        slots = buffer.reserve(N * steps_per_env // L).reshape(-1, N)  # [chunks per env, N]
+        ep = {"outcome": [], "nret": [], "student": [], "group": []}
+        se_all = se_student = 0.0
+        n_student = 0
+        t_teacher = t_student = 0.0
+        render0 = tuple(self.render)
+        t0 = time.perf_counter()
+        for t in range(steps_per_env):
+            k, j = divmod(t, L)
+            if self.start.any():
+                self.h[:, torch.from_numpy(self.start)] = 0.0
+            if j == 0:
+                buffer.h0[slots[k]] = self.h[0].numpy()
+            image, proprio = self._cat("image"), self._cat("proprio")
+            ts = time.perf_counter()
+            a_s, _, h_next = student.step(torch.from_numpy(image), torch.from_numpy(proprio), self.h)
+            a_s = a_s.numpy()
+            tt = time.perf_counter()
+            a_t = np.concatenate([g.teacher({"gap_points": o["gap_points"], "proprio": o["proprio"]})[0]
+                                  for g, o in zip(self.groups, self.obs)])
+            t_teacher += time.perf_counter() - tt
+            t_student += tt - ts
+            buffer.write(slots[k], j, image, proprio, a_t, self.start)
+            se = ((a_s - a_t) ** 2).mean(axis=1)
+            se_all += float(se.sum())
+            se_student += float(se[self.student_drives].sum())
+            n_student += int(self.student_drives.sum())
+            act = np.where(self.student_drives[:, None], a_s, a_t)
+            done = np.zeros(N, bool)
+            for i, g in enumerate(self.groups):
+                obs, _, term, trunc, info = g.env.step(act[g.sl])
+                self.obs[i] = obs
+                d = term | trunc
+                done[g.sl] = d
+                if d.any():
+                    e = info["episode"]
+                    ep["outcome"].append(e["outcome"][d])
+                    ep["nret"].append(e["normalized_return"][d])
+                    ep["student"].append(self.student_drives[g.sl][d])
+                    ep["group"].append(np.full(int(d.sum()), i))
+            self.h = h_next
+            self.start = done
+            if done.any():  # the next episode's driver
+                self.student_drives[done] = self.rng.random(int(done.sum())) >= beta
+        wall = time.perf_counter() - t0
+        cat = lambda k, dt: np.concatenate(ep[k]) if ep[k] else np.zeros(0, dt)  # noqa: E731
+        frames = self.render[1] - render0[1]
+        return {"outcome": cat("outcome", np.int64), "nret": cat("nret", float), "student": cat("student", bool),
+                "group": cat("group", np.int64), "samples": N * steps_per_env, "wall_s": wall,
+                "label_mse": se_all / (N * steps_per_env),
+                "label_mse_student": se_student / n_student if n_student else float("nan"),
+                "render_s": self.render[0] - render0[0], "frames": frames,
+                "teacher_s": t_teacher, "student_s": t_student, "slots": slots.reshape(-1)}
+
+
+# --- training ---------------------------------------------------------------------------------
+def train_on_buffer(student: PixelPolicy, opt: torch.optim.Optimizer, buffer: ChunkBuffer, epochs: int,
+                    batch: int, rng: np.random.Generator, max_grad_norm: float = 1.0) -> dict:
+    """``epochs`` passes over the buffer's chunks in random batches of ``batch`` chunks."""
+    student.train()
+    held = buffer.held()
+    losses, samples = [], 0
+    t0 = time.perf_counter()
+    for _ in range(epochs):
+        perm = rng.permutation(held)
+        losses = []
+        for i in range(0, len(perm), batch):
+            b = buffer.get(perm[i:i + batch])
+            loss = chunk_loss(student, b["image"], b["proprio"], b["label"], b["start"], b["valid"], b["h0"])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(student.parameters(), max_grad_norm)
+            opt.step()
+            losses.append(loss.item())
+            samples += int(b["valid"].sum())
+    wall = time.perf_counter() - t0
+    student.eval()
+    return {"loss": float(np.mean(losses)) if losses else float("nan"), "samples": samples, "wall_s": wall,
+            "samples_per_s": samples / max(wall, 1e-9)}
+
+
+@torch.no_grad()
+def buffer_loss(student: PixelPolicy, buffer: ChunkBuffer, batch: int = 16) -> float:
+    """Label loss over the whole buffer (sample-weighted), without training."""
+    student.eval()
+    held = buffer.held()
+    tot, n = 0.0, 0
+    for i in range(0, len(held), batch):
+        b = buffer.get(held[i:i + batch])
+        v = int(b["valid"].sum())
+        tot += chunk_loss(student, b["image"], b["proprio"], b["label"], b["start"], b["valid"], b["h0"]).item() * v
+        n += v
+    return tot / max(n, 1)
+
+
+# --- checkpoints ------------------------------------------------------------------------------
+def make_student(args: DistillArgs | dict) -> PixelPolicy:
+    a = asdict(args) if isinstance(args, DistillArgs) else args
+    return PixelPolicy(a["hidden"], tuple(a["channels"]), a["feature_dim"], tuple(a["head"]),
+                       init_action=torch.tensor(HOVER_ACTION, dtype=torch.float32))
+
+
+def save_checkpoint(path: Path, student, opt, args: DistillArgs, iteration: int, counters: dict,
+                    teachers: list[dict]) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save({"student": student.state_dict(), "opt": opt.state_dict(), "args": asdict(args),
+                "iteration": iteration, "teachers": teachers, **counters}, tmp)
+    os.replace(tmp, path)  # never leave a half-written checkpoint
+
+
+def load_student(run_dir: str | Path) -> tuple[PixelPolicy, dict]:
+    """The student of a distillation run's checkpoint, with the checkpoint."""
+    ck = torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False, map_location="cpu")
+    student = make_student(ck["args"])
+    student.load_state_dict(ck["student"])
+    student.eval()
+    return student, ck
+
+
+def training_metadata(ck: dict, run_dir: str | Path) -> dict:
+    """The ``training`` entry of the exported model's metadata."""
+    a = ck["args"]
+    return {"algorithm": "online distillation: behaviour cloning + DAgger (teacher-labelled)",
+            "teachers": ck.get("teachers", []),
+            "gaps": [a["gaps"]] + ([a["gaps2"]] if a.get("gaps2") else []),
+            "iterations": int(ck["iteration"]), "env_steps": int(ck["env_steps"]),
+            "samples_trained": int(ck["samples_trained"]), "wall_s": round(float(ck["wall_s"]), 1),
+            "seed": a["seed"], "noise": a.get("noise", {}), "run": str(run_dir),
+            "args": json.loads(json.dumps(a, default=str))}
+
+
+def _teacher_info(groups: list[Group]) -> list[dict]:
+    out = []
+    for g in groups:
+        tr = g.teacher.meta.get("training", {})
+        out.append({"path": g.teacher.path, "gaps": g.label, "awareness_reward": tr.get("awareness_reward"),
+                    "algorithm": tr.get("algorithm"), "env_steps": tr.get("env_steps")})
+    return out
+
+
+# --- the loop ---------------------------------------------------------------------------------
+def _rate(outc: np.ndarray, code: int) -> float:
+    return float(np.mean(outc == code)) if len(outc) else float("nan")
+
+
+def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
+    """Run (or resume) distillation. Writes ``out/checkpoint.pt``, ``out/progress.csv``, ``out/args.json``."""
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(args.torch_threads)
+    torch.manual_seed(args.seed)
+    groups = make_groups(args)
+    N, L = args.num_envs, args.chunk_len
+    bc_T, it_T = args.steps_per_env(args.bc_steps), args.steps_per_env(args.steps_per_iter)
+    buffer = ChunkBuffer(args.capacity, L, args.hidden)
+    buffer.check_fits(N * max(bc_T, it_T) // L)  # fail now if one collection does not fit
+
+    student = make_student(args)
+    opt = torch.optim.Adam(student.parameters(), lr=args.lr)
+    ckpt_path = out / "checkpoint.pt"
+    start_iter = 0
+    counters = {"env_steps": 0, "samples_trained": 0, "wall_s": 0.0}
+    if ckpt_path.exists():
+        ck = torch.load(ckpt_path, weights_only=False, map_location="cpu")
+        if "student" not in ck:
+            raise ValueError(f"{ckpt_path} is not a distillation checkpoint")
+        student.load_state_dict(ck["student"])
+        opt.load_state_dict(ck["opt"])
+        start_iter = int(ck["iteration"])
+        counters = {k: ck[k] for k in counters}
+        log(f"resumed from {ckpt_path} at iteration {start_iter} ({counters['env_steps']:,} env steps)")
+    (out / "args.json").write_text(json.dumps(asdict(args), indent=2))
+    teachers = _teacher_info(groups)
+
+    rng = np.random.default_rng([args.seed, start_iter])
+    collector = Collector(groups, args.hidden, rng)
+    collector.reset(args.seed + 1000 * start_iter, args.beta(start_iter))
+
+    csv_path = out / "progress.csv"
+    fields_ = ["iteration", "phase", "beta", "env_steps", "buffer_samples", "wall_s", "env_steps_per_s",
+               "render_fps", "train_samples_per_s", "episodes", "success_rate", "collision_rate", "timeout_rate",
+               "normalized_return", "teacher_episodes", "teacher_success_rate", "teacher_normalized_return",
+               "label_mse", "label_mse_student", "train_loss", "collect_s", "render_s", "student_s", "teacher_s",
+               "train_s"]
+    if len(groups) > 1:
+        fields_ += [f"success_rate_{g.label}" for g in groups] + [f"normalized_return_{g.label}" for g in groups]
+    new_file = not csv_path.exists()
+    csv_f = open(csv_path, "a", newline="")
+    writer = csv.DictWriter(csv_f, fieldnames=fields_)
+    if new_file:
+        writer.writeheader()
+
+    t_start = time.perf_counter()
+    wall_prev = float(counters["wall_s"])
+    last: dict = {}
+    totals = {"frames": 0, "render_s": 0.0, "samples": 0, "train_s": 0.0, "steps": 0, "collect_s": 0.0}
+    if start_iter and start_iter < args.iterations:
+        refill = args.refill_steps if args.refill_steps is not None else args.bc_steps
+        T = min(args.steps_per_env(refill), (buffer.capacity // N) * L)
+        if T > 0:
+            st = collector.collect(student, buffer, T, args.beta(start_iter))
+            counters["env_steps"] += st["samples"]
+            student.update_norms(torch.from_numpy(buffer.proprio[st["slots"]]))
+            log(f"refilled the buffer with {st['samples']:,} samples in {st['wall_s']:.1f} s "
+                f"(the buffer is not checkpointed)")
+    for it in range(start_iter, args.iterations):
+        beta = args.beta(it)
+        phase = "bc" if it == 0 else "dagger"
+        # ---- collect: drive (teacher with probability beta, else the student), label with the teacher ----
+        st = collector.collect(student, buffer, bc_T if it == 0 else it_T, beta)
+        counters["env_steps"] += st["samples"]
+        student.update_norms(torch.from_numpy(buffer.proprio[st["slots"]]))
+        # ---- train on the aggregated buffer ----
+        tr = train_on_buffer(student, opt, buffer, args.bc_epochs if it == 0 else args.epochs, args.batch, rng,
+                             args.max_grad_norm)
+        counters["samples_trained"] += tr["samples"]
+        wall = wall_prev + time.perf_counter() - t_start
+        counters["wall_s"] = wall
+        for k, v in (("frames", st["frames"]), ("render_s", st["render_s"]), ("samples", tr["samples"]),
+                     ("train_s", tr["wall_s"]), ("steps", st["samples"]), ("collect_s", st["wall_s"])):
+            totals[k] += v
+        # ---- log ----
+        s, te = st["student"], ~st["student"]
+        outc, nret = st["outcome"], st["nret"]
+        row = {"iteration": it + 1, "phase": phase, "beta": round(beta, 4), "env_steps": counters["env_steps"],
+               "buffer_samples": buffer.samples, "wall_s": round(wall, 1),
+               "env_steps_per_s": round(st["samples"] / max(st["wall_s"], 1e-9)),
+               "render_fps": round(st["frames"] / max(st["render_s"], 1e-9)),
+               "train_samples_per_s": round(tr["samples_per_s"]),
+               "episodes": int(s.sum()), "success_rate": _rate(outc[s], SUCCESS),
+               "collision_rate": _rate(outc[s], COLLISION), "timeout_rate": _rate(outc[s], TIMEOUT),
+               "normalized_return": float(nret[s].mean()) if s.any() else float("nan"),
+               "teacher_episodes": int(te.sum()), "teacher_success_rate": _rate(outc[te], SUCCESS),
+               "teacher_normalized_return": float(nret[te].mean()) if te.any() else float("nan"),
+               "label_mse": st["label_mse"], "label_mse_student": st["label_mse_student"], "train_loss": tr["loss"],
+               "collect_s": round(st["wall_s"], 2), "render_s": round(st["render_s"], 2),
+               "student_s": round(st["student_s"], 2), "teacher_s": round(st["teacher_s"], 2),
+               "train_s": round(tr["wall_s"], 2)}
+        if len(groups) > 1:
+            for i, g in enumerate(groups):
+                m = s & (st["group"] == i)
+                row[f"success_rate_{g.label}"] = _rate(outc[m], SUCCESS)
+                row[f"normalized_return_{g.label}"] = float(nret[m].mean()) if m.any() else float("nan")
+        writer.writerow(row)
+        csv_f.flush()
+        last = row
+        if progress:
+            log(f"it {it + 1}/{args.iterations} {phase} beta {beta:.3f} | steps {counters['env_steps']:,} "
+                f"buffer {row['buffer_samples']:,} | student SR {row['success_rate']:.3f} ret "
+                f"{row['normalized_return']:.3f} (n={row['episodes']}) teacher SR {row['teacher_success_rate']:.3f} "
+                f"(n={row['teacher_episodes']}) | label mse {row['label_mse']:.4f} train loss {tr['loss']:.4f} | "
+                f"{row['env_steps_per_s']:,} steps/s, render {row['render_fps']:,} fps, train "
+                f"{row['train_samples_per_s']:,} samples/s | collect {row['collect_s']}s train {row['train_s']}s")
+        save_checkpoint(ckpt_path, student, opt, args, it + 1, counters, teachers)
+    csv_f.close()
+    return {"iterations": args.iterations, "env_steps": counters["env_steps"],
+            "samples_trained": counters["samples_trained"], "wall_s": round(wall_prev + time.perf_counter() - t_start, 1),
+            "env_steps_per_s": totals["steps"] / totals["collect_s"] if totals["collect_s"] else float("nan"),
+            "render_fps": totals["frames"] / totals["render_s"] if totals["render_s"] else float("nan"),
+            "train_samples_per_s": totals["samples"] / totals["train_s"] if totals["train_s"] else float("nan"),
+            "last": last, "checkpoint": str(ckpt_path)}
+
+
+# --- CLI --------------------------------------------------------------------------------------
+DESCRIPTION = """\
+Distil a point teacher (ONNX, from `gaprt-train export` of a PPO run) into the pixel student
+(CNN -> GRU -> MLP on depth + mask and proprioception), paper Sec. "Online Distillation":
+
+  iteration 0      behaviour cloning: the teacher drives every env; its actions label the
+                   recorded images and proprioception; the student is pre-trained on them.
+  iterations 1..D  DAgger: per env and episode the teacher drives with probability beta
+                   (BETA0 * BETA_DECAY^(i-1), at least BETA_MIN), else the student; the
+                   teacher labels every visited state; the data join the buffer (capacity-
+                   capped, oldest dropped) and the student is retrained on all of it.
+
+Loss: MSE on normalised actions, truncated BPTT over chunks of CHUNK_LEN steps (GRU state
+stored per chunk at collection, zeroed at episode starts). With --teacher2/--gaps2, half
+the envs fly each gap set, each labelled by its own teacher (the unified student).
+Resumes from OUT/checkpoint.pt (written after every iteration; the replay buffer is not
+saved and is refilled by one collection pass). Logs to OUT/train.log and OUT/progress.csv
+(student success rate and normalised return of the episodes it drove, label loss,
+rendering frames/s, training samples/s). Export with `gaprt-train export OUT --out M.onnx`.
+"""
+
+
+def _parse_noise(items: list[str] | None) -> dict:
+    out: dict = {}
+    for item in items or []:
+        key, sep, val = item.partition("=")
+        if not sep:
+            raise ValueError(f"--noise expects KEY=VALUE, got {item!r}")
+        out[key] = [int(x) for x in val.split(",")] if key == "latency_steps" else float(val)
+    _noise_config(out)
+    return out
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``distill`` subcommand to ``gaprt-train``'s subparsers."""
+    d = DistillArgs()
+    p = subparsers.add_parser("distill", help="distil a point teacher into the pixel student (BC + DAgger)",
+                              description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--teacher", required=True, help="teacher: ONNX point policy")
+    p.add_argument("--gaps", default=d.gaps, help="gap set of the teacher: shipped name or TOML (default hard)")
+    p.add_argument("--teacher2", default=None, help="second teacher (unified student; needs --gaps2)")
+    p.add_argument("--gaps2", default=None, help="gap set of the second teacher (half the envs)")
+    p.add_argument("--out", default=d.out, help=f"run directory (default {d.out})")
+    p.add_argument("--num-envs", dest="num_envs", type=int, default=d.num_envs,
+                   help=f"parallel envs (default {d.num_envs})")
+    p.add_argument("--chunk-len", dest="chunk_len", type=int, default=d.chunk_len,
+                   help=f"steps per training chunk, the BPTT length (default {d.chunk_len})")
+    p.add_argument("--bc-steps", dest="bc_steps", type=int, default=d.bc_steps,
+                   help=f"teacher-driven samples for behaviour cloning (default {d.bc_steps:,})")
+    p.add_argument("--bc-epochs", dest="bc_epochs", type=int, default=d.bc_epochs,
+                   help=f"epochs over the buffer after behaviour-cloning collection (default {d.bc_epochs})")
+    p.add_argument("--iterations", dest="dagger_iterations", type=int, default=d.dagger_iterations,
+                   help=f"DAgger iterations after behaviour cloning (default {d.dagger_iterations})")
+    p.add_argument("--steps-per-iter", dest="steps_per_iter", type=int, default=d.steps_per_iter,
+                   help=f"samples collected per DAgger iteration (default {d.steps_per_iter:,})")
+    p.add_argument("--capacity", type=int, default=d.capacity,
+                   help=f"buffer capacity in samples, 48 KiB each (default {d.capacity:,} = "
+                        f"{d.capacity * ChunkBuffer.bytes_per_sample() / 2**30:.1f} GiB)")
+    p.add_argument("--epochs", type=int, default=d.epochs, help=f"epochs per DAgger iteration (default {d.epochs})")
+    p.add_argument("--batch", type=int, default=d.batch, help=f"chunks per gradient step (default {d.batch})")
+    p.add_argument("--lr", type=float, default=d.lr, help=f"Adam learning rate (default {d.lr})")
+    p.add_argument("--beta0", type=float, default=d.beta0,
+                   help=f"teacher-drive probability in the first DAgger iteration (default {d.beta0})")
+    p.add_argument("--beta-decay", dest="beta_decay", type=float, default=d.beta_decay,
+                   help=f"beta factor per DAgger iteration (default {d.beta_decay})")
+    p.add_argument("--beta-min", dest="beta_min", type=float, default=d.beta_min,
+                   help=f"floor of beta (default {d.beta_min})")
+    p.add_argument("--refill-steps", dest="refill_steps", type=int, default=None,
+                   help="samples collected to refill the buffer on resume (default: --bc-steps)")
+    p.add_argument("--noise", nargs="*", metavar="KEY=VALUE",
+                   help="sensor noise for robustness runs (NoiseConfig fields), e.g. depth_m=0.02 "
+                        "velocity_m_s=0.05 latency_steps=0,2")
+    p.add_argument("--hidden", type=int, default=d.hidden, help=f"GRU hidden size (default {d.hidden})")
+    p.add_argument("--max-episode-steps", dest="max_episode_steps", type=int, default=d.max_episode_steps,
+                   help=f"episode time limit in control steps (default {d.max_episode_steps})")
+    p.add_argument("--seed", type=int, default=d.seed, help=f"seed (default {d.seed})")
+    p.add_argument("--threads", dest="torch_threads", type=int, default=d.torch_threads,
+                   help=f"torch threads (default {d.torch_threads})")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON summary (render_fps, train_samples_per_s, env_steps, last row)")
+    p.set_defaults(func=run, reexec=True)
+    return p
+
+
+def args_from_namespace(ns: argparse.Namespace) -> DistillArgs:
+    kw = {f.name: getattr(ns, f.name) for f in fields(DistillArgs) if hasattr(ns, f.name) and f.name != "noise"}
+    return DistillArgs(**kw, noise=_parse_noise(getattr(ns, "noise", None)))
+
+
+def run(ns: argparse.Namespace) -> int:
+    """``gaprt-train distill``: returns the exit code."""
+    args = args_from_namespace(ns)
+    for t in (args.teacher, args.teacher2):
+        if t is not None:
+            load_teacher(t)  # fail now, with a clear message
+    os.makedirs(args.out, exist_ok=True)
+    log_path = os.path.join(args.out, "train.log")
+    logf = open(log_path, "a")
+
+    def log(msg: str) -> None:
+        line = f"[{time.strftime('%H:%M:%S')}] {msg}"
+        logf.write(line + "\n")
+        logf.flush()
+        if not ns.json:
+            print(line, flush=True)
+
+    if not ns.json:
+        print(f"distilling: 1 behaviour-cloning + {args.dagger_iterations} DAgger iterations, {args.num_envs} envs, "
+              f"buffer {args.capacity:,} samples; log: {log_path}, curves: {os.path.join(args.out, 'progress.csv')}",
+              flush=True)
+    res = distill(args, log=log)
+    logf.close()
+    if ns.json:
+        print(json.dumps(res))
+    else:
+        print(f"done: {res['env_steps']:,} env steps, rendering {res['render_fps']:,.0f} frames/s, training "
+              f"{res['train_samples_per_s']:,.0f} samples/s; checkpoint {res['checkpoint']}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit("use `gaprt-train distill`")

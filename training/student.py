@@ -1,0 +1,150 @@
+"""The pixel student (torch): depth + mask image and proprioception -> action, with memory.
+
+    image [B, 2, 128, 128] (depth m, mask 0/1)
+      -> depth * 1 / CAMERA.max_depth_m (inside the graph, so the ONNX input is in metres)
+      -> CNN (stride-4 stem, three stride-2 3x3 convs, ELU) -> 4 x 4 x 64 -> Linear -> ELU -> [B, F]
+    proprio [B, 12] -> RunningNorm (buffers: they travel with checkpoints and into ONNX)
+    concat -> one GRU layer (hidden H) -> MLP head -> pre-squash action (+ hover bias)
+      -> tanh -> action in [-1, 1] -> command (the contract's affine map)
+
+Two ways to run it, same weights and the same numbers:
+
+* :meth:`PixelPolicy.sequence` for training: chunks ``[B, T, ...]`` from an initial
+  hidden state ``h0 [1, B, H]`` (truncated BPTT), with optional per-step episode-start
+  flags that zero the state *before* that step.
+* :meth:`PixelPolicy.forward` (= :meth:`step`) for deployment and export: one step,
+  ``(image, proprio, h_in) -> (action, command, h_out)``.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from gaprt.contract import ACTION_DIM, CAMERA, COMMAND_HIGH, COMMAND_LOW, IMAGE_SHAPE, PROPRIO_DIM
+
+from .networks import RunningNorm, mlp
+
+
+class PixelEncoder(nn.Module):
+    """Light CNN for [B, 2, 128, 128] (depth already scaled to [0, 1], mask 0/1) -> [B, feature_dim].
+
+    Conv 2->c0 k4 s4 (128 -> 32), then c_i k3 s2 p1 (32 -> 16 -> 8 -> 4), ELU after each;
+    flatten 4 x 4 x c_last -> Linear -> ELU."""
+
+    def __init__(self, channels: tuple[int, ...] = (16, 32, 64, 64), feature_dim: int = 128,
+                 image_shape: tuple[int, int, int] = IMAGE_SHAPE):
+        super().__init__()
+        c_in, h, w = image_shape
+        layers: list[nn.Module] = [nn.Conv2d(c_in, channels[0], kernel_size=4, stride=4), nn.ELU()]
+        h, w = h // 4, w // 4
+        for a, b in zip(channels[:-1], channels[1:]):
+            layers += [nn.Conv2d(a, b, kernel_size=3, stride=2, padding=1), nn.ELU()]
+            h, w = (h + 1) // 2, (w + 1) // 2
+        self.conv = nn.Sequential(*layers)
+        self.fc = nn.Linear(channels[-1] * h * w, feature_dim)
+        self.act = nn.ELU()
+        self.out_dim = feature_dim
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, nn.Linear)):
+                nn.init.orthogonal_(m.weight, gain=math.sqrt(2))
+                nn.init.zeros_(m.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(self.fc(self.conv(x).flatten(1)))
+
+
+class PixelPolicy(nn.Module):
+    """Pixel student: CNN + proprioception -> GRU (1 layer) -> MLP -> tanh (see module doc)."""
+
+    def __init__(self, hidden: int = 128, channels: tuple[int, ...] = (16, 32, 64, 64), feature_dim: int = 128,
+                 head: tuple[int, ...] = (128,), init_action: torch.Tensor | None = None):
+        super().__init__()
+        self.hidden = int(hidden)
+        self.encoder = PixelEncoder(tuple(channels), feature_dim)
+        self.proprio_norm = RunningNorm(PROPRIO_DIM)
+        self.gru = nn.GRU(self.encoder.out_dim + PROPRIO_DIM, self.hidden, num_layers=1)
+        self.head = mlp([self.hidden, *head, ACTION_DIM], out_gain=0.01)
+        # per-channel input scale: depth m -> [0, 1], mask unchanged
+        scale = torch.ones(IMAGE_SHAPE[0], 1, 1)
+        scale[0] = 1.0 / CAMERA.max_depth_m
+        self.register_buffer("image_scale", scale)
+        # bias of the pre-squash output so that the initial policy hovers (atanh of the hover action)
+        bias = torch.zeros(ACTION_DIM) if init_action is None else torch.atanh(
+            torch.as_tensor(init_action, dtype=torch.float32).clamp(-0.999, 0.999))
+        self.register_buffer("mean_bias", bias.float())
+        self.register_buffer("cmd_mid", torch.tensor((COMMAND_HIGH + COMMAND_LOW) / 2, dtype=torch.float32))
+        self.register_buffer("cmd_half", torch.tensor((COMMAND_HIGH - COMMAND_LOW) / 2, dtype=torch.float32))
+
+    # --- pieces --------------------------------------------------------------------------
+    def initial_state(self, batch: int) -> torch.Tensor:
+        """Zero GRU state [1, batch, hidden] (an episode start)."""
+        return torch.zeros(1, batch, self.hidden)
+
+    def features(self, image: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """[N, 2, H, W] (depth m, mask), [N, 12] -> GRU input [N, F + 12]."""
+        return torch.cat([self.encoder(image * self.image_scale), self.proprio_norm(proprio)], dim=-1)
+
+    def to_command(self, action: torch.Tensor) -> torch.Tensor:
+        return self.cmd_mid + self.cmd_half * action
+
+    def update_norms(self, proprio: torch.Tensor) -> None:
+        self.proprio_norm.update(proprio.reshape(-1, PROPRIO_DIM))
+
+    # --- one step (deployment, export) ----------------------------------------------------
+    def step(self, image: torch.Tensor, proprio: torch.Tensor, h: torch.Tensor):
+        """One control step: image [B, 2, H, W], proprio [B, 12], h [1, B, hidden]
+        -> (action [B, 4] in [-1, 1], command [B, 4] physical, h_out [1, B, hidden])."""
+        x = self.features(image, proprio)
+        y, h_out = self.gru(x.unsqueeze(0), h)
+        action = torch.tanh(self.head(y[0]) + self.mean_bias)
+        return action, self.to_command(action), h_out
+
+    forward = step
+
+    # --- sequences (training) -------------------------------------------------------------
+    def sequence(self, image: torch.Tensor, proprio: torch.Tensor, h0: torch.Tensor | None = None,
+                 starts: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Run chunks: image [B, T, 2, H, W], proprio [B, T, 12], h0 [1, B, hidden] (None: zeros),
+        starts [B, T] bool (True: step t is the first of an episode, the state is zeroed
+        before it; None: no resets). Returns (pre-squash action [B, T, 4], h_T [1, B, hidden]).
+
+        The CNN runs once over all B*T frames; the GRU runs over the longest stretches
+        without a reset in any chunk (one cuDNN/MKL call each), zeroing the state of the
+        chunks that start an episode at each boundary."""
+        B, T = image.shape[:2]
+        x = self.features(image.reshape(B * T, *image.shape[2:]), proprio.reshape(B * T, -1))
+        x = x.reshape(B, T, -1).transpose(0, 1)  # [T, B, F]
+        h = self.initial_state(B).to(x) if h0 is None else h0
+        if starts is None:
+            y, h = self.gru(x, h)
+        else:
+            keep = (~starts.bool()).to(x.dtype).transpose(0, 1)  # [T, B]: 0 where the state resets
+            cuts = [0] + [t for t in range(1, T) if bool((keep[t] == 0).any())] + [T]
+            h = h * keep[0].view(1, B, 1)
+            ys = []
+            for a, b in zip(cuts[:-1], cuts[1:]):
+                if a > 0:
+                    h = h * keep[a].view(1, B, 1)
+                y, h = self.gru(x[a:b], h)
+                ys.append(y)
+            y = torch.cat(ys, dim=0)
+        pre = self.head(y) + self.mean_bias  # [T, B, 4]
+        return pre.transpose(0, 1), h
+
+
+def chunk_loss(student: PixelPolicy, image: torch.Tensor, proprio: torch.Tensor, label: torch.Tensor,
+               starts: torch.Tensor, valid: torch.Tensor, h0: torch.Tensor | None = None) -> torch.Tensor:
+    """Behaviour-cloning loss of one batch of chunks: MSE between the student's squashed
+    (normalised, [-1, 1]) action and the teacher's normalised action ``label [B, T, 4]``,
+    averaged over the ``valid [B, T]`` steps only. The GRU starts from ``h0`` and is zeroed
+    where ``starts`` is True (truncated BPTT over the chunk)."""
+    pre, _ = student.sequence(image, proprio, h0, starts)
+    se = (torch.tanh(pre) - label).pow(2).mean(-1)
+    v = valid.to(se.dtype)
+    return (se * v).sum() / v.sum().clamp_min(1.0)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
