@@ -85,3 +85,14 @@ def test_bad_inputs_fail_clearly(workdir, capsys):
     assert rc == 2 and "no informed-reset dataset" in err
     rc, _, err = _run(capsys, "evaluate", "--policy", "warp-drive", "--episodes", "2")
     assert rc == 2 and "unknown baseline 'warp-drive'" in err
+
+
+def test_model_card_from_metadata_and_eval(workdir, capsys):
+    rc, o, _ = _run(capsys, "card", str(workdir / "p.onnx"), "--eval", f"hard={workdir / 'ev.json'}",
+                    "--command", "gaprt-train teacher --gaps hard")
+    assert rc == 0
+    md = (workdir / "p.md").read_text()
+    ev = json.loads((workdir / "ev.json").read_text())
+    assert "gaprt-train teacher --gaps hard" in md
+    assert f"| hard | 20 | 4 | {ev['success_rate']:.3f} |" in md
+    assert "| env steps | 1,536 |" in md

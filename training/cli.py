@@ -6,6 +6,7 @@ Subcommands:
   export    export a run's policy to ONNX with the contract's metadata
   evaluate  fly a policy (an ONNX model, or a built-in baseline) on seeded episodes
   report    learning curves (PNG) and a Markdown table from runs and evaluations
+  card      write a shipped model's card (models/NAME.md) from its metadata and evaluations
 """
 from __future__ import annotations
 
@@ -131,14 +132,26 @@ def cmd_evaluate(args) -> int:
 def cmd_report(args) -> int:
     from .report import write_report
 
-    evals = {}
-    for item in args.eval or []:
+    out = write_report(args.runs, args.out, _name_eq_path(args.eval, "--eval"))
+    print(f"wrote {out / 'curves.png'} and {out / 'README.md'}")
+    return 0
+
+
+def _name_eq_path(items: list[str] | None, flag: str) -> dict[str, str]:
+    out = {}
+    for item in items or []:
         name, sep, path = item.partition("=")
         if not sep:
-            raise ValueError(f"--eval expects NAME=FILE.json, got {item!r}")
-        evals[name] = path
-    out = write_report(args.runs, args.out, evals)
-    print(f"wrote {out / 'curves.png'} and {out / 'README.md'}")
+            raise ValueError(f"{flag} expects NAME=FILE.json, got {item!r}")
+        out[name] = path
+    return out
+
+
+def cmd_card(args) -> int:
+    from .model_card import write_card
+
+    out = write_card(args.model, _name_eq_path(args.eval, "--eval"), args.command or [], args.notes or "")
+    print(f"wrote {out}")
     return 0
 
 
@@ -227,6 +240,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval", nargs="*", help="NAME=FILE.json evaluation results (gaprt-train evaluate --json)")
     p.add_argument("--out", default="report", help="output directory (default report/)")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("card", help="write a model card",
+                       description="Write MODEL.md next to an ONNX model from its training metadata and "
+                                   "evaluation results.")
+    p.add_argument("model", help="the .onnx model")
+    p.add_argument("--eval", nargs="*", help="NAME=FILE.json evaluations (gaprt-train evaluate --json)")
+    p.add_argument("--command", nargs="*", help="the exact commands that made the model")
+    p.add_argument("--notes", default="", help="free text for the card")
+    p.set_defaults(func=cmd_card)
     return parser
 
 

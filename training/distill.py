@@ -268,10 +268,12 @@ class ChunkBuffer:
         """Torch tensors of the chunks ``idx``: image [B, L, 2, H, W] float32 (depth m, mask),
         proprio, label, start, valid, h0 [1, B, hidden]."""
         idx = np.sort(np.asarray(idx))  # sequential reads
-        d, m = self.depth[idx], self.mask[idx]
-        image = torch.empty((len(idx), self.L, *IMAGE_SHAPE), dtype=torch.float32)
-        torch.mul(torch.from_numpy(d.astype(np.float32)), CAMERA.depth_scale_m, out=image[:, :, 0])
-        image[:, :, 1] = torch.from_numpy(m)
+        n, (C, H, W) = len(idx), IMAGE_SHAPE
+        # built channels-last ([..., H, W, C] in memory), the layout the student's CNN trains fastest in
+        hwc = torch.empty((n, self.L, H, W, C), dtype=torch.float32)
+        torch.mul(torch.from_numpy(self.depth[idx]), CAMERA.depth_scale_m, out=hwc[..., 0])
+        hwc[..., 1] = torch.from_numpy(self.mask[idx])
+        image = hwc.permute(0, 1, 4, 2, 3)  # [n, L, C, H, W] view
         return {"image": image, "proprio": torch.from_numpy(self.proprio[idx]),
                 "label": torch.from_numpy(self.label[idx]), "start": torch.from_numpy(self.start[idx]),
                 "valid": torch.from_numpy(self.valid[idx]), "h0": torch.from_numpy(self.h0[idx]).unsqueeze(0)}

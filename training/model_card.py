@@ -1,0 +1,65 @@
+"""Model cards: a Markdown page per shipped model, written from what really ran.
+
+``gaprt-train card models/point_hard.onnx --eval hard=runs/eval_hard.json [--eval simple=...]
+--command "gaprt-train teacher ..."`` reads the model's own metadata (how it was trained:
+algorithm, gap set, env steps, wall time, seed, arguments) and the evaluation JSON files
+(``gaprt-train evaluate --json``) and writes ``models/point_hard.md`` next to the model.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def _meta(model: str) -> dict:
+    import onnx
+
+    from gaprt.contract import ONNX_METADATA_KEY
+
+    m = onnx.load(model, load_external_data=False)
+    for p in m.metadata_props:
+        if p.key == ONNX_METADATA_KEY:
+            return json.loads(p.value)
+    raise ValueError(f"{model}: no gaprt metadata")
+
+
+def write_card(model: str, evals: dict[str, str], commands: list[str], notes: str = "") -> Path:
+    meta = _meta(model)
+    tr = meta.get("training", {})
+    size_kb = Path(model).stat().st_size / 1024
+    lines = [f"# {Path(model).name}", "",
+             f"A {meta['kind']} policy ({'gap points + proprioception' if meta['kind'] == 'point' else 'depth + mask image + proprioception, GRU'}) "
+             f"for the gaprt contract {meta['contract_version']}, {meta['control_rate_hz']:.0f} Hz, outputs thrust-to-weight "
+             f"in [{meta['action_low'][0]}, {meta['action_high'][0]}] and body rates in ±{meta['action_high'][1]} rad/s. "
+             f"{size_kb:.0f} KiB.", "", "## How it was trained", ""]
+    for c in commands:
+        lines += ["```bash", c, "```"]
+    lines += ["", "| | |", "|---|---|"]
+    for k in ("algorithm", "gaps", "env_steps", "wall_s", "seed", "awareness_reward", "run"):
+        if k in tr:
+            v = tr[k]
+            if k == "wall_s":
+                v = f"{v:.0f} s ({v / 60:.1f} min) on this machine (2 vCPU)"
+            elif k == "env_steps":
+                v = f"{v:,}"
+            lines.append(f"| {k.replace('_', ' ')} | {v} |")
+    if evals:
+        lines += ["", "## Scores (deterministic policy, seeded episodes of the built-in simulator)", "",
+                  "| gap set | episodes | seed | success | collision | timeout | normalized return |",
+                  "|---|---|---|---|---|---|---|"]
+        per = []
+        for name, path in evals.items():
+            e = json.loads(Path(path).read_text())
+            lines.append(f"| {name} | {e['episodes']} | {e.get('seed')} | {e['success_rate']:.3f} | "
+                         f"{e['collision_rate']:.3f} | {e['timeout_rate']:.3f} | {e['normalized_return']:.3f} |")
+            per.append((name, e))
+        for name, e in per:
+            lines += ["", f"Per geometry on `{name}`:", "", "| geometry | episodes | success | collision |",
+                      "|---|---|---|---|"]
+            for g, r in e.get("per_geometry", {}).items():
+                lines.append(f"| {g} | {r['episodes']} | {r['success_rate']:.3f} | {r['collision_rate']:.3f} |")
+    if notes:
+        lines += ["", "## Notes", "", notes]
+    out = Path(model).with_suffix(".md")
+    out.write_text("\n".join(lines) + "\n")
+    return out
