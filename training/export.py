@@ -7,6 +7,7 @@ The pixel student also takes ``h_in`` and returns ``h_out`` (its GRU state).
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -66,11 +67,16 @@ def export_pixel_policy(student, out: str | Path, training: dict) -> Path:
     img = torch.zeros(1, *IMAGE_SHAPE)
     pro = torch.zeros(1, PROPRIO_DIM)
     h = torch.zeros(1, 1, model.hidden)
-    torch.onnx.export(model, (img, pro, h), str(out), input_names=["image", "proprio", "h_in"],
-                      output_names=["action", "command", "h_out"],
-                      dynamic_axes={"image": {0: "batch"}, "proprio": {0: "batch"}, "h_in": {1: "batch"},
-                                    "action": {0: "batch"}, "command": {0: "batch"}, "h_out": {1: "batch"}},
-                      opset_version=17, dynamo=False)
+    with warnings.catch_warnings():
+        # benign here: the tracer's shape checks inside nn.GRU, and the GRU batch-size advice
+        # (the initial state is an explicit input, h_in, so any batch size runs)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.filterwarnings("ignore", message=".*variable length with GRU.*")
+        torch.onnx.export(model, (img, pro, h), str(out), input_names=["image", "proprio", "h_in"],
+                          output_names=["action", "command", "h_out"],
+                          dynamic_axes={"image": {0: "batch"}, "proprio": {0: "batch"}, "h_in": {1: "batch"},
+                                        "action": {0: "batch"}, "command": {0: "batch"}, "h_out": {1: "batch"}},
+                          opset_version=17, dynamo=False)
     m = onnx.load(str(out))
     meta = ModelMetadata.for_kind("pixel", hidden=model.hidden, training=training)
     entry = m.metadata_props.add()

@@ -1,0 +1,227 @@
+"""Distillation: the chunk buffer, the collector's stored GRU states and episode flags,
+behaviour cloning on a tiny problem, a tiny run that checkpoints and resumes, the unified
+(two-teacher) student, the export of a run and the CLI."""
+import argparse
+import csv
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from gaprt.contract import CAMERA, HOVER_ACTION, IMAGE_SHAPE  # noqa: E402
+from training.distill import (  # noqa: E402
+    ChunkBuffer,
+    Collector,
+    DistillArgs,
+    add_parser,
+    buffer_loss,
+    distill,
+    make_groups,
+    make_student,
+    run,
+    train_on_buffer,
+)
+from training.export import export_point_policy  # noqa: E402
+from training.networks import PointPolicy  # noqa: E402
+
+SMALL = dict(hidden=16, channels=(8, 16, 16, 16), feature_dim=32, head=(32,), torch_threads=1)
+
+
+@pytest.fixture(scope="module")
+def teacher(tmp_path_factory):
+    """A random point policy whose actions vary with the observation (not just hover)."""
+    torch.manual_seed(0)
+    actor = PointPolicy(init_action=torch.tensor(HOVER_ACTION, dtype=torch.float32))
+    for p in actor.head.parameters():
+        p.data.normal_(0, 0.3)
+    path = tmp_path_factory.mktemp("teacher") / "teacher.onnx"
+    return str(export_point_policy(actor, path, training={"algorithm": "random test teacher",
+                                                          "awareness_reward": True}))
+
+
+def _chunks(rng, n, L, marker0=0):
+    img = np.concatenate([rng.uniform(0, CAMERA.max_depth_m, (n, L, 1, *IMAGE_SHAPE[1:])),
+                          (rng.random((n, L, 1, *IMAGE_SHAPE[1:])) < 0.5)], axis=2).astype(np.float32)
+    pro = np.repeat(np.arange(marker0, marker0 + n, dtype=np.float32)[:, None, None], L, 1).repeat(12, 2)
+    lab = rng.uniform(-1, 1, (n, L, 4)).astype(np.float32)
+    return img, pro, lab, np.zeros((n, L), bool)
+
+
+def test_buffer_round_trip_is_compact_and_exact_to_a_millimetre():
+    rng = np.random.default_rng(0)
+    buf = ChunkBuffer(capacity_samples=8, chunk_len=4, hidden=3)
+    img, pro, lab, st = _chunks(rng, 2, 4)
+    st[1, 2] = True
+    slots = buf.add(img, pro, lab, st, h0=np.ones((2, 3), np.float32))
+    b = buf.get(slots)
+    assert b["image"].shape == (2, 4, *IMAGE_SHAPE) and b["h0"].shape == (1, 2, 3)
+    np.testing.assert_allclose(b["image"][:, :, 0].numpy(), img[:, :, 0], atol=0.5e-3 + 1e-6)
+    np.testing.assert_array_equal(b["image"][:, :, 1].numpy(), img[:, :, 1])
+    np.testing.assert_array_equal(b["label"].numpy(), lab)
+    assert b["start"][1, 2] and int(b["start"].sum()) == 1 and bool(b["valid"].all())
+    assert buf.depth.dtype == np.uint16 and buf.mask.dtype == np.uint8
+    assert 48 * 1024 <= ChunkBuffer.bytes_per_sample() < 49 * 1024
+
+
+def test_buffer_drops_the_oldest_chunks_at_capacity():
+    rng = np.random.default_rng(1)
+    buf = ChunkBuffer(capacity_samples=3 * 2, chunk_len=2, hidden=4)
+    assert buf.capacity == 3
+    for i in range(5):  # chunks marked 0..4, one at a time
+        buf.add(*_chunks(rng, 1, 2, marker0=i))
+    held = sorted(int(buf.proprio[c, 0, 0]) for c in buf.held())
+    assert held == [2, 3, 4] and buf.size == 3 and buf.samples == 6 and buf.added == 5
+    buf.add(*_chunks(rng, 2, 2, marker0=10))  # two at once: 2 and 3 go
+    assert sorted(int(buf.proprio[c, 0, 0]) for c in buf.held()) == [4, 10, 11]
+    with pytest.raises(ValueError, match="raise the capacity"):
+        buf.reserve(4)
+
+
+def test_beta_schedule():
+    a = DistillArgs(beta0=0.5, beta_decay=0.5, beta_min=0.1)
+    assert a.beta(0) == 1.0 and a.beta(1) == 0.5 and a.beta(2) == 0.25 and a.beta(5) == 0.1
+    assert a.iterations == 1 + a.dagger_iterations
+    assert DistillArgs(num_envs=4, chunk_len=8).steps_per_env(33) == 16  # rounded up to whole chunks
+
+
+def test_collector_stores_the_students_state_and_episode_starts(teacher):
+    """Chunks tile each env's stream; each chunk's stored h0 is the state the student had there:
+    running the previous chunk from its own h0 (with its resets) lands on it."""
+    torch.manual_seed(0)
+    args = DistillArgs(teacher=teacher, num_envs=2, chunk_len=4, max_episode_steps=6, **SMALL)
+    groups = make_groups(args)
+    student = make_student(args)
+    for p in student.head.parameters():
+        p.data.normal_(0, 0.3)
+    buf = ChunkBuffer(64, 4, args.hidden)
+    col = Collector(groups, args.hidden, np.random.default_rng(0))
+    col.reset(0, beta=0.0)  # the student drives
+    st = col.collect(student, buf, 16, beta=0.0)
+    assert st["samples"] == 32 and len(st["outcome"]) >= 4 and st["student"].all()  # 6-step episodes
+    slots = st["slots"].reshape(-1, 2)  # [chunk k, env n]
+    starts = buf.start[slots]  # [k, n, L]
+    assert starts[0, :, 0].all()  # the first step is an episode start
+    assert starts.sum() >= 4 + 2  # episodes of <= 6 steps start inside the chunks too
+    assert np.all(buf.h0[slots[0]] == 0)
+    with torch.no_grad():
+        for k in range(len(slots) - 1):
+            b = buf.get(slots[k])
+            _, hT = student.sequence(b["image"], b["proprio"], b["h0"], b["start"])
+            nxt = buf.h0[slots[k + 1]]
+            for n in range(2):
+                if starts[k + 1, n, 0]:
+                    assert np.all(nxt[n] == 0)
+                else:
+                    np.testing.assert_allclose(hT[0, n].numpy(), nxt[n], atol=1e-3)
+    assert st["frames"] >= 32 and st["render_s"] > 0
+
+
+def test_behaviour_cloning_reduces_the_label_loss(teacher):
+    torch.manual_seed(0)
+    args = DistillArgs(teacher=teacher, num_envs=4, chunk_len=16, max_episode_steps=60, **SMALL)
+    student = make_student(args)
+    buf = ChunkBuffer(512, 16, args.hidden)
+    col = Collector(make_groups(args), args.hidden, np.random.default_rng(0))
+    col.reset(1, beta=1.0)
+    st = col.collect(student, buf, 96, beta=1.0)  # 384 teacher-driven samples
+    assert not st["student"].any()
+    student.update_norms(torch.from_numpy(buf.proprio[st["slots"]]))
+    before = buffer_loss(student, buf)
+    opt = torch.optim.Adam(student.parameters(), lr=2e-3)
+    tr = train_on_buffer(student, opt, buf, epochs=8, batch=4, rng=np.random.default_rng(0))
+    after = buffer_loss(student, buf)
+    assert tr["samples"] == 8 * 384 and tr["samples_per_s"] > 0
+    assert after < 0.5 * before, (before, after)
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_tiny_distill_run_checkpoints_resumes_and_exports(teacher, tmp_path):
+    from gaprt.policy import OnnxPolicy
+    from training.export import export_run, is_distill_run
+
+    out = tmp_path / "run"
+    kw = dict(teacher=teacher, num_envs=2, chunk_len=8, bc_steps=16, bc_epochs=1, steps_per_iter=16,
+              capacity=64, epochs=1, batch=2, max_episode_steps=12, out=str(out), **SMALL)
+    logs = []
+    res = distill(DistillArgs(dagger_iterations=1, **kw), log=logs.append)
+    assert (out / "checkpoint.pt").exists() and (out / "args.json").exists()
+    rows = _rows(out / "progress.csv")
+    assert [r["phase"] for r in rows] == ["bc", "dagger"] and res["env_steps"] == 32
+    assert float(rows[0]["beta"]) == 1.0 and float(rows[1]["beta"]) == 0.5
+    assert float(rows[0]["render_fps"]) > 0 and float(rows[0]["train_samples_per_s"]) > 0
+    ck = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert ck["iteration"] == 2 and "opt" in ck and "proprio_norm.mean" in ck["student"]
+    assert float(ck["student"]["proprio_norm.count"]) > 30  # norm statistics travel with the student
+
+    logs.clear()
+    res = distill(DistillArgs(dagger_iterations=2, **kw), log=logs.append)  # one more iteration
+    assert any("resumed" in m and "iteration 2" in m for m in logs)
+    assert any("refilled" in m for m in logs)
+    rows = _rows(out / "progress.csv")
+    assert [r["iteration"] for r in rows] == ["1", "2", "3"]
+    assert torch.load(out / "checkpoint.pt", weights_only=False)["iteration"] == 3
+    assert res["env_steps"] == 32 + 16 + 16  # + the refill pass + iteration 3
+
+    assert is_distill_run(out)
+    path = export_run(out, tmp_path / "pixel.onnx")
+    pol = OnnxPolicy(str(path), threads=1)
+    assert pol.kind == "pixel" and pol.hidden == 16
+    tr = pol.meta["training"]
+    assert tr["iterations"] == 3 and tr["teachers"][0]["awareness_reward"] is True and tr["gaps"] == ["hard"]
+    pol.reset(2)
+    a, c = pol({"image": np.full((2, *IMAGE_SHAPE), 5.0, np.float32), "proprio": np.zeros((2, 12), np.float32)})
+    assert a.shape == (2, 4) and np.all(np.isfinite(c))
+
+
+def test_unified_student_splits_envs_between_teachers(teacher, tmp_path):
+    args = DistillArgs(teacher=teacher, gaps="hard", teacher2=teacher, gaps2="simple", num_envs=3, chunk_len=4,
+                       bc_steps=4, bc_epochs=1, dagger_iterations=0, capacity=16, batch=2, max_episode_steps=5,
+                       out=str(tmp_path / "u"), **SMALL)
+    groups = make_groups(args)
+    assert [g.label for g in groups] == ["hard", "simple"]
+    assert [g.env.num_envs for g in groups] == [2, 1] and groups[1].sl == slice(2, 3)
+    assert groups[0].env.gapset.name == "hard" and groups[1].env.gapset.name == "simple"
+    distill(args, log=lambda m: None)
+    header = _rows(tmp_path / "u" / "progress.csv")[0].keys()
+    assert "success_rate_simple" in header and "normalized_return_hard" in header
+    with pytest.raises(ValueError, match="go together"):
+        make_groups(DistillArgs(teacher=teacher, teacher2=teacher))
+
+
+def _cli(argv):
+    parser = argparse.ArgumentParser(prog="gaprt-train")
+    add_parser(parser.add_subparsers(dest="command"))
+    return parser, parser.parse_args(argv)
+
+
+def test_cli_help_json_and_bad_inputs(teacher, tmp_path, capsys):
+    parser, _ = _cli(["distill", "--teacher", teacher])
+    with pytest.raises(SystemExit):
+        parser.parse_args(["distill", "--help"])
+    text = capsys.readouterr().out
+    assert "DAgger" in text and "--teacher2" in text and "--noise" in text and "behaviour cloning" in text
+
+    out = tmp_path / "cli"
+    _, ns = _cli(["distill", "--teacher", teacher, "--out", str(out), "--num-envs", "2", "--chunk-len", "4",
+                  "--bc-steps", "8", "--bc-epochs", "1", "--iterations", "0", "--capacity", "16", "--batch", "2",
+                  "--hidden", "8", "--max-episode-steps", "6", "--threads", "1",
+                  "--noise", "depth_m=0.01", "latency_steps=0,1", "--json"])
+    assert ns.reexec is True
+    assert run(ns) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["iterations"] == 1 and res["render_fps"] > 0 and res["last"]["phase"] == "bc"
+    assert json.loads((out / "args.json").read_text())["noise"] == {"depth_m": 0.01, "latency_steps": [0, 1]}
+    assert (out / "train.log").exists()
+
+    _, ns = _cli(["distill", "--teacher", str(tmp_path / "missing.onnx"), "--out", str(out)])
+    with pytest.raises(FileNotFoundError, match="no such teacher"):
+        run(ns)
+    _, ns = _cli(["distill", "--teacher", teacher, "--noise", "colour=1", "--out", str(out)])
+    with pytest.raises(ValueError, match="unknown noise"):
+        run(ns)
