@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import signal
 import sys
 from contextlib import contextmanager
 
-from . import contract
+from . import argtypes, contract
 
 
 def load_metadata(path: str) -> dict:
@@ -50,34 +49,9 @@ def cmd_inspect(args) -> int:
     return 0 if not problems else 1
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
-def _rate(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(v) and 1.0 <= v <= 1000.0):
-        raise argparse.ArgumentTypeError(f"rate must be in 1..1000 Hz, got {text}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return v
+_positive_int = argtypes.positive_int
+_rate = argtypes.float_in(1.0, 1000.0, "rate (Hz)")
+_positive_float = argtypes.positive_float
 
 
 @contextmanager

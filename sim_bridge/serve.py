@@ -13,10 +13,11 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import math
 import signal
 import sys
 import threading
+
+from gaprt import argtypes
 
 DESCRIPTION = """\
 Run the simulated PX4-style autopilot: the gap-flight simulator behind a MAVLink 2 link
@@ -35,54 +36,11 @@ connection strings: udpin:HOST:PORT (listen), udp:HOST:PORT (listen), udpout:HOS
 (send), tcp:HOST:PORT (connect), tcpin:HOST:PORT (listen), /dev/ttyX[:BAUD] (serial)."""
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
-    return v
-
-
-def _system_id(text: str) -> int:
-    v = _positive_int(text)
-    if v > 255:
-        raise argparse.ArgumentTypeError(f"a MAVLink system id is 1..255, got {v}")
-    return v
-
-
-def _float_in(lo: float, hi: float, what: str, lo_open: bool = False):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-        if not math.isfinite(v) or v < lo or v > hi or (lo_open and v == lo):
-            raise argparse.ArgumentTypeError(f"{what} must be in {'(' if lo_open else '['}{lo:g}, {hi:g}], got {v:g}")
-        return v
-    return parse
-
-
-def _link(allowed=None):
-    def parse(text: str):
-        from gaprt.link import LinkError, parse_link
-
-        try:
-            return parse_link(text, allowed=allowed)
-        except LinkError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-    return parse
+_positive_int = argtypes.positive_int
+_nonneg_int = argtypes.nonneg_int
+_system_id = argtypes.system_id
+_float_in = argtypes.float_in
+_link = argtypes.link
 
 
 def configure_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:

@@ -1,7 +1,7 @@
 """Quadrotor parameters, as data with units (Flightmare's agile-flight quadrotor)."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

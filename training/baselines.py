@@ -22,7 +22,7 @@ def _solve_one(args):
     import os
 
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    from .trajopt import TaskSpec, solve
+    from .trajopt import solve
 
     spec, gap = args
     res = solve(spec, gap)
