@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from gaprt.contract import HOVER_ACTION
-from sim_bridge.env import SUCCESS, GapVecEnv
+from sim_bridge.env import GapVecEnv
 from sim_bridge.rotations import rot_z
 from training.tracking import SE3TrackingController
 
