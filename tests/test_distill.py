@@ -10,6 +10,16 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread: small tensors, and a shared machine (oversubscribed OpenMP spins)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 from gaprt.contract import CAMERA, HOVER_ACTION, IMAGE_SHAPE  # noqa: E402
 from training.distill import (  # noqa: E402
     ChunkBuffer,
@@ -125,14 +135,15 @@ def test_behaviour_cloning_reduces_the_label_loss(teacher):
     buf = ChunkBuffer(512, 16, args.hidden)
     col = Collector(make_groups(args), args.hidden, np.random.default_rng(0))
     col.reset(1, beta=1.0)
-    st = col.collect(student, buf, 96, beta=1.0)  # 384 teacher-driven samples
+    st = col.collect(student, buf, 64, beta=1.0)  # 256 teacher-driven samples
     assert not st["student"].any()
     student.update_norms(torch.from_numpy(buf.proprio[st["slots"]]))
     before = buffer_loss(student, buf)
-    opt = torch.optim.Adam(student.parameters(), lr=2e-3)
-    tr = train_on_buffer(student, opt, buf, epochs=8, batch=4, rng=np.random.default_rng(0))
+    opt = torch.optim.Adam(student.parameters(), lr=3e-3)
+    tr = train_on_buffer(student, opt, buf, epochs=6, batch=4, rng=np.random.default_rng(0))
     after = buffer_loss(student, buf)
-    assert tr["samples"] == 8 * 384 and tr["samples_per_s"] > 0
+    assert tr["samples"] == 6 * 256 and tr["samples_per_s"] > 0
+    print(f"BC label loss {before:.4f} -> {after:.4f}")
     assert after < 0.5 * before, (before, after)
 
 
@@ -181,15 +192,18 @@ def test_tiny_distill_run_checkpoints_resumes_and_exports(teacher, tmp_path):
 
 def test_unified_student_splits_envs_between_teachers(teacher, tmp_path):
     args = DistillArgs(teacher=teacher, gaps="hard", teacher2=teacher, gaps2="simple", num_envs=3, chunk_len=4,
-                       bc_steps=4, bc_epochs=1, dagger_iterations=0, capacity=16, batch=2, max_episode_steps=5,
-                       out=str(tmp_path / "u"), **SMALL)
+                       bc_steps=12, bc_epochs=1, dagger_iterations=1, steps_per_iter=24, beta0=0.0, epochs=1,
+                       capacity=64, batch=2, max_episode_steps=3, out=str(tmp_path / "u"), **SMALL)
     groups = make_groups(args)
     assert [g.label for g in groups] == ["hard", "simple"]
     assert [g.env.num_envs for g in groups] == [2, 1] and groups[1].sl == slice(2, 3)
     assert groups[0].env.gapset.name == "hard" and groups[1].env.gapset.name == "simple"
     distill(args, log=lambda m: None)
-    header = _rows(tmp_path / "u" / "progress.csv")[0].keys()
-    assert "success_rate_simple" in header and "normalized_return_hard" in header
+    rows = _rows(tmp_path / "u" / "progress.csv")
+    assert "success_rate_simple" in rows[0] and "normalized_return_hard" in rows[0]
+    dagger = rows[1]  # beta 0: the student drives the episodes that start in this iteration
+    assert float(dagger["beta"]) == 0.0 and int(dagger["episodes"]) >= 3
+    assert dagger["success_rate_hard"] != "nan" and dagger["success_rate_simple"] != "nan"
     with pytest.raises(ValueError, match="go together"):
         make_groups(DistillArgs(teacher=teacher, teacher2=teacher))
 

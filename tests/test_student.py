@@ -5,6 +5,16 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread: small tensors, and a shared machine (oversubscribed OpenMP spins)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 from gaprt.contract import CAMERA, HOVER_ACTION, IMAGE_SHAPE, validate_metadata  # noqa: E402
 from gaprt.policy import OnnxPolicy  # noqa: E402
 from training.export import export_pixel_policy, torch_pixel_reference  # noqa: E402

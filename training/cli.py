@@ -33,6 +33,7 @@ def cmd_teacher(args) -> int:
     from .ppo import PPOArgs, train
 
     kw = {f.name: getattr(args, f.name) for f in fields(PPOArgs) if hasattr(args, f.name) and f.name != "extra"}
+    kw["reward"] = _reward_overrides(args.reward_kv)
     pargs = PPOArgs(**kw)
     if args.ir:
         from sim_bridge.informed_reset import StateBank
@@ -61,6 +62,21 @@ def cmd_teacher(args) -> int:
         print(f"done: {res['env_steps']:,} env steps, {res['env_steps_per_s']:,.0f} env steps/s end to end; "
               f"checkpoint {res['checkpoint']}")
     return 0
+
+
+def _reward_overrides(items: list[str] | None) -> dict:
+    from dataclasses import fields as dc_fields
+
+    from sim_bridge.rewards import RewardConfig
+
+    known = {f.name: f.type for f in dc_fields(RewardConfig)}
+    out = {}
+    for item in items or []:
+        k, sep, v = item.partition("=")
+        if not sep or k not in known:
+            raise ValueError(f"--reward expects KEY=VALUE with KEY one of {sorted(known)}, got {item!r}")
+        out[k] = v.lower() in ("1", "true", "yes") if known[k] in (bool, "bool") else float(v)
+    return out
 
 
 def cmd_trajopt(args) -> int:
@@ -202,6 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shaping-lateral-weight", dest="shaping_lateral_weight", type=float,
                    default=d.shaping_lateral_weight,
                    help="k in the shaping distance sqrt(x^2 + k r_lat^2); 1 = the paper's (default 1)")
+    p.add_argument("--reward", dest="reward_kv", nargs="*", metavar="KEY=VALUE",
+                   help="override reward weights (sim_bridge.rewards.RewardConfig), e.g. w_traverse=50")
     p.add_argument("--no-awareness", dest="awareness", action="store_false",
                    help="train without the distillation-awareness reward terms (ablation)")
     p.add_argument("--seed", type=int, default=d.seed, help="seed (default 0)")

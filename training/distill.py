@@ -488,7 +488,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     N, L = args.num_envs, args.chunk_len
     bc_T, it_T = args.steps_per_env(args.bc_steps), args.steps_per_env(args.steps_per_iter)
     buffer = ChunkBuffer(args.capacity, L, args.hidden)
-    buffer.check_fits(N * max(bc_T, it_T) // L)  # fail now if one collection does not fit
+    buffer.check_fits(N * max(bc_T, it_T if args.dagger_iterations else 0) // L)  # fail now, not later
 
     student = make_student(args)
     opt = torch.optim.Adam(student.parameters(), lr=args.lr)

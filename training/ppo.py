@@ -65,6 +65,8 @@ class PPOArgs:
     """include the distillation-awareness reward terms"""
     shaping_lateral_weight: float = 1.0
     """k of the shaping distance sqrt(x^2 + k r_lateral^2); 1 = the paper's Euclidean distance"""
+    reward: dict = field(default_factory=dict)
+    """overrides of RewardConfig fields, e.g. {"w_traverse": 50.0}"""
     max_episode_steps: int = 250
     seed: int = 0
     out: str = "runs/teacher"
@@ -86,8 +88,8 @@ class PPOArgs:
 
 
 def make_env(args: PPOArgs) -> GapVecEnv:
-    cfg = EnvConfig(max_episode_steps=args.max_episode_steps, reward=RewardConfig(awareness=args.awareness,
-                                                                              shaping_lateral_weight=args.shaping_lateral_weight),
+    cfg = EnvConfig(max_episode_steps=args.max_episode_steps, reward=RewardConfig(**{
+        "awareness": args.awareness, "shaping_lateral_weight": args.shaping_lateral_weight, **args.reward}),
                     informed_reset_prob=args.ir_prob if args.ir else 0.0, informed_reset_focus_s=args.ir_focus_s)
     return GapVecEnv(args.num_envs, args.gaps, config=cfg, informed_reset=args.ir)
 
