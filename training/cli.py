@@ -3,6 +3,7 @@
 Subcommands:
   trajopt   solve one whole-body trajectory per task subspace: the informed-reset dataset
   teacher   train the PPO teacher on gap points (optionally with informed reset)
+  distill   distil a teacher into the pixel student (behaviour cloning, then DAgger)
   export    export a run's policy to ONNX with the contract's metadata
   evaluate  fly a policy (an ONNX model, or a built-in baseline) on seeded episodes
   report    learning curves (PNG) and a Markdown table from runs and evaluations
@@ -228,6 +229,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="iterations between checkpoints")
     p.add_argument("--json", action="store_true", help="print one JSON summary (env_steps_per_s end to end)")
     p.set_defaults(func=cmd_teacher, reexec=True)
+
+    from .distill import add_parser as add_distill
+
+    add_distill(sub)
 
     p = sub.add_parser("export", help="export a run to ONNX",
                        description="Export RUN/checkpoint.pt to ONNX: normalisation and action mapping inside the "
