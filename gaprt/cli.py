@@ -56,18 +56,25 @@ _positive_float = argtypes.positive_float
 
 @contextmanager
 def _sigterm_as_interrupt():
-    """SIGTERM ends a flight the way Ctrl-C does (hand back, stop child processes)."""
+    """SIGTERM and SIGINT end a flight the way Ctrl-C does (hand back, stop child processes).
+
+    SIGINT is installed explicitly: a process started in the background by a
+    non-interactive shell inherits it ignored, and a flight must still stop on it (as
+    ``gaprt-sim serve`` does).
+    """
     def handler(signum, frame):
         raise KeyboardInterrupt
+    old = {}
     try:
-        old = signal.signal(signal.SIGTERM, handler)
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            old[sig] = signal.signal(sig, handler)
     except ValueError:  # not the main thread
-        old = None
+        pass
     try:
         yield
     finally:
-        if old is not None:
-            signal.signal(signal.SIGTERM, old)
+        for sig, h in old.items():
+            signal.signal(sig, h)
 
 
 def _exit_code(summary: dict) -> int:
