@@ -1,6 +1,9 @@
 """Built-in baseline policies for `gaprt-train evaluate --policy NAME`."""
 from __future__ import annotations
 
+import sys
+import time
+
 import numpy as np
 
 from gaprt.contract import HOVER_ACTION
@@ -43,7 +46,7 @@ class ToPidPolicy:
     pixels = False
 
     def __init__(self, gaps, workers: int | None = None, lookahead_s: float = 0.02, rate_lookahead_s: float = 0.07,
-                 gains=None):
+                 gains=None, progress: bool = False):
         import os
 
         from sim_bridge.gapset import load_gapset
@@ -52,6 +55,7 @@ class ToPidPolicy:
         self.workers = workers or os.cpu_count() or 1
         self.lookahead_s = lookahead_s
         self.rate_lookahead_s = rate_lookahead_s
+        self.progress = progress
         from .tracking import TrackingGains
 
         self.gains = gains or TrackingGains()
@@ -73,8 +77,14 @@ class ToPidPolicy:
         jobs = [(TaskSpec(p0=env.p[i].copy(), v0=env.v[i].copy(), center=env.center[i].copy(),
                           roll_rad=float(env.roll[i]), yaw_rad=float(env.yaw[i])),
                  self.gapset.gaps[int(env.gap_index[i])]) for i in range(n)]
+        out = []
+        t0 = time.perf_counter()
         with mp.get_context("fork").Pool(self.workers) as pool:
-            out = pool.map(_solve_one, jobs, chunksize=4)
+            for res in pool.imap(_solve_one, jobs, chunksize=4):
+                out.append(res)
+                if self.progress and (len(out) % max(n // 10, 1) == 0 or len(out) == n):
+                    print(f"  TO+PID: planned {len(out)}/{n} trajectories ({time.perf_counter() - t0:.0f} s)",
+                          file=sys.stderr, flush=True)
         self.converged = np.array([c for _, c in out])
         S = env.cfg.max_episode_steps + 1
         ts = np.arange(S) * CONTROL_DT_S + self.lookahead_s
@@ -102,7 +112,7 @@ class ToPidPolicy:
         return act
 
 
-BASELINES = {"hover": lambda gaps: HoverPolicy(), "to-pid": lambda gaps: ToPidPolicy(gaps)}
+BASELINES = {"hover": lambda gaps: HoverPolicy(), "to-pid": lambda gaps: ToPidPolicy(gaps, progress=True)}
 
 
 def make_baseline(name: str, gaps: str):
