@@ -40,22 +40,14 @@ def cmd_teacher(args) -> int:
         from sim_bridge.informed_reset import StateBank
 
         StateBank.load(args.ir)  # fail now, not after the env is built
+    from .runlog import run_log
+
     log_path = os.path.join(pargs.out, "train.log")
-    os.makedirs(pargs.out, exist_ok=True)
-    logf = open(log_path, "a")
-
-    def log(msg: str) -> None:
-        line = f"[{time.strftime('%H:%M:%S')}] {msg}"
-        logf.write(line + "\n")
-        logf.flush()
-        if not args.json:
-            print(line, flush=True)
-
     if not args.json:
         print(f"training {pargs.iterations} iterations x {pargs.batch_size:,} steps; log: {log_path}, "
               f"curves: {os.path.join(pargs.out, 'progress.csv')}", flush=True)
-    res = train(pargs, log=log)
-    logf.close()
+    with run_log(pargs.out, echo=not args.json) as log:
+        res = train(pargs, log=log)
     if args.json:
         print(json.dumps({"env_steps_per_s": res["env_steps_per_s"], "env_steps": res["env_steps"],
                           "wall_s": res["wall_s"], "last": res["last"], "checkpoint": res["checkpoint"]}))

@@ -691,23 +691,15 @@ def run(ns: argparse.Namespace) -> int:
     for t in (args.teacher, args.teacher2):
         if t is not None:
             load_teacher(t)  # fail now, with a clear message
-    os.makedirs(args.out, exist_ok=True)
+    from .runlog import run_log
+
     log_path = os.path.join(args.out, "train.log")
-    logf = open(log_path, "a")
-
-    def log(msg: str) -> None:
-        line = f"[{time.strftime('%H:%M:%S')}] {msg}"
-        logf.write(line + "\n")
-        logf.flush()
-        if not ns.json:
-            print(line, flush=True)
-
     if not ns.json:
         print(f"distilling: 1 behaviour-cloning + {args.dagger_iterations} DAgger iterations, {args.num_envs} envs, "
               f"buffer {args.capacity:,} samples; log: {log_path}, curves: {os.path.join(args.out, 'progress.csv')}",
               flush=True)
-    res = distill(args, log=log)
-    logf.close()
+    with run_log(args.out, echo=not ns.json) as log:
+        res = distill(args, log=log)
     if ns.json:
         print(json.dumps(res))
     else:
