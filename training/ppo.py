@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gaprt.contract import HOVER_ACTION
+from gaprt.contract import HOVER_ACTION, PROPRIO_DIM
 from sim_bridge.env import COLLISION, SUCCESS, TIMEOUT, EnvConfig, GapVecEnv
 from sim_bridge.rewards import RewardConfig
 
@@ -145,7 +145,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
     obs, _ = env.reset(seed=args.seed + 1000 * start_iter)
     priv = env.privileged()
     b_pts = torch.zeros((T, N, 32, 3))
-    b_pro = torch.zeros((T, N, 12))
+    b_pro = torch.zeros((T, N, PROPRIO_DIM))
     b_priv = torch.zeros((T, N, priv.shape[1]))
     b_gi = torch.zeros((T, N), dtype=torch.long)
     b_u = torch.zeros((T, N, 4))
@@ -221,7 +221,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         # ---- update ----
         t_update = time.perf_counter()
         B = T * N
-        f_pts, f_pro, f_priv = b_pts.reshape(B, 32, 3), b_pro.reshape(B, 12), b_priv.reshape(B, -1)
+        f_pts, f_pro, f_priv = b_pts.reshape(B, 32, 3), b_pro.reshape(B, PROPRIO_DIM), b_priv.reshape(B, -1)
         f_gi, f_u, f_logp = b_gi.reshape(B), b_u.reshape(B, 4), b_logp.reshape(B)
         f_adv, f_ret = adv.reshape(B), ret.reshape(B)
         mb = B // args.minibatches
