@@ -1,15 +1,30 @@
 """Rotations between body FRD and world NED, as the runtime needs them (numpy only).
 
-The simulator has its own batched rotation helpers; the runtime may not import it, and
-these are the few it needs, for one vehicle. Quaternions are w-x-y-z, body -> world.
+The one definition of the quaternion -> rotation and Euler -> quaternion maps; the
+simulator's batched helpers (``sim_bridge.rotations``) import them from here. Quaternions
+are w-x-y-z, body -> world.
 """
 from __future__ import annotations
 
 import numpy as np
 
 
+def quat_to_rotmat_batch(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices [..., 3, 3] (body FRD -> world NED) of unit quaternions [..., 4].
+
+    The one definition of this map: the simulator's batched code uses it too.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = (q[..., i] for i in range(4))
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
 def quat_to_rotmat(q_wxyz) -> np.ndarray:
-    """Rotation matrix R_wb [3, 3] (body FRD -> world NED) of a quaternion (normalised here).
+    """Rotation matrix R_wb [3, 3] (body FRD -> world NED) of one quaternion (normalised here).
 
     A non-finite or zero quaternion raises ``ValueError``: an attitude the runtime cannot
     trust must not turn into a silent identity.
@@ -18,21 +33,20 @@ def quat_to_rotmat(q_wxyz) -> np.ndarray:
     n = float(np.sqrt(q @ q))
     if not np.isfinite(n) or n < 1e-9:
         raise ValueError(f"quaternion {q.tolist()} is not a rotation")
-    w, x, y, z = q / n
-    return np.array([
-        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
-        [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
-        [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
-    ])
+    return quat_to_rotmat_batch(q / n)
 
 
-def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
-    """Quaternion w-x-y-z of ZYX Euler angles (yaw, then pitch, then roll)."""
-    cr, sr = np.cos(roll_rad / 2), np.sin(roll_rad / 2)
-    cp, sp = np.cos(pitch_rad / 2), np.sin(pitch_rad / 2)
-    cy, sy = np.cos(yaw_rad / 2), np.sin(yaw_rad / 2)
-    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
+def quat_from_euler(roll_rad, pitch_rad, yaw_rad) -> np.ndarray:
+    """Quaternion(s) w-x-y-z [..., 4] of ZYX Euler angles (yaw, then pitch, then roll), rad."""
+    cr, sr = np.cos(np.asarray(roll_rad) / 2), np.sin(np.asarray(roll_rad) / 2)
+    cp, sp = np.cos(np.asarray(pitch_rad) / 2), np.sin(np.asarray(pitch_rad) / 2)
+    cy, sy = np.cos(np.asarray(yaw_rad) / 2), np.sin(np.asarray(yaw_rad) / 2)
+    return np.stack([
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ], -1)
 
 
-__all__ = ["quat_to_rotmat", "quat_from_euler"]
+__all__ = ["quat_to_rotmat", "quat_to_rotmat_batch", "quat_from_euler"]

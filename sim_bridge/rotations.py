@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from gaprt.frames import quat_from_euler, quat_to_rotmat_batch as quat_to_rotmat  # noqa: F401 (re-exported)
+
 
 def rot_x(a: np.ndarray) -> np.ndarray:
     """Rotation matrices about x by angle(s) ``a`` (rad): [..., 3, 3]."""
@@ -26,17 +28,6 @@ def rot_z(a: np.ndarray) -> np.ndarray:
     return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
 
 
-def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
-    """[..., 4] w-x-y-z -> [..., 3, 3] (body -> world)."""
-    q = np.asarray(q, dtype=np.float64)
-    w, x, y, z = (q[..., i] for i in range(4))
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-
-
 def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     """[..., 3, 3] -> [..., 4] w-x-y-z with w >= 0 (Shepperd's method, branch-free via argmax)."""
     R = np.asarray(R, dtype=np.float64)
@@ -52,19 +43,6 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     q = np.take_along_axis(cands, k[..., None, None], axis=-2)[..., 0, :]
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return q * np.where(q[..., :1] < 0, -1.0, 1.0)
-
-
-def quat_from_euler(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """ZYX Euler angles (rad) -> quaternion [..., 4]."""
-    cr, sr = np.cos(np.asarray(roll) / 2), np.sin(np.asarray(roll) / 2)
-    cp, sp = np.cos(np.asarray(pitch) / 2), np.sin(np.asarray(pitch) / 2)
-    cy, sy = np.cos(np.asarray(yaw) / 2), np.sin(np.asarray(yaw) / 2)
-    return np.stack([
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ], -1)
 
 
 def quat_from_yaw(yaw: np.ndarray) -> np.ndarray:
