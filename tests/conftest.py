@@ -16,3 +16,28 @@ def _compiled_kernels():
     env.reset(seed=0)
     env.step(np.zeros((2, 4)))
     yield
+
+
+@pytest.fixture(scope="session")
+def point_model(tmp_path_factory) -> str:
+    """A randomly initialised point policy exported to ONNX (init_action = hover: it hovers-ish)."""
+    torch = pytest.importorskip("torch")
+    from gaprt.contract import HOVER_ACTION
+    from training.export import export_point_policy
+    from training.networks import PointPolicy
+
+    torch.manual_seed(0)
+    actor = PointPolicy(init_action=torch.tensor(HOVER_ACTION, dtype=torch.float32))
+    path = tmp_path_factory.mktemp("models") / "point.onnx"
+    export_point_policy(actor, path, training={"test": "random init"})
+    return str(path)
+
+
+@pytest.fixture
+def one_torch_thread():
+    """One torch thread: small tensors, and a shared machine (oversubscribed OpenMP spins)."""
+    torch = pytest.importorskip("torch")
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

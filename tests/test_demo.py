@@ -18,22 +18,9 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("numba")
 
 from gaprt import cli  # noqa: E402
-from gaprt.contract import HOVER_ACTION  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-
-
-@pytest.fixture(scope="module")
-def point_model(tmp_path_factory) -> str:
-    from training.export import export_point_policy
-    from training.networks import PointPolicy
-
-    torch.manual_seed(0)
-    actor = PointPolicy(init_action=torch.tensor(HOVER_ACTION, dtype=torch.float32))
-    path = tmp_path_factory.mktemp("models") / "point.onnx"
-    export_point_policy(actor, path, training={"test": "random init"})
-    return str(path)
 
 
 def alive(pid: int) -> bool:

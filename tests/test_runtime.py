@@ -31,19 +31,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="session")
-def point_model(tmp_path_factory) -> str:
-    """A randomly initialised point policy that hovers-ish (init_action = hover)."""
-    from training.export import export_point_policy
-    from training.networks import PointPolicy
-
-    torch.manual_seed(0)
-    actor = PointPolicy(init_action=torch.tensor(HOVER_ACTION, dtype=torch.float32))
-    path = tmp_path_factory.mktemp("models") / "point.onnx"
-    export_point_policy(actor, path, training={"test": "random init"})
-    return str(path)
-
-
-@pytest.fixture(scope="session")
 def pixel_model(tmp_path_factory) -> str:
     """A stand-in pixel policy (CNN -> GRU -> MLP, hovers-ish) with the contract's pixel metadata."""
     import onnx

@@ -7,12 +7,8 @@ torch = pytest.importorskip("torch")
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread: small tensors, and a shared machine (oversubscribed OpenMP spins)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _one_thread(one_torch_thread):
+    """Every test here runs with one torch thread (conftest.one_torch_thread)."""
 
 
 from gaprt.contract import CAMERA, HOVER_ACTION, IMAGE_SHAPE, validate_metadata  # noqa: E402
