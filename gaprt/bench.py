@@ -148,10 +148,7 @@ def bench_loop(rate_hz: float = 50.0, seconds: float = 10.0, model: str | None =
     try:
         sim.start()
         rt = Runtime(policy, link, camera, cfg, say=say, watchdog=sim.problem, stop_when=time_up)
-        gc.collect()
-        gc.freeze()
         summary = rt.run()
-        gc.unfreeze()
     finally:
         link.close()
         camera.close()

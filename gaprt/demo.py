@@ -13,7 +13,6 @@ success_rate, collision_rate, latency_p99_us, deadline_misses, ...).
 """
 from __future__ import annotations
 
-import gc
 import json
 import sys
 from pathlib import Path
@@ -68,10 +67,7 @@ def run_demo(model: str | None = None, episodes: int = 3, gaps: str = "hard", lo
         cfg = FlyConfig(rate_hz=rate_hz, episodes=episodes, lockstep=lockstep, connect_timeout_s=60.0)
         rt = Runtime(policy, link, camera, cfg, say=say if verbose else None, on_episode=on_episode,
                      watchdog=sim.problem)
-        gc.collect()
-        gc.freeze()
         summary = rt.run()
-        gc.unfreeze()
     finally:
         link.close()
         camera.close()

@@ -251,6 +251,18 @@ class Runtime:
 
     # --- run ---------------------------------------------------------------------------------
     def run(self) -> dict:
+        """Run until done; start-up objects are frozen out of the garbage collector meanwhile,
+        so no long collection pauses land inside the control loop."""
+        import gc
+
+        gc.collect()
+        gc.freeze()
+        try:
+            return self._run()
+        finally:
+            gc.unfreeze()
+
+    def _run(self) -> dict:
         self.t_start_ns = time.monotonic_ns()
         mode = "lockstep (a tick per IMU sample)" if self.cfg.lockstep else f"real time at {self.rate_hz:g} Hz"
         self._event("start", f"{self.kind} policy {getattr(self.policy, 'path', '?')}; MAVLink "
@@ -992,14 +1004,10 @@ def fly(model: str, mavlink_link: str, camera_link: str, config: FlyConfig | Non
         signing_key: str | None = None, log_dir: str | None = None, target_system: int = 1,
         say: Callable[[str], None] | None = _print_err, on_episode=None) -> dict:
     """`gaprt fly` as a function: load, open, run, save the log; returns the summary."""
-    import gc
-
     policy = load_policy(model)
     link, camera = open_io(mavlink_link, camera_link, signing_key, target_system)
     try:
         rt = Runtime(policy, link, camera, config, say=say, on_episode=on_episode)
-        gc.collect()
-        gc.freeze()  # start-up objects out of later collections: no long GC pauses in the loop
         summary = rt.run()
     finally:
         link.close()
