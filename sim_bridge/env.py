@@ -89,6 +89,8 @@ class EnvConfig:
     # states by exp(-time to the traversing zone / focus): more starts near the gap
     roll_bins: int = 1  # task subspaces for sampling (IR datasets bring their own)
     start_bins: int = 1
+    gap_scales: tuple[float, ...] = (1.0,)  # polygon scale factors an episode can be given
+    # (curriculum: ``GapVecEnv.set_scale_probs``); index 0 must be 1.0, the real gaps
 
 
 class GapVecEnv:
@@ -113,8 +115,18 @@ class GapVecEnv:
         if abs(self.n_sub * dt - CONTROL_DT_S) > 1e-9 or dt > 0.005 + 1e-12:
             raise ValueError(f"physics_dt_s {dt} must divide the control period {CONTROL_DT_S} and be <= 5 ms")
         self._prm = kernels.params_array(params)
-        self._polys, self._nverts = self.gapset.padded_polygons()
-        self._thickness = np.array([g.thickness_m for g in self.gapset.gaps])
+        self.gap_scales = np.asarray(self.cfg.gap_scales, dtype=np.float64)
+        if self.gap_scales.ndim != 1 or len(self.gap_scales) < 1 or self.gap_scales[0] != 1.0 \
+                or np.any(self.gap_scales <= 0):
+            raise ValueError(f"gap_scales must start with 1.0 and be > 0, got {self.cfg.gap_scales}")
+        self.scale_probs = np.zeros(len(self.gap_scales))
+        self.scale_probs[0] = 1.0
+        # the kernels index polygons by gap * n_scales + scale level (one table, all sizes)
+        polys, self._nverts = self.gapset.padded_polygons()
+        L = len(self.gap_scales)
+        self._polys = np.ascontiguousarray((polys[:, None] * self.gap_scales[None, :, None, None]).reshape(-1, *polys.shape[1:]))
+        self._nverts = np.repeat(self._nverts, L)
+        self._thickness = np.repeat(np.array([g.thickness_m for g in self.gapset.gaps]), L)
         self._edge_pts = np.stack([g.edge_points(N_GAP_POINTS) for g in self.gapset.gaps])  # [G, 32, 2]
         self.bank = StateBank.load(informed_reset) if isinstance(informed_reset, str) else informed_reset
         if self.bank is not None:
@@ -147,6 +159,8 @@ class GapVecEnv:
         self.accel_body, self.R_wb = z(3), z(3, 3)
         self.last_action = np.tile(HOVER_ACTION, (n, 1))
         self.gap_index = z(dt=np.int64)
+        self.scale_level = z(dt=np.int64)  # index into gap_scales, per episode
+        self._kgi = z(dt=np.int64)  # kernel polygon index: gap_index * n_scales + scale_level
         self.roll, self.yaw, self.center, self.R_wg = z(), z(), z(3), z(3, 3)
         self.gap_pts_w = z(N_GAP_POINTS, 3)
         self.subspace = z(dt=np.int64)
@@ -200,8 +214,12 @@ class GapVecEnv:
             use = self._rng.random(m) < self.cfg.informed_reset_prob
             if use.any():
                 self._reset_from_bank(idx[use])
+        L = len(self.gap_scales)
+        self.scale_level[idx] = 0 if L == 1 else self._rng.choice(L, size=m, p=self.scale_probs)
+        self._kgi[idx] = self.gap_index[idx] * L + self.scale_level[idx]
         self.R_wg[idx] = gap_rotation(self.yaw[idx], self.roll[idx])
-        pts = self._edge_pts[self.gap_index[idx]]  # [m, 32, 2] (y^g, z^g)
+        # [m, 32, 2] (y^g, z^g)
+        pts = self._edge_pts[self.gap_index[idx]] * self.gap_scales[self.scale_level[idx], None, None]
         pts_g = np.concatenate([np.zeros(pts.shape[:2] + (1,)), pts], axis=2)
         self.gap_pts_w[idx] = self.center[idx, None, :] + np.einsum("nij,nkj->nki", self.R_wg[idx], pts_g)
         self.steps[idx] = 0
@@ -224,6 +242,14 @@ class GapVecEnv:
             self.accel_body[b, 2] = -self.f[b].sum(axis=1) / self.params.mass_kg
         lo, hi = self.cfg.noise.latency_steps
         self.latency[idx] = self._noise_rng.integers(lo, hi + 1, size=m) if hi > 0 else 0
+
+    def set_scale_probs(self, probs) -> None:
+        """Probabilities [len(gap_scales)] of each gap scale for the episodes that start
+        from now on (a curriculum's knob; episodes in flight keep their gap)."""
+        p = np.asarray(probs, dtype=np.float64)
+        if p.shape != self.gap_scales.shape or np.any(p < 0) or not np.isclose(p.sum(), 1.0):
+            raise ValueError(f"scale probabilities must be {len(self.gap_scales)} values >= 0 summing to 1, got {probs}")
+        self.scale_probs = p / p.sum()
 
     def _reset_from_bank(self, idx: np.ndarray) -> None:
         b = self.bank
@@ -254,7 +280,7 @@ class GapVecEnv:
         cmd = action_to_command(action)
         collided = np.zeros(self.num_envs, dtype=bool)
         kernels.step_kernel(self.p, self.v, self.q, self.w, self.f, cmd, self._active, self._prm, self.n_sub,
-                            self.gap_index, self._polys, self._nverts, self._thickness, self.center, self.R_wg,
+                            self._kgi, self._polys, self._nverts, self._thickness, self.center, self.R_wg,
                             self._scratch_c, self._scratch_p, collided, self.region, self.accel_body, self.R_wb)
         self.steps += 1
         # geometry for rewards and terminations
@@ -328,6 +354,7 @@ class GapVecEnv:
             "gap_index": self.gap_index.copy(),
             "subspace": self.subspace.copy(),
             "from_bank": self.from_bank.copy(),
+            "gap_scale": self.gap_scales[self.scale_level],
             "terms": {name: np.where(done, self.ep_terms[:, i], 0.0) for i, name in enumerate(TERMS)},
         }
 
@@ -391,7 +418,7 @@ class GapVecEnv:
         from .render import render_depth_mask
 
         s = slice(None) if idx is None else idx
-        img = render_depth_mask(self.p[s], self.q[s], self.center[s], self.R_wg[s], self.gap_index[s],
+        img = render_depth_mask(self.p[s], self.q[s], self.center[s], self.R_wg[s], self._kgi[s],
                                 self._polys, self._nverts, self._thickness)
         if self.cfg.noise.depth_m > 0:
             img[:, 0] += self._noise_rng.normal(0.0, self.cfg.noise.depth_m, img[:, 0].shape).astype(np.float32)
@@ -399,9 +426,9 @@ class GapVecEnv:
         return img
 
     def privileged(self) -> np.ndarray:
-        """Critic state [N, 26] float32, in the gap frame: position (3), velocity (3),
+        """Critic state [N, 27] float32, in the gap frame: position (3), velocity (3),
         attitude matrix (9), body rates (3), motor thrust / max (4), gap roll (cos 2ρ,
-        sin 2ρ), time left fraction (1), collided (1)."""
+        sin 2ρ), time left fraction (1), collided (1), log of the gap scale (1; 0 = real size)."""
         d = self.p - self.center
         pg = np.einsum("nji,nj->ni", self.R_wg, d)
         vg = np.einsum("nji,nj->ni", self.R_wg, self.v)
@@ -409,9 +436,10 @@ class GapVecEnv:
         fm = self.f / self.params.max_motor_thrust_n
         rollf = np.stack([np.cos(2 * self.roll), np.sin(2 * self.roll)], axis=1)
         tl = (1.0 - self.steps / self.cfg.max_episode_steps)[:, None]
-        return np.concatenate([pg, vg, Rg, self.w, fm, rollf, tl, self.collided[:, None]], axis=1).astype(np.float32)
+        ls = np.log(self.gap_scales[self.scale_level])[:, None]
+        return np.concatenate([pg, vg, Rg, self.w, fm, rollf, tl, self.collided[:, None], ls], axis=1).astype(np.float32)
 
-    PRIVILEGED_DIM = 26
+    PRIVILEGED_DIM = 27
 
 
 

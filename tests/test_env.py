@@ -562,3 +562,38 @@ def test_informed_reset_bank_roundtrip(tmp_path):
     env = GapVecEnv(4, "hard", informed_reset=str(path), config=EnvConfig(informed_reset_prob=1.0))
     env.reset(seed=1)
     assert env.from_bank.all()
+
+
+# --- gap-size curriculum -------------------------------------------------------------------------
+def test_scaled_gap_lets_an_offset_flight_through_and_scales_the_points():
+    """8 cm off the hard rectangle's centre line (half height 8 cm, body half height 5 cm)
+    a straight flight collides at real size and passes when the gaps are scaled 2x (half
+    height 16 cm); the observed gap points are scaled with the polygon the collision
+    uses, and the critic sees log 2."""
+    start = [[-0.25, 0.0, 0.08]]
+    outcomes, spans = [], []
+    for probs in ([1.0, 0.0], [0.0, 1.0]):
+        env = GapVecEnv(1, "hard", config=EnvConfig(gap_scales=(1.0, 2.0)), autoreset=False)
+        env.set_scale_probs(probs)
+        obs, _ = env.reset(seed=0, options={"tasks": tasks_at(start, vel_g=[2.0, 0.0, 0.0])})
+        pts = obs["gap_points"][0]
+        spans.append(pts[:, 1].max() - pts[:, 1].min())
+        assert env.privileged()[0, -1] == pytest.approx(np.log(2.0) if probs[1] else 0.0)
+        for _ in range(20):
+            _, _, term, trunc, info = env.step(hover(1))
+            if term[0] or trunc[0]:
+                break
+        outcomes.append(info["outcome"][0])
+        assert info["episode"]["gap_scale"][0] == (2.0 if probs[1] else 1.0)
+    assert outcomes == [COLLISION, SUCCESS]
+    assert spans[1] == pytest.approx(2.0 * spans[0], rel=1e-5)
+
+
+def test_scale_config_and_probabilities_are_checked():
+    with pytest.raises(ValueError, match="gap_scales"):
+        GapVecEnv(1, "hard", config=EnvConfig(gap_scales=(2.0, 1.0)))
+    env = GapVecEnv(1, "hard", config=EnvConfig(gap_scales=(1.0, 1.5)))
+    with pytest.raises(ValueError, match="probabilities"):
+        env.set_scale_probs([0.5, 0.6])
+    with pytest.raises(ValueError, match="probabilities"):
+        env.set_scale_probs([1.0])

@@ -14,7 +14,7 @@ def _trained_looking_actor():
     torch.manual_seed(0)
     actor = PointPolicy(init_action=torch.tensor(HOVER_ACTION, dtype=torch.float32))
     for p in actor.head.parameters():  # leave the near-zero init so outputs vary
-        p.data.normal_(0, 0.3)
+        p.data.normal_(0, 0.1)
     rng = np.random.default_rng(0)
     actor.update_norms(torch.from_numpy(rng.normal(0, 1.5, (64, 32, 3)).astype(np.float32)),
                        torch.from_numpy(rng.normal(0, 2.0, (64, 12)).astype(np.float32)))
@@ -26,7 +26,7 @@ def test_onnx_matches_torch(tmp_path):
     path = export_point_policy(actor, tmp_path / "p.onnx", training={"test": True})
     pol = OnnxPolicy(str(path))
     rng = np.random.default_rng(1)
-    pts = rng.normal(0, 1.0, (17, 32, 3)).astype(np.float32)
+    pts = rng.normal(0, 0.3, (17, 32, 3)).astype(np.float32)  # gap points: tens of cm
     pro = rng.normal(0, 1.0, (17, 12)).astype(np.float32)
     a_onnx, c_onnx = pol({"gap_points": pts, "proprio": pro})
     a_t, c_t = torch_point_reference(actor, pts, pro)

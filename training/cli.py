@@ -215,6 +215,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override reward weights (sim_bridge.rewards.RewardConfig), e.g. w_traverse=50")
     p.add_argument("--no-awareness", dest="awareness", action="store_false",
                    help="train without the distillation-awareness reward terms (ablation)")
+    p.add_argument("--curriculum", dest="curriculum_start", type=float, default=d.curriculum_start,
+                   metavar="SCALE", help="gap-size curriculum: start with the gaps scaled by SCALE (e.g. 2) and "
+                   "shrink them by --curriculum-step each time the success rate at the current size reaches "
+                   f"--curriculum-threshold (default {d.curriculum_start}: off)")
+    p.add_argument("--curriculum-step", dest="curriculum_step", type=float, default=d.curriculum_step,
+                   help=f"scale decrement per curriculum level (default {d.curriculum_step})")
+    p.add_argument("--curriculum-threshold", dest="curriculum_threshold", type=float,
+                   default=d.curriculum_threshold, help=f"success rate that advances the curriculum (default {d.curriculum_threshold})")
+    p.add_argument("--gamma", type=float, default=d.gamma, help=f"discount (default {d.gamma})")
     p.add_argument("--seed", type=int, default=d.seed, help="seed (default 0)")
     p.add_argument("--out", default=d.out, help="run directory (default runs/teacher)")
     p.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=d.checkpoint_every,

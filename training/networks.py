@@ -56,18 +56,39 @@ def mlp(sizes: list[int], act=nn.ELU, out_gain: float | None = None) -> nn.Seque
 
 
 class PointEncoder(nn.Module):
-    """Shared per-point MLP then max over points, plus the mean of the points (the gap's
-    centroid, a direct cue for aiming): [B, P, 3] -> [B, width[-1] + 3]. Both pools are
-    symmetric functions, so the encoding does not depend on the order of the points."""
+    """Shared per-point MLP then max over points, plus three closed-form summaries of the
+    point set: its mean (the gap's centroid, a cue for aiming), its second moments and the
+    orientation of its principal axis in the body y-z plane (the gap's roll relative to
+    the body, a cue for aligning). ``forward(pts_norm, pts_m)``: the normalised points for
+    the MLP, the raw points (body FRD, m) for the summaries; [B, P, 3] -> [B, out_dim].
+    Every part is a symmetric function, so the encoding does not depend on point order."""
+
+    N_SUMMARY = 3 + 6 + 2
 
     def __init__(self, widths: tuple[int, ...] = (32, 64)):
         super().__init__()
         self.net = mlp([3, *widths])
-        self.out_dim = widths[-1] + 3
+        self.out_dim = widths[-1] + self.N_SUMMARY
         self.act = nn.ELU()
 
-    def forward(self, pts: torch.Tensor) -> torch.Tensor:
-        return torch.cat([self.act(self.net(pts)).amax(dim=1), pts.mean(dim=1)], dim=-1)
+    @staticmethod
+    def summaries(pts: torch.Tensor) -> torch.Tensor:
+        """[B, P, 3] body FRD m -> [B, 11]: mean (m), standard deviations along x y z (in
+        10 cm), correlations xy xz yz, and (cos 2θ, sin 2θ) * eccentricity of the y-z
+        principal axis (θ: the gap's long axis from body y, about body x)."""
+        mean = pts.mean(dim=1)
+        d = pts - mean.unsqueeze(1)
+        x, y, z = d[..., 0], d[..., 1], d[..., 2]
+        xx, yy, zz = (x * x).mean(1), (y * y).mean(1), (z * z).mean(1)
+        xy, xz, yz = (x * y).mean(1), (x * z).mean(1), (y * z).mean(1)
+        sx, sy, sz = (xx + 1e-8).sqrt(), (yy + 1e-8).sqrt(), (zz + 1e-8).sqrt()
+        mom = torch.stack([10.0 * sx, 10.0 * sy, 10.0 * sz, xy / (sx * sy), xz / (sx * sz), yz / (sy * sz)], dim=-1)
+        tr = yy + zz + 1e-6
+        orient = torch.stack([(yy - zz) / tr, 2.0 * yz / tr], dim=-1)
+        return torch.cat([mean, mom, orient], dim=-1)
+
+    def forward(self, pts_norm: torch.Tensor, pts_m: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.act(self.net(pts_norm)).amax(dim=1), self.summaries(pts_m)], dim=-1)
 
 
 class PointPolicy(nn.Module):
@@ -86,7 +107,7 @@ class PointPolicy(nn.Module):
         self.register_buffer("mean_bias", bias.float())
 
     def features(self, pts: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
-        return torch.cat([self.encoder(self.point_norm(pts)), self.proprio_norm(proprio)], dim=-1)
+        return torch.cat([self.encoder(self.point_norm(pts), pts), self.proprio_norm(proprio)], dim=-1)
 
     def forward(self, pts: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
         return self.head(self.features(pts, proprio)) + self.mean_bias

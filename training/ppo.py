@@ -68,6 +68,14 @@ class PPOArgs:
     reward: dict = field(default_factory=dict)
     """overrides of RewardConfig fields, e.g. {"w_traverse": 50.0}"""
     max_episode_steps: int = 250
+    curriculum_start: float = 1.0
+    """gap-size curriculum: episodes start with the gaps scaled by this factor (1 = off)"""
+    curriculum_step: float = 0.05
+    """scale decrement of one curriculum level"""
+    curriculum_threshold: float = 0.8
+    """success rate at the current scale that moves the curriculum one level smaller"""
+    curriculum_full_prob: float = 0.2
+    """fraction of episodes at the real gap size while the curriculum runs"""
     seed: int = 0
     out: str = "runs/teacher"
     checkpoint_every: int = 20
@@ -87,10 +95,55 @@ class PPOArgs:
         return max(1, self.steps // self.batch_size)
 
 
+def curriculum_scales(args: PPOArgs) -> tuple[float, ...]:
+    """Gap scales of the curriculum, index 0 = 1.0 (the real gaps) up to ``curriculum_start``."""
+    if args.curriculum_start < 1.0 or args.curriculum_step <= 0:
+        raise ValueError(f"curriculum_start must be >= 1 and curriculum_step > 0, got "
+                         f"{args.curriculum_start}, {args.curriculum_step}")
+    n = int(np.ceil((args.curriculum_start - 1.0) / args.curriculum_step - 1e-9))
+    return tuple(float(min(1.0 + i * args.curriculum_step, args.curriculum_start)) for i in range(n + 1))
+
+
+class GapCurriculum:
+    """Gap-size curriculum: new episodes get the current scale (or, with probability
+    ``full_prob``, the real gaps); when the success rate at the current scale reaches
+    ``threshold`` (over at least ``min_episodes``), the gaps shrink by one level.
+    ``level`` is an index into ``scales`` (0 = real size, the curriculum's end)."""
+
+    def __init__(self, env: GapVecEnv, threshold: float, full_prob: float, level: int | None = None,
+                 min_episodes: int = 200):
+        self.env, self.scales = env, env.gap_scales
+        self.threshold, self.full_prob, self.min_episodes = threshold, full_prob, min_episodes
+        self.level = len(self.scales) - 1 if level is None else int(level)
+        self._apply()
+
+    @property
+    def scale(self) -> float:
+        return float(self.scales[self.level])
+
+    def _apply(self) -> None:
+        p = np.zeros(len(self.scales))
+        p[self.level] += 1.0 - (self.full_prob if self.level > 0 else 0.0)
+        p[0] += self.full_prob if self.level > 0 else 0.0
+        self.env.set_scale_probs(p)
+
+    def update(self, outcome: np.ndarray, scale: np.ndarray) -> bool:
+        """Feed one iteration's finished episodes; returns True when the gaps shrank."""
+        if self.level == 0:
+            return False
+        m = np.isclose(scale, self.scale)
+        if m.sum() < self.min_episodes or np.mean(outcome[m] == SUCCESS) < self.threshold:
+            return False
+        self.level -= 1
+        self._apply()
+        return True
+
+
 def make_env(args: PPOArgs) -> GapVecEnv:
     cfg = EnvConfig(max_episode_steps=args.max_episode_steps, reward=RewardConfig(**{
         "awareness": args.awareness, "shaping_lateral_weight": args.shaping_lateral_weight, **args.reward}),
-                    informed_reset_prob=args.ir_prob if args.ir else 0.0, informed_reset_focus_s=args.ir_focus_s)
+                    informed_reset_prob=args.ir_prob if args.ir else 0.0, informed_reset_focus_s=args.ir_focus_s,
+                    gap_scales=curriculum_scales(args))
     return GapVecEnv(args.num_envs, args.gaps, config=cfg, informed_reset=args.ir)
 
 
@@ -110,11 +163,11 @@ def _rate(outcome: np.ndarray, from_bank: np.ndarray | None, bank: bool) -> floa
 
 
 def save_checkpoint(path: Path, actor, critic, opt, args: PPOArgs, iteration: int, global_step: int,
-                    wall_s: float) -> None:
+                    wall_s: float, curriculum_level: int = 0) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save({"actor": actor.state_dict(), "critic": critic.state_dict(), "opt": opt.state_dict(),
-                "args": asdict(args), "iteration": iteration, "global_step": global_step, "wall_s": wall_s},
-               tmp)
+                "args": asdict(args), "iteration": iteration, "global_step": global_step, "wall_s": wall_s,
+                "curriculum_level": curriculum_level}, tmp)
     os.replace(tmp, path)  # never leave a half-written checkpoint
 
 
@@ -131,16 +184,18 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
     actor, critic = make_networks(args, G)
     opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=args.lr, eps=1e-5)
     ckpt_path = out / "checkpoint.pt"
-    start_iter, global_step, wall_prev = 0, 0, 0.0
+    start_iter, global_step, wall_prev, level = 0, 0, 0.0, None
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, weights_only=False)
         actor.load_state_dict(ck["actor"])
         critic.load_state_dict(ck["critic"])
         opt.load_state_dict(ck["opt"])
         start_iter, global_step, wall_prev = ck["iteration"], ck["global_step"], ck["wall_s"]
+        level = ck.get("curriculum_level", 0)
         log(f"resumed from {ckpt_path} at iteration {start_iter}, {global_step:,} env steps")
     (out / "args.json").write_text(json.dumps(asdict(args), indent=2))
 
+    curriculum = GapCurriculum(env, args.curriculum_threshold, args.curriculum_full_prob, level)
     N, T = args.num_envs, args.num_steps
     obs, _ = env.reset(seed=args.seed + 1000 * start_iter)
     priv = env.privileged()
@@ -156,7 +211,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
 
     csv_path = out / "progress.csv"
     fields = ["iteration", "global_step", "wall_s", "env_steps_per_s", "episodes", "success_rate",
-              "collision_rate", "timeout_rate", "normalized_return", "return", "ep_length", "from_bank_frac", "success_rate_bank", "success_rate_random",
+              "success_rate_full", "gap_scale", "collision_rate", "timeout_rate", "normalized_return", "return", "ep_length", "from_bank_frac", "success_rate_bank", "success_rate_random",
               "lr", "approx_kl", "clip_frac", "value_loss", "policy_loss", "std", "rollout_s", "update_s"]
     new_file = not csv_path.exists()
     if not new_file:  # a run resumed by a newer version keeps the columns its file started with
@@ -175,7 +230,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         lr = args.lr * (0.1 + 0.9 * frac)
         for g in opt.param_groups:
             g["lr"] = lr
-        ep_out, ep_ret, ep_nret, ep_len, ep_bank = [], [], [], [], []
+        ep_out, ep_ret, ep_nret, ep_len, ep_bank, ep_scale = [], [], [], [], [], []
         # ---- rollout ----
         with torch.no_grad():
             std = torch.exp(actor.log_std)
@@ -207,6 +262,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
                     ep_nret.append(e["normalized_return"][m])
                     ep_len.append(e["length"][m])
                     ep_bank.append(e["from_bank"][m])
+                    ep_scale.append(e["gap_scale"][m])
             next_val = critic(torch.from_numpy(priv), torch.from_numpy(env.gap_index))
         # ---- GAE ----
         adv = torch.zeros((T, N))
@@ -264,12 +320,19 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         # ---- log ----
         outc = np.concatenate(ep_out) if ep_out else np.zeros(0, dtype=np.int64)
         n_ep = len(outc)
+        scl = np.concatenate(ep_scale) if ep_scale else np.zeros(0)
+        full = scl == 1.0
+        scale_now = curriculum.scale
+        if curriculum.update(outc, scl):
+            log(f"curriculum: gaps now {curriculum.scale:.2f}x")
         wall = wall_prev + time.perf_counter() - t_start
         row = {
             "iteration": it + 1, "global_step": global_step, "wall_s": round(wall, 1),
             "env_steps_per_s": round(B / (time.perf_counter() - t_iter)),
             "episodes": n_ep,
             "success_rate": float(np.mean(outc == SUCCESS)) if n_ep else float("nan"),
+            "success_rate_full": float(np.mean(outc[full] == SUCCESS)) if full.any() else float("nan"),
+            "gap_scale": scale_now,
             "collision_rate": float(np.mean(outc == COLLISION)) if n_ep else float("nan"),
             "timeout_rate": float(np.mean(outc == TIMEOUT)) if n_ep else float("nan"),
             "normalized_return": float(np.mean(np.concatenate(ep_nret))) if n_ep else float("nan"),
@@ -288,11 +351,11 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         last = row
         if progress:
             log(f"it {it + 1}/{args.iterations} steps {global_step:,} | {row['env_steps_per_s']:,} steps/s | "
-                f"SR {row['success_rate']:.3f} (IR {row['success_rate_bank']:.3f}) coll {row['collision_rate']:.3f} ret {row['normalized_return']:.3f} "
+                f"SR {row['success_rate']:.3f} (1x {row['success_rate_full']:.3f}, gaps {scale_now:.2f}x; IR {row['success_rate_bank']:.3f}) coll {row['collision_rate']:.3f} ret {row['normalized_return']:.3f} "
                 f"len {row['ep_length']:.0f} | kl {row['approx_kl']:.4f} std {row['std']:.3f} vloss {row['value_loss']:.3f} "
                 f"| rollout {row['rollout_s']}s update {row['update_s']}s")
         if (it + 1) % args.checkpoint_every == 0 or it + 1 == args.iterations:
-            save_checkpoint(ckpt_path, actor, critic, opt, args, it + 1, global_step, wall)
+            save_checkpoint(ckpt_path, actor, critic, opt, args, it + 1, global_step, wall, curriculum.level)
     csv_f.close()
     elapsed = time.perf_counter() - t_start
     steps_done = global_step - start_iter * args.batch_size if start_iter else global_step
