@@ -27,8 +27,8 @@ def _solve_one(args):
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from .trajopt import solve
 
-    spec, gap = args
-    res = solve(spec, gap)
+    spec, gap, margin_m = args
+    res = solve(spec, gap, margin_m=margin_m)
     return res.trajectory, res.converged
 
 
@@ -41,12 +41,18 @@ class ToPidPolicy:
     control period's zero-order hold and the motors), ``rate_lookahead_s`` for the body-rate
     feed-forward (the rate loop, ~2ζ/ωn = 50 ms, plus the hold). Tuned on 200 seeded 'hard'
     episodes over lookaheads {0.02, 0.04} x {0.05, 0.07} s and gains kr {5, 8, 12},
-    kp {4, 8}, kv/kp {0.6, 0.9}: the defaults were best (19.5% success there)."""
+    kp {4, 8}, kv/kp {0.6, 0.9}: the defaults were best (19.5% success there).
+
+    ``margin_m``: the planner's clearance inside every gap edge. The optimizer minimises
+    time, so its plans graze the edge by exactly this much and the tracker's error decides
+    the outcome: on 200 seeded episodes, 'simple' succeeded 30% / 52% / 55% with 0.5 / 2 /
+    3.5 cm and 'hard' 16% / 31% with 0.5 / 1.5 cm (the hard rectangle leaves 3 cm a side
+    when the body is aligned, so 1.5 cm is about the most it allows)."""
 
     pixels = False
 
     def __init__(self, gaps, workers: int | None = None, lookahead_s: float = 0.02, rate_lookahead_s: float = 0.07,
-                 gains=None, progress: bool = False):
+                 gains=None, progress: bool = False, margin_m: float = 0.015):
         import os
 
         from sim_bridge.gapset import load_gapset
@@ -56,6 +62,7 @@ class ToPidPolicy:
         self.lookahead_s = lookahead_s
         self.rate_lookahead_s = rate_lookahead_s
         self.progress = progress
+        self.margin_m = float(margin_m)
         from .tracking import TrackingGains
 
         self.gains = gains or TrackingGains()
@@ -76,7 +83,7 @@ class ToPidPolicy:
         n = env.num_envs
         jobs = [(TaskSpec(p0=env.p[i].copy(), v0=env.v[i].copy(), center=env.center[i].copy(),
                           roll_rad=float(env.roll[i]), yaw_rad=float(env.yaw[i])),
-                 self.gapset.gaps[int(env.gap_index[i])]) for i in range(n)]
+                 self.gapset.gaps[int(env.gap_index[i])], self.margin_m) for i in range(n)]
         out = []
         t0 = time.perf_counter()
         with mp.get_context("fork").Pool(self.workers) as pool:

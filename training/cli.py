@@ -35,6 +35,10 @@ def cmd_teacher(args) -> int:
 
     kw = {f.name: getattr(args, f.name) for f in fields(PPOArgs) if hasattr(args, f.name) and f.name != "extra"}
     kw["reward"] = _reward_overrides(args.reward_kv)
+    if len(args.init_log_std) not in (1, 4):
+        print(f"error: --init-log-std takes 1 or 4 values, got {len(args.init_log_std)}", file=sys.stderr)
+        return 2
+    kw["init_log_std"] = args.init_log_std[0] if len(args.init_log_std) == 1 else tuple(args.init_log_std)
     pargs = PPOArgs(**kw)
     if args.ir:
         from sim_bridge.informed_reset import StateBank
@@ -206,8 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=d.epochs, help=f"PPO epochs (default {d.epochs})")
     p.add_argument("--minibatches", type=int, default=d.minibatches, help=f"minibatches (default {d.minibatches})")
     p.add_argument("--lr", type=float, default=d.lr, help=f"learning rate (default {d.lr})")
-    p.add_argument("--init-log-std", dest="init_log_std", type=float, default=d.init_log_std,
-                   help=f"initial log std of the pre-squash Gaussian (default {d.init_log_std})")
+    p.add_argument("--init-log-std", dest="init_log_std", type=float, nargs="+", default=[d.init_log_std],
+                   metavar="LOG_STD", help="initial log std of the pre-squash Gaussian: one value, or four "
+                   f"(thrust, roll, pitch, yaw rate) (default {d.init_log_std})")
     p.add_argument("--shaping-lateral-weight", dest="shaping_lateral_weight", type=float,
                    default=d.shaping_lateral_weight,
                    help="k in the shaping distance sqrt(x^2 + k r_lat^2); 1 = the paper's (default 1)")

@@ -94,14 +94,15 @@ class PointEncoder(nn.Module):
 class PointPolicy(nn.Module):
     """Actor: (gap_points [B, 32, 3], proprio [B, 12]) -> pre-squash Gaussian mean [B, 4]."""
 
-    def __init__(self, point_widths=(32, 64), hidden=(128, 128), init_log_std: float = -0.5,
+    def __init__(self, point_widths=(32, 64), hidden=(128, 128), init_log_std: float | tuple = -0.5,
                  init_action: torch.Tensor | None = None):
         super().__init__()
         self.point_norm = RunningNorm(3)
         self.proprio_norm = RunningNorm(PROPRIO_DIM)
         self.encoder = PointEncoder(point_widths)
         self.head = mlp([self.encoder.out_dim + PROPRIO_DIM, *hidden, ACTION_DIM], out_gain=0.01)
-        self.log_std = nn.Parameter(torch.full((ACTION_DIM,), init_log_std))
+        # one value, or one per action (thrust, roll rate, pitch rate, yaw rate)
+        self.log_std = nn.Parameter(torch.ones(ACTION_DIM) * torch.as_tensor(init_log_std, dtype=torch.float32))
         # bias of the mean so that the initial policy hovers (atanh of the hover action)
         bias = torch.zeros(ACTION_DIM) if init_action is None else torch.atanh(init_action.clamp(-0.999, 0.999))
         self.register_buffer("mean_bias", bias.float())

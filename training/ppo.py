@@ -60,7 +60,8 @@ class PPOArgs:
     max_grad_norm: float = 1.0
     target_kl: float = 0.03
     """stop an iteration's epochs early above this approximate KL"""
-    init_log_std: float = -2.3
+    init_log_std: float | tuple[float, ...] = -2.3
+    """initial log std of the pre-squash Gaussian: one value or one per action (T, p, q, r)"""
     awareness: bool = True
     """include the distillation-awareness reward terms"""
     shaping_lateral_weight: float = 1.0
@@ -212,7 +213,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
     csv_path = out / "progress.csv"
     fields = ["iteration", "global_step", "wall_s", "env_steps_per_s", "episodes", "success_rate",
               "success_rate_full", "gap_scale", "collision_rate", "timeout_rate", "normalized_return", "return", "ep_length", "from_bank_frac", "success_rate_bank", "success_rate_random",
-              "lr", "approx_kl", "clip_frac", "value_loss", "policy_loss", "std", "rollout_s", "update_s"]
+              "lr", "approx_kl", "clip_frac", "value_loss", "explained_variance", "policy_loss", "std", "rollout_s", "update_s"]
     new_file = not csv_path.exists()
     if not new_file:  # a run resumed by a newer version keeps the columns its file started with
         with open(csv_path, newline="") as f:
@@ -343,6 +344,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
             "success_rate_random": _rate(outc, np.concatenate(ep_bank) if n_ep else None, False),
             "lr": lr, "approx_kl": float(np.mean(kls)), "clip_frac": float(np.mean(clips)),
             "value_loss": float(np.mean(vls)), "policy_loss": float(np.mean(pls)),
+            "explained_variance": float(1.0 - torch.var(f_ret - b_val.reshape(B)) / (torch.var(f_ret) + 1e-8)),
             "std": float(torch.exp(actor.log_std.detach()).mean()),
             "rollout_s": round(t_update - t_iter, 2), "update_s": round(time.perf_counter() - t_update, 2),
         }
@@ -352,7 +354,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         if progress:
             log(f"it {it + 1}/{args.iterations} steps {global_step:,} | {row['env_steps_per_s']:,} steps/s | "
                 f"SR {row['success_rate']:.3f} (1x {row['success_rate_full']:.3f}, gaps {scale_now:.2f}x; IR {row['success_rate_bank']:.3f}) coll {row['collision_rate']:.3f} ret {row['normalized_return']:.3f} "
-                f"len {row['ep_length']:.0f} | kl {row['approx_kl']:.4f} std {row['std']:.3f} vloss {row['value_loss']:.3f} "
+                f"len {row['ep_length']:.0f} | kl {row['approx_kl']:.4f} std {row['std']:.3f} vloss {row['value_loss']:.3f} ev {row['explained_variance']:.2f} "
                 f"| rollout {row['rollout_s']}s update {row['update_s']}s")
         if (it + 1) % args.checkpoint_every == 0 or it + 1 == args.iterations:
             save_checkpoint(ckpt_path, actor, critic, opt, args, it + 1, global_step, wall, curriculum.level)
@@ -367,7 +369,8 @@ def load_actor(run_dir: str | Path) -> tuple[PointPolicy, dict]:
     """The actor of a run's checkpoint, with its arguments."""
     ck = torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False)
     a = ck["args"]
-    actor = PointPolicy(tuple(a["point_widths"]), tuple(a["hidden"]), a["init_log_std"])
+    ls = a["init_log_std"]
+    actor = PointPolicy(tuple(a["point_widths"]), tuple(a["hidden"]), tuple(ls) if isinstance(ls, list) else ls)
     actor.load_state_dict(ck["actor"])
     actor.eval()
     return actor, ck
