@@ -48,7 +48,10 @@ is held ``phase_margin_ms`` after the 95th percentile of the recent IMU arrival 
 (set at once when the sensors first pass the health gate, then followed by at most
 0.25 ms per tick), so a tick follows the newest sample instead of waiting up to a period
 for it. A tick that starts a period or more late skips the ticks it missed (counted as
-deadline misses). Lockstep (``lockstep=True``): a tick runs on each new HIGHRES_IMU
+deadline misses). In flight the camera sets the phase (``frame_trigger``): a new frame
+ticks the loop as soon as the IMU sample sent after it has arrived (2 ms at most), so a
+frame waits for nothing but the policy; the deadline, ``1 + frame_grace`` periods after
+such a tick, is then the fallback that keeps the loop running when a frame is lost. Lockstep (``lockstep=True``): a tick runs on each new HIGHRES_IMU
 sample (as PX4's rate loop runs on gyro samples) -- the autopilot advances one period per
 setpoint, so evaluation runs as fast as both sides allow, with the same code; durations
 in flight (failsafe levelling, the flight time limit) count autopilot time, so they mean
@@ -144,6 +147,8 @@ class FlyConfig:
     stop_timeout_s: float = 4.0  # after a stop request: leave within this long, done or not
     max_flight_s: float = 30.0  # one flight longer than this is ended (level, hand back)
     phase_margin_ms: float = 1.0  # real time: tick this long after the IMU arrival phase
+    frame_trigger: bool = True  # real time, in flight: tick as soon as a new camera frame arrives
+    frame_grace: float = 0.25  # ... and after such a tick wait up to (1 + this) periods for the next
     duration_s: float | None = None  # stop after this much wall time (benchmarks)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
@@ -213,6 +218,7 @@ class Runtime:
         self.hover_thrust: float | None = None
         self.last_action = HOVER_ACTION.copy()
         self._last_used_seq: int | None = None
+        self._last_tick_ns = 0
         # phase machine
         self.phase = Phase.CONNECT
         self._phase_t0_ns = 0
@@ -327,20 +333,50 @@ class Runtime:
             return False
         return bool(ready)
 
+    FRAME_IMU_WAIT_NS = 2_000_000  # after a new frame, wait this long at most for the IMU sample after it
+
+    def _frame_tick_at(self) -> int | None:
+        """Frame trigger: when to tick for a camera frame the policy has not seen yet (at
+        least half a period after the last tick): at once if an IMU sample arrived after it
+        (the autopilot sends its sensors right after the frame), else when the sample is
+        ``FRAME_IMU_WAIT_NS`` overdue. None: no such frame."""
+        f = self.frame
+        if f is None or f.seq == self._last_used_seq:
+            return None
+        earliest = self._last_tick_ns + self.period_ns // 2
+        if self.imu is not None and self.imu.recv_ns >= f.recv_ns:
+            return earliest
+        return max(earliest, f.recv_ns + self.FRAME_IMU_WAIT_NS)
+
     def _wait_deadline(self) -> None:
         t = self._t
+        trigger = self.cfg.frame_trigger and self.phase is Phase.FLY
         if self.next_deadline_ns is None:
             self.next_deadline_ns = time.monotonic_ns() + self.period_ns
-        else:
+        elif not trigger:
             self._align_deadlines(slew_ns=PHASE_SLEW_NS)
         d = self.next_deadline_ns
+        on_frame = False
         while True:
             now = time.monotonic_ns()
+            until = d
+            if trigger:
+                at = self._frame_tick_at()
+                if at is not None and now >= at:
+                    on_frame = True
+                    break
+                if at is not None:
+                    until = min(d, at)
             if now >= d:
                 break
-            if self._select((d - now) / 1e9):
+            if self._select((until - now) / 1e9):
                 self._ingest()
         start = time.monotonic_ns()
+        self._last_tick_ns = start
+        if on_frame:  # the frame sets the phase; the deadline becomes the fallback for a lost frame
+            self.next_deadline_ns = start + int(self.period_ns * (1.0 + self.cfg.frame_grace))
+            t.deadline_ns, t.late_ns, t.skipped = start, 0, 0
+            return
         nxt = d + self.period_ns
         skipped = 0
         if start >= nxt:
