@@ -229,6 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--curriculum-threshold", dest="curriculum_threshold", type=float,
                    default=d.curriculum_threshold, help=f"success rate that advances the curriculum (default {d.curriculum_threshold})")
     p.add_argument("--gamma", type=float, default=d.gamma, help=f"discount (default {d.gamma})")
+    p.add_argument("--threads", dest="torch_threads", type=int, default=d.torch_threads,
+                   help=f"torch threads (default {d.torch_threads}; 1 when two runs share the machine)")
     p.add_argument("--seed", type=int, default=d.seed, help="seed (default 0)")
     p.add_argument("--out", default=d.out, help="run directory (default runs/teacher)")
     p.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=d.checkpoint_every,

@@ -212,7 +212,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
 
     csv_path = out / "progress.csv"
     fields = ["iteration", "global_step", "wall_s", "env_steps_per_s", "episodes", "success_rate",
-              "success_rate_full", "gap_scale", "collision_rate", "timeout_rate", "normalized_return", "return", "ep_length", "from_bank_frac", "success_rate_bank", "success_rate_random",
+              "success_rate_full", "normalized_return_full", "gap_scale", "collision_rate", "timeout_rate", "normalized_return", "return", "ep_length", "from_bank_frac", "success_rate_bank", "success_rate_random",
               "lr", "approx_kl", "clip_frac", "value_loss", "explained_variance", "policy_loss", "std", "rollout_s", "update_s"]
     new_file = not csv_path.exists()
     if not new_file:  # a run resumed by a newer version keeps the columns its file started with
@@ -333,6 +333,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
             "episodes": n_ep,
             "success_rate": float(np.mean(outc == SUCCESS)) if n_ep else float("nan"),
             "success_rate_full": float(np.mean(outc[full] == SUCCESS)) if full.any() else float("nan"),
+            "normalized_return_full": float(np.mean(np.concatenate(ep_nret)[full])) if full.any() else float("nan"),
             "gap_scale": scale_now,
             "collision_rate": float(np.mean(outc == COLLISION)) if n_ep else float("nan"),
             "timeout_rate": float(np.mean(outc == TIMEOUT)) if n_ep else float("nan"),
