@@ -60,3 +60,24 @@ def test_runtime_refuses_mismatched_rate(tmp_path):
     onnx.save(m, str(tmp_path / "bad.onnx"))
     with pytest.raises(ContractMismatch, match="control_rate_hz 25.0 != 50.0"):
         OnnxPolicy(str(tmp_path / "bad.onnx"))
+
+
+def test_point_summaries_read_the_gap_roll_relative_to_the_body():
+    """A 50 x 20 cm rectangle 2 m ahead, rolled by θ about the body x axis: the orientation
+    summary is (cos 2θ, sin 2θ) * eccentricity, the mean is the centre, order does not matter."""
+    from training.networks import PointEncoder
+
+    u = np.linspace(0, 1, 8, endpoint=False)
+    edge = np.concatenate([np.stack([-0.25 + 0.5 * u, np.full(8, 0.1)], 1), np.stack([np.full(8, 0.25), 0.1 - 0.2 * u], 1),
+                           np.stack([0.25 - 0.5 * u, np.full(8, -0.1)], 1), np.stack([np.full(8, -0.25), -0.1 + 0.2 * u], 1)])
+    for theta in (0.0, 0.4, -0.9, np.pi / 2):
+        c, s = np.cos(theta), np.sin(theta)
+        yz = edge @ np.array([[c, s], [-s, c]])
+        pts = np.concatenate([np.full((32, 1), 2.0), yz + [0.1, -0.05]], axis=1).astype(np.float32)
+        f = PointEncoder.summaries(torch.from_numpy(pts)[None])[0].numpy()
+        np.testing.assert_allclose(f[:3], [2.0, 0.1, -0.05], atol=1e-5)
+        ang = 0.5 * np.arctan2(f[10], f[9])
+        assert np.isclose(np.cos(2 * (ang - theta)), 1.0, atol=1e-4)
+        assert np.hypot(f[9], f[10]) > 0.5  # elongated: a clear axis
+        perm = PointEncoder.summaries(torch.from_numpy(pts[::-1].copy())[None])[0].numpy()
+        np.testing.assert_allclose(perm, f, atol=1e-5)
