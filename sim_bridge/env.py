@@ -128,6 +128,7 @@ class GapVecEnv:
         self._nverts = np.repeat(self._nverts, L)
         self._thickness = np.repeat(np.array([g.thickness_m for g in self.gapset.gaps]), L)
         self._edge_pts = np.stack([g.edge_points(N_GAP_POINTS) for g in self.gapset.gaps])  # [G, 32, 2]
+        self._axis_g = np.stack([np.r_[0.0, g.principal_axis()] for g in self.gapset.gaps])  # [G, 3] gap frame
         self.bank = StateBank.load(informed_reset) if isinstance(informed_reset, str) else informed_reset
         if self.bank is not None:
             if self.bank.gap_names != self.gapset.names:
@@ -295,7 +296,8 @@ class GapVecEnv:
         speed = np.linalg.norm(self.v, axis=1)
         terms = compute_terms(self.cfg.reward, self.xg, xg_prev, self.dist, dist_prev, action, self.last_action,
                               HOVER_ACTION, speed, n_vis, N_GAP_POINTS, nu_x, nu_g, self.R_wg[:, :, 0], collided,
-                              self.shape_dist, shape_prev)
+                              self.shape_dist, shape_prev, self.R_wb[:, :, 1],
+                              np.einsum("nij,nj->ni", self.R_wg, self._axis_g[self.gap_index]))
         reward = terms.sum(axis=1)
         self.ep_terms += terms
         self.ep_task += task_progress(self.cfg.reward, self.xg, xg_prev, self.dist, dist_prev, collided)

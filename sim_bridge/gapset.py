@@ -70,6 +70,13 @@ class Gap:
         """``n`` points uniformly spaced by arc length along the edge, [n, 2] (y^g, z^g), m."""
         return sample_perimeter(self.polygon_m, n)
 
+    def principal_axis(self) -> np.ndarray:
+        """Unit vector [2] (y^g, z^g) of the edge's principal (longest) axis: the direction
+        the body's y axis should take through the gap. Sign arbitrary (the axis is a line)."""
+        pts = self.edge_points(512)
+        w, v = np.linalg.eigh(np.cov((pts - pts.mean(axis=0)).T))
+        return v[:, int(np.argmax(w))]
+
 
 @dataclass(frozen=True)
 class GapSet:

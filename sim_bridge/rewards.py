@@ -14,6 +14,9 @@ Terms, per control step (all "before weighting" values are in the units shown):
   awareness  lambda_vis I[|x^g| > l] |g_vis|/n  - lambda_head I[|x^g| > l] |nu^x - nu^g|
              - lambda_normal I[|x^g| <= l] |nu^x - n^g|
   collision  -1 on the step that collides (an addition to the paper's five terms)
+  roll_align -lambda_roll_align I[-align_zone <= x^g <= l] (1 - (nu^y . a^g)^2): the body y axis
+             nu^y against the gap's principal axis a^g (a line: 180° apart is aligned); 0 by
+             default (the paper has no such term; see docs/teacher-experiments.md)
 
 Notes where we read the paper:
 * The paper prints the aggressiveness indicator as |v| <= v_max, which would pay a
@@ -38,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-TERMS = ("traverse", "shaping", "jerk", "aggressive", "awareness", "collision")
+TERMS = ("traverse", "shaping", "jerk", "aggressive", "awareness", "collision", "roll_align")
 
 
 @dataclass(frozen=True)
@@ -58,16 +61,20 @@ class RewardConfig:
     zone_radius_m: float = 0.50  # d: |p - p^g| <= d for the traversing reward
     shaping_lateral_weight: float = 1.0  # k: shaping distance sqrt(x_g^2 + k (y_g^2 + z_g^2)); 1 = paper
     awareness: bool = True  # False: the distillation-awareness terms are off (ablation)
+    lambda_roll_align: float = 0.0  # roll-alignment penalty per step near the gap (0 = paper)
+    align_zone_m: float = 1.0  # ... applied from this far in front of the wall's centre plane
 
 
 def compute_terms(cfg: RewardConfig, xg, xg_prev, dist, dist_prev, action, action_prev, hover_action,
                   speed, n_visible, n_points, nu_x, nu_g, n_g, collided, shape_dist=None,
-                  shape_dist_prev=None) -> np.ndarray:
+                  shape_dist_prev=None, nu_y=None, gap_axis=None) -> np.ndarray:
     """Weighted reward terms [N, len(TERMS)] for one control step (see module docstring).
 
     xg, dist: [N] at t; *_prev at t-1. action, action_prev: [N, 4] normalised.
     nu_x, nu_g, n_g: [N, 3] unit vectors (world). collided: [N] bool. shape_dist(_prev): the
     shaping distance (``shaping_lateral_weight``); defaults to ``dist`` (the paper's).
+    nu_y, gap_axis: [N, 3] unit vectors (world), the body y axis and the gap's principal
+    axis, for the roll-alignment term (ignored when ``lambda_roll_align`` is 0).
     """
     l = cfg.zone_half_length_m
     in_zone = np.abs(xg) <= l
@@ -89,6 +96,12 @@ def compute_terms(cfg: RewardConfig, xg, xg_prev, dist, dist_prev, action, actio
     else:
         out[:, 4] = 0.0
     out[:, 5] = -cfg.w_collision * collided
+    if cfg.lambda_roll_align > 0 and nu_y is not None:
+        near = (xg >= -cfg.align_zone_m) & (xg <= l)
+        c = np.einsum("ni,ni->n", nu_y, gap_axis)
+        out[:, 6] = -cfg.lambda_roll_align * np.where(near, 1.0 - c * c, 0.0)
+    else:
+        out[:, 6] = 0.0
     return out
 
 

@@ -291,7 +291,7 @@ def _terms(**kw):
     cfg = kw.pop("cfg", RewardConfig())
     for k, v in kw.items():
         base[k] = np.atleast_1d(np.asarray(v)) if k not in ("n_points",) else v
-        if k in ("action", "action_prev", "nu_x", "nu_g", "n_g"):
+        if k in ("action", "action_prev", "nu_x", "nu_g", "n_g", "nu_y", "gap_axis"):
             base[k] = np.atleast_2d(np.asarray(v, dtype=np.float64))
     return compute_terms(cfg, **base)[0]
 
@@ -597,3 +597,20 @@ def test_scale_config_and_probabilities_are_checked():
         env.set_scale_probs([0.5, 0.6])
     with pytest.raises(ValueError, match="probabilities"):
         env.set_scale_probs([1.0])
+
+
+def test_roll_align_term_near_the_gap_only():
+    """The body y axis along the gap's long axis (either way) costs nothing, across it the
+    full weight; only between align_zone_m in front of the wall and the zone's end."""
+    cfg = RewardConfig(lambda_roll_align=0.05)
+    axis = np.array([[0.0, 1.0, 0.0]])
+    for nu_y, xg, want in (([0, 1, 0], -0.5, 0.0), ([0, -1, 0], -0.5, 0.0), ([0, 0, 1], -0.5, -0.05),
+                           ([0, 0, 1], -1.5, 0.0), ([0, 0, 1], 0.1, -0.05), ([0, 0, 1], 0.3, 0.0)):
+        t = _terms(cfg=cfg, xg=xg, xg_prev=xg, nu_y=np.array([nu_y], dtype=float), gap_axis=axis)
+        assert t[T["roll_align"]] == pytest.approx(want)
+    assert _terms(xg=-0.5, nu_y=np.array([[0.0, 0, 1]]), gap_axis=axis)[T["roll_align"]] == 0.0  # paper default
+
+
+def test_principal_axis_is_the_long_side():
+    rect = HARD.gaps[RECT]
+    assert abs(rect.principal_axis()[0]) == pytest.approx(1.0, abs=1e-4)  # 44 cm wide, 16 cm tall
