@@ -62,6 +62,30 @@ class NoiseConfig:
     depth_m: float = 0.0  # std of depth pixels (renderer), m
     latency_steps: tuple[int, int] = (0, 0)  # observation delay range in control steps (per episode)
 
+    @classmethod
+    def from_dict(cls, noise: dict | None) -> "NoiseConfig":
+        """From a plain dict of field values (``latency_steps`` as a 2-sequence); unknown keys refused."""
+        kw = dict(noise or {})
+        if "latency_steps" in kw:
+            kw["latency_steps"] = tuple(int(x) for x in kw["latency_steps"])
+        known = set(cls.__dataclass_fields__)
+        bad = sorted(set(kw) - known)
+        if bad:
+            raise ValueError(f"unknown noise setting(s) {bad}; known: {sorted(known)}")
+        return cls(**kw)
+
+    @staticmethod
+    def parse_items(items: list[str] | None) -> dict:
+        """``["depth_m=0.02", "latency_steps=1,2"]`` (a CLI's KEY=VALUE list) -> a checked dict."""
+        out: dict = {}
+        for item in items or []:
+            key, sep, val = item.partition("=")
+            if not sep:
+                raise ValueError(f"--noise expects KEY=VALUE, got {item!r}")
+            out[key] = [int(x) for x in val.split(",")] if key == "latency_steps" else float(val)
+        NoiseConfig.from_dict(out)
+        return out
+
     @property
     def any(self) -> bool:
         return any(x > 0 for x in (self.gap_points_m, self.attitude_rad, self.velocity_m_s, self.accel_m_s2, self.depth_m)) \

@@ -69,6 +69,11 @@ def test_evaluate_model_and_report(workdir, capsys):
                       "--seed", "4", "--batch", "7", "--json")
     r2 = json.loads(o2)
     assert r2["success_rate"] == res["success_rate"] and r2["normalized_return"] == pytest.approx(res["normalized_return"])
+    rc3, o3, _ = _run(capsys, "evaluate", "--model", str(workdir / "p.onnx"), "--gaps", "hard", "--episodes", "20",
+                      "--seed", "4", "--noise", "velocity_m_s=0.5", "latency_steps=1,2", "--json")
+    r3 = json.loads(o3)
+    assert rc3 == 0 and r3["noise"] == {"velocity_m_s": 0.5, "latency_steps": [1, 2]} and r3["episodes"] == 20
+    assert res["noise"] == {}
     (workdir / "ev.json").write_text(o)
     rc, o, _ = _run(capsys, "report", "--runs", str(workdir / "run"), "--eval", f"teacher={workdir / 'ev.json'}",
                     "--out", str(workdir / "report"))
@@ -85,6 +90,8 @@ def test_bad_inputs_fail_clearly(workdir, capsys):
     assert rc == 2 and "no informed-reset dataset" in err
     rc, _, err = _run(capsys, "evaluate", "--policy", "warp-drive", "--episodes", "2")
     assert rc == 2 and "unknown baseline 'warp-drive'" in err
+    rc, _, err = _run(capsys, "evaluate", "--policy", "hover", "--episodes", "2", "--noise", "fog=1")
+    assert rc == 2 and "unknown noise setting" in err
 
 
 def test_model_card_from_metadata_and_eval(workdir, capsys):

@@ -129,8 +129,13 @@ def cmd_evaluate(args) -> int:
             shown[0] = done
             print(f"  {done}/{total} episodes ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
 
-    res = evaluate(policy, args.gaps, episodes=args.episodes, seed=args.seed, batch=args.batch, progress=progress)
-    res = {"policy": label, "gaps": args.gaps, "seed": args.seed, **res, "wall_s": round(time.perf_counter() - t0, 2)}
+    from sim_bridge.env import EnvConfig, NoiseConfig
+
+    noise = NoiseConfig.parse_items(args.noise)
+    res = evaluate(policy, args.gaps, episodes=args.episodes, seed=args.seed, batch=args.batch, progress=progress,
+                   config=EnvConfig(noise=NoiseConfig.from_dict(noise)))
+    res = {"policy": label, "gaps": args.gaps, "seed": args.seed, "noise": noise, **res,
+           "wall_s": round(time.perf_counter() - t0, 2)}
     if args.json:
         print(json.dumps(res))
     else:
@@ -260,6 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the episodes (default 0)")
     p.add_argument("--batch", type=int, default=1000, help="episodes simulated at once (default 1000)")
     p.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
+    p.add_argument("--noise", nargs="*", metavar="KEY=VALUE",
+                   help="sensor noise and latency (sim_bridge.env.NoiseConfig fields), e.g. depth_m=0.02 "
+                        "attitude_rad=0.01 velocity_m_s=0.05 accel_m_s2=0.2 latency_steps=1,2 (20 ms steps)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_evaluate)
 

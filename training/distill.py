@@ -179,14 +179,7 @@ def make_groups(args: DistillArgs) -> list[Group]:
 
 
 def _noise_config(noise: dict) -> NoiseConfig:
-    kw = dict(noise or {})
-    if "latency_steps" in kw:
-        kw["latency_steps"] = tuple(int(x) for x in kw["latency_steps"])
-    known = {f.name for f in fields(NoiseConfig)}
-    bad = sorted(set(kw) - known)
-    if bad:
-        raise ValueError(f"unknown noise setting(s) {bad}; known: {sorted(known)}")
-    return NoiseConfig(**kw)
+    return NoiseConfig.from_dict(noise)
 
 
 # --- the chunk buffer -------------------------------------------------------------------------
@@ -619,14 +612,7 @@ rendering frames/s, training samples/s). Export with `gaprt-train export OUT --o
 
 
 def _parse_noise(items: list[str] | None) -> dict:
-    out: dict = {}
-    for item in items or []:
-        key, sep, val = item.partition("=")
-        if not sep:
-            raise ValueError(f"--noise expects KEY=VALUE, got {item!r}")
-        out[key] = [int(x) for x in val.split(",")] if key == "latency_steps" else float(val)
-    _noise_config(out)
-    return out
+    return NoiseConfig.parse_items(items)
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
