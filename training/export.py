@@ -113,7 +113,10 @@ def export_run(run_dir: str | Path, out: str | Path) -> Path:
 
     actor, ck = load_actor(run_dir)
     args = ck["args"]
-    training = {"algorithm": "PPO" + (" + informed reset" if args.get("ir") else ""), "gaps": args["gaps"],
+    curriculum = float(args.get("curriculum_start", 1.0)) > 1.0
+    training = {"algorithm": "PPO" + (" + informed reset" if args.get("ir") else "")
+                + (" + gap-size curriculum" if curriculum else ""), "gaps": args["gaps"],
+                "curriculum_level": int(ck.get("curriculum_level", 0)),
                 "env_steps": int(ck["global_step"]), "wall_s": round(float(ck["wall_s"]), 1),
                 "seed": args["seed"], "awareness_reward": args["awareness"], "run": str(run_dir),
                 "args": json.loads(json.dumps(args, default=str))}
