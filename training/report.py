@@ -24,6 +24,9 @@ def read_run(run: str | Path) -> dict:
         rows = list(csv.DictReader(f))
     if not rows:
         raise ValueError(f"{prog}: empty")
+    if "iteration" in rows[0]:  # a resumed run repeats the iterations after its last checkpoint: keep the rerun
+        last = {r["iteration"]: i for i, r in enumerate(rows)}
+        rows = [r for i, r in enumerate(rows) if last[r["iteration"]] == i]
     args = json.loads((run / "args.json").read_text()) if (run / "args.json").is_file() else {}
     cols = {k: np.array([float(r[k]) if r[k] not in ("", "nan") else np.nan for r in rows]) for k in rows[0]}
     # a curriculum run's headline columns are its real-size episodes (the rest fly scaled gaps)
