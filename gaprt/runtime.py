@@ -403,6 +403,19 @@ class Runtime:
 
     # step 2: ingest ------------------------------------------------------------------------------
     def _ingest(self) -> None:
+        # the camera first: inputs are stamped when read, and the autopilot sends a period's
+        # frame before its IMU sample, so reading in that order keeps the stamps in order
+        frame = self.camera.poll()
+        if frame is not None:
+            try:
+                check_frame(frame, self.kind)
+            except FrameError as exc:
+                self.frame_errors += 1
+                if str(exc) != self.last_frame_error:
+                    self._event("frame_error", str(exc))
+                self.last_frame_error = str(exc)
+            else:
+                self.frame = frame
         for kind, value in self.link.poll():
             if kind == "imu":
                 self._on_imu(value)
@@ -421,17 +434,6 @@ class Runtime:
                 self._event("statustext", value[1])
             elif kind == "episode_end":
                 self._on_episode_end(value)
-        frame = self.camera.poll()
-        if frame is not None:
-            try:
-                check_frame(frame, self.kind)
-            except FrameError as exc:
-                self.frame_errors += 1
-                if str(exc) != self.last_frame_error:
-                    self._event("frame_error", str(exc))
-                self.last_frame_error = str(exc)
-            else:
-                self.frame = frame
 
     def _on_imu(self, s) -> None:
         self.imu = s
