@@ -30,15 +30,19 @@ def read_run(run: str | Path) -> dict:
     args = json.loads((run / "args.json").read_text()) if (run / "args.json").is_file() else {}
     cols = {k: np.array([float(r[k]) if r[k] not in ("", "nan") else np.nan for r in rows]) for k in rows[0]}
     # a curriculum run's headline columns are its real-size episodes (the rest fly scaled gaps)
+    curriculum = float(args.get("curriculum_start", 1.0)) > 1.0
+    mixed = set()  # columns of a curriculum run that count every gap size (logged before the split existed)
     for key in ("success_rate", "normalized_return"):
         if key + "_full" in cols:
             cols[key + "_all_scales"] = cols[key]
             cols[key] = cols[key + "_full"]
-    curriculum = float(args.get("curriculum_start", 1.0)) > 1.0
+        elif curriculum:
+            mixed.add(key)
     label = args.get("extra", {}).get("label") or (("PPO+IR" if args.get("ir") else "PPO")
                                                    + (" +curriculum" if curriculum else "")
                                                    + ("" if args.get("awareness", True) else " w/o DA"))
-    return {"name": run.name, "label": label, "gaps": args.get("gaps", "?"), "cols": cols, "args": args}
+    return {"name": run.name, "label": label, "gaps": args.get("gaps", "?"), "cols": cols, "args": args,
+            "mixed": mixed}
 
 
 def _smooth(y: np.ndarray, k: int = 5) -> np.ndarray:
@@ -65,11 +69,12 @@ def write_report(runs: list[str], out: str | Path, evals: dict[str, str] | None 
             ax = axes[r, c]
             for d in (d for d in data if d["gaps"] == gs):
                 x = d["cols"]["global_step"] / 1e6
-                ax.plot(x, _smooth(d["cols"][key]), label=f"{d['label']} ({d['name']})")
+                tag = ", all gap sizes" if key in d["mixed"] else ""
+                ax.plot(x, _smooth(d["cols"][key]), label=f"{d['label']} ({d['name']}{tag})")
             for name, e in ev.items():
                 if e.get("gaps") == gs and e.get("policy") == "to-pid":
                     ax.axhline(e[key], color="k", ls="--", lw=1, label="TO+PID")
-            ax.set_title(f"{gs}: {title} (training episodes at real gap size)")
+            ax.set_title(f"{gs}: {title} (training episodes, real gap size)")
             ax.set_xlabel("env steps (millions)")
             ax.grid(alpha=0.3)
             if key == "success_rate":
