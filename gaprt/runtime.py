@@ -51,8 +51,9 @@ for it. A tick that starts a period or more late skips the ticks it missed (coun
 deadline misses). In flight the camera sets the phase (``frame_trigger``): a new frame
 ticks the loop as soon as the IMU sample sent after it has arrived (2 ms at most), so a
 frame waits for nothing but the policy; the deadline, ``1 + frame_grace`` periods after
-such a tick, is then the fallback that keeps the loop running when a frame is lost. Lockstep (``lockstep=True``): a tick runs on each new HIGHRES_IMU
-sample (as PX4's rate loop runs on gyro samples) -- the autopilot advances one period per
+such a tick, is then the fallback that keeps the loop running when a frame is lost.
+Lockstep (``lockstep=True``): a tick runs on each new HIGHRES_IMU sample
+(as PX4's rate loop runs on gyro samples) -- the autopilot advances one period per
 setpoint, so evaluation runs as fast as both sides allow, with the same code; durations
 in flight (failsafe levelling, the flight time limit) count autopilot time, so they mean
 the same in both modes.

@@ -273,3 +273,25 @@ def test_models_dirs_honour_the_environment(tmp_path, monkeypatch):
 def test_rotation_helper_matches_euler():
     R = quat_to_rotmat(quat_from_euler(0.0, 0.0, np.pi / 2))
     np.testing.assert_allclose(R @ [1, 0, 0], [0, 1, 0], atol=1e-12)  # body forward = east
+
+
+def test_frame_trigger_ticks_after_the_frames_imu_sample_or_its_timeout():
+    """The frame-triggered tick: at once when the IMU sample behind the frame has arrived,
+    else 2 ms after the frame; never a frame twice; never within half a period of the last tick."""
+    from types import SimpleNamespace
+
+    from gaprt.runtime import Runtime
+
+    P = 20_000_000
+    st = SimpleNamespace(frame=SimpleNamespace(seq=7, recv_ns=100_000_000), _last_used_seq=6, _last_tick_ns=85_000_000,
+                         period_ns=P, imu=SimpleNamespace(recv_ns=99_000_000), FRAME_IMU_WAIT_NS=Runtime.FRAME_IMU_WAIT_NS)
+    at = Runtime._frame_tick_at
+    assert at(st) == 102_000_000  # the IMU sample is older than the frame: wait for it, 2 ms at most
+    st.imu.recv_ns = 100_050_000
+    assert at(st) == 95_000_000  # it came: tick now (the half-period guard is long past)
+    st._last_tick_ns = 99_000_000
+    assert at(st) == 109_000_000  # a tick 1 ms ago: not before half a period
+    st._last_used_seq = 7
+    assert at(st) is None  # this frame was used already
+    st.frame = None
+    assert at(st) is None
