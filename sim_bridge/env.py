@@ -320,8 +320,7 @@ class GapVecEnv:
         speed = np.linalg.norm(self.v, axis=1)
         terms = compute_terms(self.cfg.reward, self.xg, xg_prev, self.dist, dist_prev, action, self.last_action,
                               HOVER_ACTION, speed, n_vis, N_GAP_POINTS, nu_x, nu_g, self.R_wg[:, :, 0], collided,
-                              self.shape_dist, shape_prev, self.R_wb[:, :, 1],
-                              np.einsum("nij,nj->ni", self.R_wg, self._axis_g[self.gap_index]))
+                              self.shape_dist, shape_prev, *self._roll_align_axes())
         reward = terms.sum(axis=1)
         self.ep_terms += terms
         self.ep_task += task_progress(self.cfg.reward, self.xg, xg_prev, self.dist, dist_prev, collided)
@@ -350,6 +349,13 @@ class GapVecEnv:
                 for k in obs:
                     obs[k][di] = fresh[k]
         return obs, reward.astype(np.float32), terminated, truncated, info
+
+    def _roll_align_axes(self):
+        """(body y axis, gap principal axis) [N, 3] world for the roll-alignment term; (None,
+        None) when it is off, so the default reward pays nothing for it on the step path."""
+        if self.cfg.reward.lambda_roll_align <= 0:
+            return None, None
+        return self.R_wb[:, :, 1], np.einsum("nij,nj->ni", self.R_wg, self._axis_g[self.gap_index])
 
     def _shaping_distance(self, xg: np.ndarray, dist: np.ndarray) -> np.ndarray:
         k = self.cfg.reward.shaping_lateral_weight

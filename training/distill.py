@@ -165,7 +165,7 @@ def make_groups(args: DistillArgs) -> list[Group]:
     if aware is None:
         aware = bool(teachers[0].meta.get("training", {}).get("awareness_reward", True))
     cfg = EnvConfig(max_episode_steps=args.max_episode_steps, reward=RewardConfig(awareness=aware),
-                    noise=_noise_config(args.noise), informed_reset_prob=0.0)
+                    noise=NoiseConfig.from_dict(args.noise), informed_reset_prob=0.0)
     sizes = [args.num_envs // len(specs)] * len(specs)
     sizes[0] += args.num_envs - sum(sizes)
     groups, start = [], 0
@@ -176,10 +176,6 @@ def make_groups(args: DistillArgs) -> list[Group]:
     if len(groups) == 2 and groups[0].label == groups[1].label:
         groups[1].label += "_2"
     return groups
-
-
-def _noise_config(noise: dict) -> NoiseConfig:
-    return NoiseConfig.from_dict(noise)
 
 
 # --- the chunk buffer -------------------------------------------------------------------------
@@ -611,10 +607,6 @@ rendering frames/s, training samples/s). Export with `gaprt-train export OUT --o
 """
 
 
-def _parse_noise(items: list[str] | None) -> dict:
-    return NoiseConfig.parse_items(items)
-
-
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``distill`` subcommand to ``gaprt-train``'s subparsers."""
     d = DistillArgs()
@@ -668,7 +660,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def args_from_namespace(ns: argparse.Namespace) -> DistillArgs:
     kw = {f.name: getattr(ns, f.name) for f in fields(DistillArgs) if hasattr(ns, f.name) and f.name != "noise"}
-    return DistillArgs(**kw, noise=_parse_noise(getattr(ns, "noise", None)))
+    return DistillArgs(**kw, noise=NoiseConfig.parse_items(getattr(ns, "noise", None)))
 
 
 def run(ns: argparse.Namespace) -> int:
