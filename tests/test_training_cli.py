@@ -57,6 +57,33 @@ def test_teacher_trains_resumes_and_exports(workdir, capsys):
     assert rc == 0 and (workdir / "p.onnx").is_file()
 
 
+def test_teacher_fine_tunes_from_another_run_with_noise(workdir, capsys):
+    import torch
+
+    src = torch.load(workdir / "run" / "checkpoint.pt", weights_only=False)
+    ft = workdir / "ft"
+    rc, o, _ = _run(capsys, "teacher", "--gaps", "simple", "--num-envs", "64", "--num-steps", "8", "--minibatches",
+                    "2", "--epochs", "1", "--lr", "1e-9", "--out", str(ft), "--steps", str(64 * 8),
+                    "--init-from", str(workdir / "run"), "--noise", "accel_m_s2=0.2", "--json")
+    assert rc == 0 and json.loads(o)["env_steps"] == 64 * 8  # fresh step count, not the source's
+    ck = torch.load(ft / "checkpoint.pt", weights_only=False)
+    assert ck["args"]["noise"] == {"accel_m_s2": 0.2} and ck["args"]["init_from"] == str(workdir / "run")
+    # started from the source's weights: one update at lr 1e-9 leaves them (almost) where they were;
+    # the observation statistics carry on accumulating
+    for k, v in src["actor"].items():
+        if "norm" in k:
+            continue
+        assert torch.allclose(ck["actor"][k].float(), v.float(), atol=1e-5), k
+    counts = [k for k in src["actor"] if k.endswith("count")]
+    assert counts and all(ck["actor"][k] > src["actor"][k] for k in counts)
+    assert "initialised from" in (ft / "train.log").read_text()
+    rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "ft2"), "--steps", "1",
+                      "--init-from", str(workdir / "missing"))
+    assert rc == 2 and "no such run" in err
+    rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "ft2"), "--steps", "1", "--noise", "fog=1")
+    assert rc == 2 and "unknown noise setting" in err
+
+
 def test_evaluate_model_and_report(workdir, capsys):
     rc, o, _ = _run(capsys, "evaluate", "--model", str(workdir / "p.onnx"), "--gaps", "hard", "--episodes", "20",
                     "--seed", "4", "--json")

@@ -35,6 +35,16 @@ def cmd_teacher(args) -> int:
 
     kw = {f.name: getattr(args, f.name) for f in fields(PPOArgs) if hasattr(args, f.name) and f.name != "extra"}
     kw["reward"] = _reward_overrides(args.reward_kv)
+    from sim_bridge.env import NoiseConfig
+
+    try:
+        kw["noise"] = NoiseConfig.parse_items(args.noise_kv)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.init_from and not os.path.exists(args.init_from):
+        print(f"error: --init-from {args.init_from}: no such run or checkpoint", file=sys.stderr)
+        return 2
     if len(args.init_log_std) not in (1, 4):
         print(f"error: --init-log-std takes 1 or 4 values, got {len(args.init_log_std)}", file=sys.stderr)
         return 2
@@ -233,6 +243,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"scale decrement per curriculum level (default {d.curriculum_step})")
     p.add_argument("--curriculum-threshold", dest="curriculum_threshold", type=float,
                    default=d.curriculum_threshold, help=f"success rate that advances the curriculum (default {d.curriculum_threshold})")
+    p.add_argument("--noise", dest="noise_kv", nargs="*", metavar="KEY=VALUE",
+                   help="sensor noise during training (sim_bridge.env.NoiseConfig), e.g. accel_m_s2=0.2 "
+                        "latency_steps=1,2")
+    p.add_argument("--init-from", dest="init_from", default=None, metavar="RUN",
+                   help="start from RUN/checkpoint.pt's weights (fresh optimizer and step count): fine-tuning")
     p.add_argument("--gamma", type=float, default=d.gamma, help=f"discount (default {d.gamma})")
     p.add_argument("--threads", dest="torch_threads", type=int, default=d.torch_threads,
                    help=f"torch threads (default {d.torch_threads}; 1 when two runs share the machine)")

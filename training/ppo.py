@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from gaprt.contract import HOVER_ACTION, PROPRIO_DIM
-from sim_bridge.env import COLLISION, SUCCESS, TIMEOUT, EnvConfig, GapVecEnv
+from sim_bridge.env import COLLISION, SUCCESS, TIMEOUT, EnvConfig, GapVecEnv, NoiseConfig
 from sim_bridge.rewards import RewardConfig
 
 from .networks import PointPolicy, ValueNet, squashed_gaussian_logp
@@ -68,6 +68,11 @@ class PPOArgs:
     """k of the shaping distance sqrt(x^2 + k r_lateral^2); 1 = the paper's Euclidean distance"""
     reward: dict = field(default_factory=dict)
     """overrides of RewardConfig fields, e.g. {"w_traverse": 50.0}"""
+    noise: dict = field(default_factory=dict)
+    """sensor noise during training (sim_bridge.env.NoiseConfig fields), e.g. {"accel_m_s2": 0.2}"""
+    init_from: str | None = None
+    """start from this run's (or checkpoint file's) actor and critic weights, with a fresh optimizer
+    and step count: fine-tuning on another gap set, reward or noise"""
     max_episode_steps: int = 250
     curriculum_start: float = 1.0
     """gap-size curriculum: episodes start with the gaps scaled by this factor (1 = off)"""
@@ -141,7 +146,8 @@ class GapCurriculum:
 
 
 def make_env(args: PPOArgs) -> GapVecEnv:
-    cfg = EnvConfig(max_episode_steps=args.max_episode_steps, reward=RewardConfig(**{
+    cfg = EnvConfig(max_episode_steps=args.max_episode_steps, noise=NoiseConfig.from_dict(args.noise),
+                    reward=RewardConfig(**{
         "awareness": args.awareness, "shaping_lateral_weight": args.shaping_lateral_weight, **args.reward}),
                     informed_reset_prob=args.ir_prob if args.ir else 0.0, informed_reset_focus_s=args.ir_focus_s,
                     gap_scales=curriculum_scales(args))
@@ -194,6 +200,15 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         start_iter, global_step, wall_prev = ck["iteration"], ck["global_step"], ck["wall_s"]
         level = ck.get("curriculum_level", 0)
         log(f"resumed from {ckpt_path} at iteration {start_iter}, {global_step:,} env steps")
+    elif args.init_from:
+        src = Path(args.init_from)
+        src = src / "checkpoint.pt" if src.is_dir() else src
+        if not src.exists():
+            raise FileNotFoundError(f"--init-from: no checkpoint at {src}")
+        ck = torch.load(src, weights_only=False)
+        actor.load_state_dict(ck["actor"])
+        critic.load_state_dict(ck["critic"])
+        log(f"initialised from {src} ({ck['global_step']:,} env steps there); optimizer and step count fresh")
     (out / "args.json").write_text(json.dumps(asdict(args), indent=2))
 
     curriculum = GapCurriculum(env, args.curriculum_threshold, args.curriculum_full_prob, level)
