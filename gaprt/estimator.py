@@ -4,7 +4,8 @@ The policy's proprioception needs the body velocity at the instant of the attitu
 accelerometer it sees. The autopilot sends its velocity estimate (ODOMETRY or
 LOCAL_POSITION_NED, 30 Hz on PX4's onboard link) less often than the IMU (HIGHRES_IMU,
 50 Hz), and a message may arrive after IMU samples that are newer than it. This filter
-bridges both, with a filterpy ``KalmanFilter``; it is pure (no clock, no I/O): every input
+bridges both, with filterpy's Kalman predict and update (its functional forms: the
+state of every stored instant is kept here, not in one filter object); it is pure (no clock, no I/O): every input
 carries its own time stamp (µs, the autopilot's clock).
 
 Model
@@ -47,7 +48,8 @@ from bisect import bisect_right
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
+from filterpy.kalman import predict as kf_predict
+from filterpy.kalman import update as kf_update
 
 from .contract import GRAVITY_NED
 from .frames import quat_to_rotmat
@@ -79,9 +81,6 @@ class VelocityEstimator:
         self.cfg = cfg = config or EstimatorConfig()
         if not (cfg.accel_noise_m_s2 > 0 and cfg.velocity_noise_m_s > 0 and cfg.history_s > 0 and cfg.max_dt_s > 0):
             raise ValueError(f"estimator settings must be > 0: {cfg}")
-        self.kf = KalmanFilter(dim_x=3, dim_z=3)
-        self.kf.F = np.eye(3)
-        self.kf.H = np.eye(3)
         self._I = np.eye(3)
         self._history_us = int(cfg.history_s * 1e6)
         self.predictions = 0
@@ -200,11 +199,8 @@ class VelocityEstimator:
         if dt > self.cfg.max_dt_s:
             self.imu_gaps += 1
             dt = self.cfg.max_dt_s
-        kf = self.kf
-        kf.x, kf.P = x.reshape(3, 1).copy(), P.copy()
-        kf.predict(u=(0.5 * (a0 + a1)).reshape(3, 1), B=dt * self._I, Q=self._q(dt))
         self.predictions += 1
-        return kf.x.reshape(3).copy(), kf.P.copy()
+        return kf_predict(x, P, F=self._I, Q=self._q(dt), u=0.5 * (a0 + a1), B=dt * self._I)
 
     def _append(self, e: _Entry) -> None:
         self._entries.append(e)
@@ -261,16 +257,13 @@ class VelocityEstimator:
             self._times.insert(i + 1, t_us)
             i += 1
             e = m
-        kf = self.kf
-        kf.x, kf.P = e.x.reshape(3, 1).copy(), e.P.copy()
         innovation = z - e.x
         if float(np.sqrt(innovation @ innovation)) > self.cfg.reset_innovation_m_s:
             self.reinits += 1
             e.x, e.P = z.copy(), (std * std) * self._I
             status = "reinit"
         else:
-            kf.update(z.reshape(3, 1), R=(std * std) * self._I)
-            e.x, e.P = kf.x.reshape(3).copy(), kf.P.copy()
+            e.x, e.P = kf_update(e.x, e.P, z, R=(std * std) * self._I, H=self._I)
             status = "delayed" if delayed else "applied"
         self.updates += 1
         if delayed:

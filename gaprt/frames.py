@@ -6,6 +6,8 @@ are w-x-y-z, body -> world.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -27,13 +29,20 @@ def quat_to_rotmat(q_wxyz) -> np.ndarray:
     """Rotation matrix R_wb [3, 3] (body FRD -> world NED) of one quaternion (normalised here).
 
     A non-finite or zero quaternion raises ``ValueError``: an attitude the runtime cannot
-    trust must not turn into a silent identity.
+    trust must not turn into a silent identity. The same map as :func:`quat_to_rotmat_batch`,
+    in scalar arithmetic: the runtime calls it several times per tick, where the batched
+    form's array overhead costs ~20x more.
     """
-    q = np.asarray(q_wxyz, dtype=np.float64).reshape(4)
-    n = float(np.sqrt(q @ q))
-    if not np.isfinite(n) or n < 1e-9:
-        raise ValueError(f"quaternion {q.tolist()} is not a rotation")
-    return quat_to_rotmat_batch(q / n)
+    w, x, y, z = np.asarray(q_wxyz, dtype=np.float64).reshape(4).tolist()
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not math.isfinite(n) or n < 1e-9:
+        raise ValueError(f"quaternion {[w, x, y, z]} is not a rotation")
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
 
 
 def quat_from_euler(roll_rad, pitch_rad, yaw_rad) -> np.ndarray:

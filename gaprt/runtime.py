@@ -151,8 +151,18 @@ class FlyConfig:
     frame_trigger: bool = True  # real time, in flight: tick as soon as a new camera frame arrives
     frame_grace: float = 0.25  # ... and after such a tick wait up to (1 + this) periods for the next
     duration_s: float | None = None  # stop after this much wall time (benchmarks)
+    trim_streams: bool = True  # stop the streams the runtime does not read (UNUSED_STREAMS); restored at the end
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+
+
+# Streams of PX4's onboard link that the runtime does not read. Each costs the loop a MAVLink
+# decode per period (~20-80 µs in pymavlink), so with ``trim_streams`` the runtime asks the
+# autopilot to stop them on this link at connect and to restore their defaults when it leaves.
+UNUSED_STREAMS = {"ATTITUDE": mavlink.MAVLINK_MSG_ID_ATTITUDE,
+                  "GLOBAL_POSITION_INT": mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                  "ATTITUDE_TARGET": mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET}
+LOCAL_POSITION_NED = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED  # also stopped, once ODOMETRY is seen
 
 
 class _Tick:
@@ -219,13 +229,14 @@ class Runtime:
         self.hover_thrust: float | None = None
         self.last_action = HOVER_ACTION.copy()
         self._last_used_seq: int | None = None
-        self._last_tick_ns = 0
+        self._last_frame_tick_ns = 0  # start of the last frame-triggered tick
         # phase machine
         self.phase = Phase.CONNECT
         self._phase_t0_ns = 0
         self._phase_sends = 0
         self._cmd_sent_ns: int | None = None
         self._acks: dict[int, int] = {}
+        self._trimmed: set[int] = set()  # streams this run stopped (restored at the end)
         self._handback_stage = ""
         self._failsafe_cause: str | None = None
         self._failsafe_fault: Fault | None = None
@@ -295,7 +306,13 @@ class Runtime:
                 self._event("stop", f"stop not completed within {self.cfg.stop_timeout_s:g} s in phase "
                                     f"{self.phase.value}; leaving")
                 self.phase = Phase.ABORTED if self.fail_reason else Phase.STOPPED
+        for mid in sorted(self._trimmed):  # leave the link as we found it (a dead link: harmless)
+            self.link.set_message_interval(mid, 0)
         return self.summary()
+
+    def _trim(self, msg_id: int) -> None:
+        self.link.set_message_interval(msg_id, -1)
+        self._trimmed.add(msg_id)
 
     def request_stop(self, reason: str) -> None:
         """Finish safely (hand back if flying, disarm if armed on the ground) and end the run."""
@@ -334,18 +351,20 @@ class Runtime:
             return False
         return bool(ready)
 
-    FRAME_IMU_WAIT_NS = 2_000_000  # after a new frame, wait this long at most for the IMU sample after it
+    FRAME_IMU_WAIT_NS = 2_000_000  # after a new frame, wait this long at most for its IMU sample
 
     def _frame_tick_at(self) -> int | None:
         """Frame trigger: when to tick for a camera frame the policy has not seen yet (at
-        least half a period after the last tick): at once if an IMU sample arrived after it
-        (the autopilot sends its sensors right after the frame), else when the sample is
-        ``FRAME_IMU_WAIT_NS`` overdue. None: no such frame."""
+        least half a period after the last frame-triggered tick; a deadline tick, such as
+        the fallback for a late frame, does not hold a fresh frame back): at once if the IMU
+        sample of the frame's instant (autopilot time, ``imu.t_us >= frame.time_usec``) has
+        arrived, before or after the frame; else when that sample is ``FRAME_IMU_WAIT_NS``
+        overdue. None: no such frame."""
         f = self.frame
         if f is None or f.seq == self._last_used_seq:
             return None
-        earliest = self._last_tick_ns + self.period_ns // 2
-        if self.imu is not None and self.imu.recv_ns >= f.recv_ns:
+        earliest = self._last_frame_tick_ns + self.period_ns // 2
+        if self.imu is not None and self.imu.t_us >= f.time_usec:
             return earliest
         return max(earliest, f.recv_ns + self.FRAME_IMU_WAIT_NS)
 
@@ -373,8 +392,8 @@ class Runtime:
             if self._select((until - now) / 1e9):
                 self._ingest()
         start = time.monotonic_ns()
-        self._last_tick_ns = start
         if on_frame:  # the frame sets the phase; the deadline becomes the fallback for a lost frame
+            self._last_frame_tick_ns = start
             self.next_deadline_ns = start + int(self.period_ns * (1.0 + self.cfg.frame_grace))
             t.deadline_ns, t.late_ns, t.skipped = start, 0, 0
             return
@@ -404,8 +423,8 @@ class Runtime:
 
     # step 2: ingest ------------------------------------------------------------------------------
     def _ingest(self) -> None:
-        # the camera first: inputs are stamped when read, and the autopilot sends a period's
-        # frame before its IMU sample, so reading in that order keeps the stamps in order
+        # the camera first: inputs are stamped when read; a lockstep autopilot sends a period's
+        # frame before its IMU sample (the sample ends the period), so this keeps the stamps in order
         frame = self.camera.poll()
         if frame is not None:
             try:
@@ -447,6 +466,8 @@ class Runtime:
     def _on_velocity(self, m) -> None:
         if m.source == "ODOMETRY":
             self._odom_recv_ns = m.recv_ns
+            if self.cfg.trim_streams and LOCAL_POSITION_NED not in self._trimmed:
+                self._trim(LOCAL_POSITION_NED)  # the same estimate again: not needed while ODOMETRY flows
         elif self._odom_recv_ns is not None and m.recv_ns - self._odom_recv_ns < 500_000_000:
             return  # ODOMETRY is flowing: do not count the same estimate twice
         self.estimator.velocity(m.t_us, m.v_ned, m.std_m_s, m.reset_counter)
@@ -508,6 +529,10 @@ class Runtime:
                 self._fail(why)
                 if self.phase not in TERMINAL:
                     self.phase = Phase.ABORTED
+        if LOCAL_POSITION_NED in self._trimmed and now - (self._odom_recv_ns or 0) > 500_000_000:
+            self.link.set_message_interval(LOCAL_POSITION_NED, 0)  # ODOMETRY stopped: the fallback back on
+            self._trimmed.discard(LOCAL_POSITION_NED)
+            self._event("streams", "no ODOMETRY for 0.5 s: LOCAL_POSITION_NED restored")
 
     # step 3: the phase's logic ----------------------------------------------------------------------
     def _step(self) -> np.ndarray | None:
@@ -536,6 +561,9 @@ class Runtime:
 
     def _step_connect(self):
         if self.link.state.heartbeat_recv_ns is not None:
+            if self.cfg.trim_streams:
+                for mid in UNUSED_STREAMS.values():
+                    self._trim(mid)
             self.link.request_param("MPC_THR_HOVER")
             self._cmd_sent_ns = self._t.start_ns
             s = self.link.state
@@ -1009,7 +1037,8 @@ class Runtime:
 
 
 def _command_name(cmd: int) -> str:
-    return {CMD_ARM: "ARM_DISARM", CMD_SET_MODE: "DO_SET_MODE", CMD_LAND: "NAV_LAND"}.get(cmd, str(cmd))
+    e = mavlink.enums["MAV_CMD"].get(cmd)
+    return e.name.replace("MAV_CMD_", "") if e is not None else str(cmd)
 
 
 def _result_name(result: int) -> str:

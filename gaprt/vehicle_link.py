@@ -332,6 +332,11 @@ class VehicleLink:
         self.command(mavlink.MAV_CMD_DO_SET_MODE, float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
                      float(mode[0]), float(mode[1]))
 
+    def set_message_interval(self, msg_id: int, interval_us: int) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for this link: ``interval_us`` > 0, -1 (stop the
+        stream) or 0 (the autopilot's default). The answer comes back as an ``ack`` event."""
+        self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), float(interval_us))
+
     def request_param(self, name: str) -> None:
         try:
             self.conn.mav.param_request_read_send(self.target_system, self.target_component,

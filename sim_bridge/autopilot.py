@@ -25,6 +25,9 @@ Behaviour (as PX4 does it, MAVLink 2, system 1 component 1 by default)
   period, so a stream is sent at most once per period (ATTITUDE's 100 Hz reads as 50 Hz).
   MAV_CMD_SET_MESSAGE_INTERVAL changes them (-1 off, 0 default), MAV_CMD_GET_MESSAGE_INTERVAL
   reports them; HIGHRES_IMU is sent last in each period, so a client can tick on it.
+  A camera frame goes out before the period's streams in lockstep (the IMU sample ends the
+  period) and after them in real time (as on a vehicle, an instant's sensors are out before
+  its frame has been rendered and sent).
   Time stamps (time_usec, time_boot_ms, TIMESYNC) are simulation time since the start.
 * ODOMETRY: frame_id MAV_FRAME_LOCAL_NED, child_frame_id MAV_FRAME_BODY_FRD with the linear
   velocity in body FRD (PX4's convention up to v1.13, and what child_frame_id declares;
@@ -1175,8 +1178,12 @@ class AutopilotServer:
         ap.advance()
         self._last_advance_ns = time.monotonic_ns()
         self.periods += 1
-        self._camera_step()
-        self._send_now(ap.collect_streams())
+        if self.lockstep:  # the IMU sample ends the period: a lockstep client ticks on it, frame in hand
+            self._camera_step()
+            self._send_now(ap.collect_streams())
+        else:  # as on a vehicle: the sensors of an instant are out before its frame is rendered and sent
+            self._send_now(ap.collect_streams())
+            self._camera_step()
         self._emit_results()
         end = time.monotonic_ns()
         self._work_ns += end - start

@@ -283,8 +283,20 @@ def test_pixel_policy_gets_the_image_and_a_fresh_recurrent_state_each_episode(pi
 
 
 def test_realtime_episode(point_model):
+    from gaprt.runtime import LOCAL_POSITION_NED, UNUSED_STREAMS
+
+    trimmed = {**UNUSED_STREAMS, "LOCAL_POSITION_NED": LOCAL_POSITION_NED}
     with flight(point_model, lockstep=False, episodes=1, max_steps=30) as (rt, server, env, _):
+        ap = server.ap
+        defaults = {mid: ap._default_interval(name) for name, mid in trimmed.items()}
+        seen_off = set()
+        rt.stop_when = lambda rt: seen_off.update(m for m in defaults if ap.stream_interval_us[m] == -1)
         s = rt.run()
+        for _ in range(200):  # the restoring commands are in flight when run() returns: wait, bounded
+            if all(ap.stream_interval_us[mid] == d for mid, d in defaults.items()):
+                break
+            time.sleep(0.01)
+        restored = {mid: ap.stream_interval_us[mid] for mid in defaults}
     assert s["status"] == "done" and s["episodes"] == 1 and s["mode"] == "realtime", s["reason"]
     assert s["results"][0]["outcome"] == server.ap.results[0]["outcome"]
     assert_commands_sane(rt)
@@ -292,6 +304,11 @@ def test_realtime_episode(point_model):
     fly = t[:, COL["phase"]] == Phase.FLY.code
     assert np.all(np.isfinite(t[fly, COL["tick_late_us"]]))
     assert abs(s["fly_ticks"] - server.ap.results[0]["steps"]) <= 3  # one tick per 20 ms period
+    # the streams it does not read were off while it flew, and back to their defaults when it left
+    assert seen_off == set(defaults), (seen_off, defaults)
+    assert restored == defaults and all(d > 0 for d in defaults.values())
+    acks = [e["text"] for e in rt.log.events if e["kind"] == "ack" and "SET_MESSAGE_INTERVAL" in e["text"]]
+    assert len(acks) >= len(trimmed) and all("ACCEPTED" in a for a in acks), acks
 
 
 def test_signed_link_flies(point_model, tmp_path):
@@ -350,7 +367,8 @@ def test_no_camera_fails_the_health_gate_without_arming(point_model):
     assert s["status"] == "aborted"
     assert s["reason"].startswith("sensors not ready within 1 s: no valid camera frame on udpin:127.0.0.1:0 "
                                   "(0 received)")
-    assert s["link"]["commands_sent"] == 0 and not server.ap.armed
+    assert not server.ap.armed and not any("ARM" in e["text"] for e in rt.log.events if e["kind"] == "ack")
+    assert not any(p.endswith("-> arm") for p in phases_of(rt))
 
 
 def test_frames_without_gap_points_refused_for_a_point_policy(point_model):

@@ -276,21 +276,25 @@ def test_rotation_helper_matches_euler():
 
 
 def test_frame_trigger_ticks_after_the_frames_imu_sample_or_its_timeout():
-    """The frame-triggered tick: at once when the IMU sample behind the frame has arrived,
-    else 2 ms after the frame; never a frame twice; never within half a period of the last tick."""
+    """The frame-triggered tick: at once when the IMU sample of the frame's instant (autopilot
+    time) has arrived, before or after the frame, else 2 ms after the frame; never a frame
+    twice; never within half a period of the last frame-triggered tick."""
     from types import SimpleNamespace
 
     from gaprt.runtime import Runtime
 
     P = 20_000_000
-    st = SimpleNamespace(frame=SimpleNamespace(seq=7, recv_ns=100_000_000), _last_used_seq=6, _last_tick_ns=85_000_000,
-                         period_ns=P, imu=SimpleNamespace(recv_ns=99_000_000), FRAME_IMU_WAIT_NS=Runtime.FRAME_IMU_WAIT_NS)
+    st = SimpleNamespace(frame=SimpleNamespace(seq=7, recv_ns=100_000_000, time_usec=5_000_000), _last_used_seq=6,
+                         _last_frame_tick_ns=85_000_000, period_ns=P, imu=SimpleNamespace(recv_ns=99_000_000, t_us=4_980_000),
+                         FRAME_IMU_WAIT_NS=Runtime.FRAME_IMU_WAIT_NS)
     at = Runtime._frame_tick_at
-    assert at(st) == 102_000_000  # the IMU sample is older than the frame: wait for it, 2 ms at most
+    assert at(st) == 102_000_000  # the newest IMU sample is a period older than the frame: wait, 2 ms at most
+    st.imu.t_us = 5_000_000
+    assert at(st) == 95_000_000  # the frame's own sample (received before it): tick now
     st.imu.recv_ns = 100_050_000
-    assert at(st) == 95_000_000  # it came: tick now (the half-period guard is long past)
-    st._last_tick_ns = 99_000_000
-    assert at(st) == 109_000_000  # a tick 1 ms ago: not before half a period
+    assert at(st) == 95_000_000  # ... or after it
+    st._last_frame_tick_ns = 99_000_000
+    assert at(st) == 109_000_000  # a frame tick 1 ms ago: not before half a period
     st._last_used_seq = 7
     assert at(st) is None  # this frame was used already
     st.frame = None
