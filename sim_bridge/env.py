@@ -357,6 +357,12 @@ class GapVecEnv:
             return None, None
         return self.R_wb[:, :, 1], np.einsum("nij,nj->ni", self.R_wg, self._axis_g[self.gap_index])
 
+    def gap_tilt_rad(self) -> np.ndarray:
+        """[N] angle (rad, 0..pi/2) between each gap's principal axis and the horizontal: the
+        bank angle a body needs to pass with its y axis along the gap (0 = a level pass)."""
+        axis_w = np.einsum("nij,nj->ni", self.R_wg, self._axis_g[self.gap_index])
+        return np.arcsin(np.clip(np.abs(axis_w[:, 2]), 0.0, 1.0))
+
     def _shaping_distance(self, xg: np.ndarray, dist: np.ndarray) -> np.ndarray:
         k = self.cfg.reward.shaping_lateral_weight
         if k == 1.0:

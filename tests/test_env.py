@@ -614,3 +614,12 @@ def test_roll_align_term_near_the_gap_only():
 def test_principal_axis_is_the_long_side():
     rect = HARD.gaps[RECT]
     assert abs(rect.principal_axis()[0]) == pytest.approx(1.0, abs=1e-4)  # 44 cm wide, 16 cm tall
+
+
+@pytest.mark.parametrize("roll_deg", [0.0, 30.0, -60.0, 90.0, 150.0])
+def test_gap_tilt_is_the_bank_a_rectangle_needs(roll_deg):
+    """A rectangle's long side is horizontal at roll 0: the bank it needs is |roll| folded to 0..90°."""
+    env = GapVecEnv(1, "hard", autoreset=False)
+    env.reset(seed=0, options={"tasks": tasks_at([[-2.0, 0.0, 0.0]], roll=np.radians(roll_deg), yaw=0.7)})
+    want = abs((roll_deg + 90.0) % 180.0 - 90.0)
+    assert np.degrees(env.gap_tilt_rad()[0]) == pytest.approx(want, abs=0.01)  # the axis is fitted to edge points

@@ -154,6 +154,10 @@ def cmd_evaluate(args) -> int:
         for name, r in res["per_geometry"].items():
             print(f"  {name:>14}: success {r['success_rate']:.3f}  collision {r['collision_rate']:.3f}  "
                   f"n={r['episodes']}")
+        print("  by the bank angle the gap needs (its long axis from the horizontal):")
+        for b, r in res["per_tilt_deg"].items():
+            print(f"  {b + ' deg':>14}: success {r['success_rate']:.3f}  collision {r['collision_rate']:.3f}  "
+                  f"n={r['episodes']}")
     return 0
 
 

@@ -65,12 +65,14 @@ def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int
     outcome = np.zeros(episodes, dtype=np.int64)
     nret = np.zeros(episodes)
     length = np.zeros(episodes, dtype=np.int64)
+    tilt = np.zeros(episodes)
     done_count = 0
     for start in range(0, episodes, batch):
         sl = slice(start, min(start + batch, episodes))
         n = sl.stop - sl.start
         env = GapVecEnv(n, gapset, config=cfg, pixels=getattr(policy, "pixels", False), autoreset=False)
         obs, _ = env.reset(seed=seed + start, options={"tasks": _take(tasks, sl)})
+        tilt[sl] = env.gap_tilt_rad()
         policy.reset(n)
         finished = np.zeros(n, dtype=bool)
         for _ in range(cfg.max_episode_steps):
@@ -89,10 +91,15 @@ def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int
                     progress(done_count, episodes)
             if finished.all():
                 break
-    return summarize(outcome, nret, length, tasks.gap_index, gapset.names)
+    return summarize(outcome, nret, length, tasks.gap_index, gapset.names, np.degrees(tilt))
 
 
-def summarize(outcome, nret, length, gap_index, names) -> dict:
+TILT_BINS_DEG = (0, 15, 30, 45, 60, 75, 90)
+
+
+def summarize(outcome, nret, length, gap_index, names, tilt_deg=None) -> dict:
+    """Rates overall, per geometry and (with ``tilt_deg``, the bank angle each gap needs,
+    :meth:`GapVecEnv.gap_tilt_rad`) per 15-degree tilt bin."""
     def block(m):
         k = max(int(m.sum()), 1)
         return {"episodes": int(m.sum()),
@@ -105,4 +112,8 @@ def summarize(outcome, nret, length, gap_index, names) -> dict:
 
     res = block(np.ones(len(outcome), dtype=bool))
     res["per_geometry"] = {name: block(gap_index == i) for i, name in enumerate(names)}
+    if tilt_deg is not None:
+        b = np.clip(np.digitize(tilt_deg, TILT_BINS_DEG[1:-1]), 0, len(TILT_BINS_DEG) - 2)
+        res["per_tilt_deg"] = {f"{lo}-{hi}": block(b == i)
+                               for i, (lo, hi) in enumerate(zip(TILT_BINS_DEG[:-1], TILT_BINS_DEG[1:]))}
     return res
