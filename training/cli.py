@@ -3,6 +3,7 @@
 Subcommands:
   trajopt   solve one whole-body trajectory per task subspace: the informed-reset dataset
   teacher   train the PPO teacher on gap points (optionally with informed reset)
+  pixel-rl  the pixel-RL baseline: PPO from pixels with the student's network
   distill   distil a teacher into the pixel student (behaviour cloning, then DAgger)
   export    export a run's policy to ONNX with the contract's metadata
   evaluate  fly a policy (an ONNX model, or a built-in baseline) on seeded episodes
@@ -33,7 +34,21 @@ def _reexec_with_malloc_env() -> None:
 def cmd_teacher(args) -> int:
     from .ppo import PPOArgs, train
 
-    kw = {f.name: getattr(args, f.name) for f in fields(PPOArgs) if hasattr(args, f.name) and f.name != "extra"}
+    return _run_ppo(args, PPOArgs, train)
+
+
+def cmd_pixel_rl(args) -> int:
+    from .pixel_ppo import PixelPPOArgs, train_pixel_rl
+
+    if args.init_from:
+        print("error: --init-from is for the point teacher; pixel-rl resumes from OUT/checkpoint.pt", file=sys.stderr)
+        return 2
+    return _run_ppo(args, PixelPPOArgs, train_pixel_rl)
+
+
+def _run_ppo(args, args_cls, train) -> int:
+    """`teacher` and `pixel-rl`: build the arguments, check the inputs, train, report."""
+    kw = {f.name: getattr(args, f.name) for f in fields(args_cls) if hasattr(args, f.name) and f.name != "extra"}
     kw["reward"] = _reward_overrides(args.reward_kv)
     from sim_bridge.env import NoiseConfig
 
@@ -49,7 +64,7 @@ def cmd_teacher(args) -> int:
         print(f"error: --init-log-std takes 1 or 4 values, got {len(args.init_log_std)}", file=sys.stderr)
         return 2
     kw["init_log_std"] = args.init_log_std[0] if len(args.init_log_std) == 1 else tuple(args.init_log_std)
-    pargs = PPOArgs(**kw)
+    pargs = args_cls(**kw)
     if args.ir:
         from sim_bridge.informed_reset import StateBank
 
@@ -187,35 +202,8 @@ def cmd_card(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="gaprt-train", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
-    p = sub.add_parser("trajopt", help="build the informed-reset dataset with the trajectory optimizer",
-                       description="Solve one whole-body SE(3) trajectory per task subspace (every geometry x "
-                                   "ROLL_BINS gap-roll bins x START_BINS start-state cells), in parallel, resumable "
-                                   "(finished subspaces are kept in OUT.parts/), and write the states along the solved "
-                                   "ones as the informed-reset dataset (.npz). --plot draws one solution.")
-    p.add_argument("--gaps", default="hard", help="gap set: shipped name or TOML file (default hard)")
-    p.add_argument("--roll-bins", dest="roll_bins", type=int, default=40, help="gap-roll bins J (default 40)")
-    p.add_argument("--start-bins", dest="start_bins", type=int, default=8, help="start-state cells K (default 8)")
-    p.add_argument("--out", default=None, help="output dataset (.npz)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the tasks drawn per subspace (default 0)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="solver processes (default: cores)")
-    p.add_argument("--limit", type=int, default=None, help="solve only the first N subspaces (for trials)")
-    p.add_argument("--plot", default=None, help="draw one solution through a rolled gap to this PNG")
-    p.add_argument("--json", action="store_true",
-                   help="print one JSON summary: solved_fraction, trajectories_per_s, worst_violation_m")
-    p.set_defaults(func=cmd_trajopt)
-
-    from .ppo import PPOArgs
-
-    d = PPOArgs()
-    p = sub.add_parser("teacher", help="train the PPO teacher on gap points",
-                       description="PPO on gap points (asymmetric actor-critic), with informed reset from a "
-                                   "trajectory-optimizer dataset (--ir). Resumes from OUT/checkpoint.pt if present. "
-                                   "Logs to OUT/train.log and OUT/progress.csv. Long runs: use nohup ... &.")
+def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
+    """The PPO task and optimisation flags shared by `teacher` and `pixel-rl` (defaults from ``d``)."""
     p.add_argument("--gaps", default=d.gaps, help="gap set: shipped name or TOML file (default hard)")
     p.add_argument("--ir", default=None, help="informed-reset dataset (.npz from `gaprt-train trajopt`); "
                                               "omit for naive PPO")
@@ -224,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ir-focus", dest="ir_focus_s", type=float, default=d.ir_focus_s,
                    help="weight informed-reset states by exp(-time to the gap / FOCUS s); default: uniform (paper)")
     p.add_argument("--steps", type=int, default=d.steps, help=f"total env steps (default {d.steps:,})")
-    p.add_argument("--num-envs", dest="num_envs", type=int, default=d.num_envs, help="parallel envs (default 2048)")
+    p.add_argument("--num-envs", dest="num_envs", type=int, default=d.num_envs, help=f"parallel envs (default {d.num_envs})")
     p.add_argument("--num-steps", dest="num_steps", type=int, default=d.num_steps, help="rollout length (default 32)")
     p.add_argument("--epochs", type=int, default=d.epochs, help=f"PPO epochs (default {d.epochs})")
     p.add_argument("--minibatches", type=int, default=d.minibatches, help=f"minibatches (default {d.minibatches})")
@@ -256,11 +244,55 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", dest="torch_threads", type=int, default=d.torch_threads,
                    help=f"torch threads (default {d.torch_threads}; 1 when two runs share the machine)")
     p.add_argument("--seed", type=int, default=d.seed, help="seed (default 0)")
-    p.add_argument("--out", default=d.out, help="run directory (default runs/teacher)")
+    p.add_argument("--out", default=d.out, help=f"run directory (default {d.out})")
     p.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=d.checkpoint_every,
                    help="iterations between checkpoints")
     p.add_argument("--json", action="store_true", help="print one JSON summary (env_steps_per_s end to end)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gaprt-train", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("trajopt", help="build the informed-reset dataset with the trajectory optimizer",
+                       description="Solve one whole-body SE(3) trajectory per task subspace (every geometry x "
+                                   "ROLL_BINS gap-roll bins x START_BINS start-state cells), in parallel, resumable "
+                                   "(finished subspaces are kept in OUT.parts/), and write the states along the solved "
+                                   "ones as the informed-reset dataset (.npz). --plot draws one solution.")
+    p.add_argument("--gaps", default="hard", help="gap set: shipped name or TOML file (default hard)")
+    p.add_argument("--roll-bins", dest="roll_bins", type=int, default=40, help="gap-roll bins J (default 40)")
+    p.add_argument("--start-bins", dest="start_bins", type=int, default=8, help="start-state cells K (default 8)")
+    p.add_argument("--out", default=None, help="output dataset (.npz)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the tasks drawn per subspace (default 0)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="solver processes (default: cores)")
+    p.add_argument("--limit", type=int, default=None, help="solve only the first N subspaces (for trials)")
+    p.add_argument("--plot", default=None, help="draw one solution through a rolled gap to this PNG")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON summary: solved_fraction, trajectories_per_s, worst_violation_m")
+    p.set_defaults(func=cmd_trajopt)
+
+    from .ppo import PPOArgs
+
+    d = PPOArgs()
+    p = sub.add_parser("teacher", help="train the PPO teacher on gap points",
+                       description="PPO on gap points (asymmetric actor-critic), with informed reset from a "
+                                   "trajectory-optimizer dataset (--ir). Resumes from OUT/checkpoint.pt if present. "
+                                   "Logs to OUT/train.log and OUT/progress.csv. Long runs: use nohup ... &.")
+    _add_ppo_arguments(p, d)
     p.set_defaults(func=cmd_teacher, reexec=True)
+
+    from .pixel_ppo import PixelPPOArgs
+
+    d = PixelPPOArgs()
+    p = sub.add_parser("pixel-rl", help="the pixel-RL baseline: PPO from pixels with the student's network",
+                       description="PPO with the pixel student's network (CNN + GRU) as the actor and the "
+                                   "teacher's privileged critic, on the teacher's task, reward, informed reset and "
+                                   "curriculum (the paper's pixel-RL baseline). Renders every step, so it is ~10x "
+                                   "slower than the teacher. Resumes from OUT/checkpoint.pt; `gaprt-train export` "
+                                   "writes the result as a pixel policy.")
+    _add_ppo_arguments(p, d)
+    p.set_defaults(func=cmd_pixel_rl, reexec=True)
 
     from .distill import add_parser as add_distill
 

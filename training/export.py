@@ -93,22 +93,41 @@ def torch_pixel_reference(student, image: np.ndarray, proprio: np.ndarray, h: np
     return a.numpy(), c.numpy(), h_out.numpy()
 
 
-def is_distill_run(run_dir: str | Path) -> bool:
-    """True when ``run_dir/checkpoint.pt`` is a distillation (pixel student) checkpoint."""
+def run_kind(run_dir: str | Path) -> str | None:
+    """What ``run_dir/checkpoint.pt`` holds: "distill" (a pixel student), "pixel_rl" (the
+    pixel-RL baseline), "teacher" (a point policy); None without a checkpoint."""
     path = Path(run_dir) / "checkpoint.pt"
     if not path.exists():
-        return False
-    return "student" in torch.load(path, weights_only=False, map_location="cpu")
+        return None
+    ck = torch.load(path, weights_only=False, map_location="cpu")
+    return "distill" if "student" in ck else "pixel_rl" if "pixel_rl" in ck else "teacher"
+
+
+def is_distill_run(run_dir: str | Path) -> bool:
+    """True when ``run_dir/checkpoint.pt`` is a distillation (pixel student) checkpoint."""
+    return run_kind(run_dir) == "distill"
 
 
 def export_run(run_dir: str | Path, out: str | Path) -> Path:
     """Export the policy of ``run_dir`` (its checkpoint.pt) to ``out``: the PPO teacher
-    (point policy), or the pixel student of a distillation run (``gaprt-train distill``)."""
-    if is_distill_run(run_dir):
+    (point policy), the pixel student of a distillation run (``gaprt-train distill``) or the
+    network of a pixel-RL run (``gaprt-train pixel-rl``)."""
+    kind = run_kind(run_dir)
+    if kind == "distill":
         from .distill import load_student, training_metadata
 
         student, ck = load_student(run_dir)
         return export_pixel_policy(student, out, training_metadata(ck, run_dir))
+    if kind == "pixel_rl":
+        from .pixel_ppo import load_pixel_rl
+
+        net, ck = load_pixel_rl(run_dir)
+        a = ck["args"]
+        return export_pixel_policy(net, out, {
+            "algorithm": "PPO from pixels" + (" + informed reset" if a.get("ir") else ""), "gaps": a["gaps"],
+            "env_steps": int(ck["global_step"]), "wall_s": round(float(ck["wall_s"]), 1), "seed": a["seed"],
+            "awareness_reward": bool(a.get("awareness", True)), "run": str(run_dir),
+            "args": json.loads(json.dumps(a, default=str))})
     from .ppo import load_actor
 
     actor, ck = load_actor(run_dir)

@@ -145,13 +145,13 @@ class GapCurriculum:
         return True
 
 
-def make_env(args: PPOArgs) -> GapVecEnv:
+def make_env(args: PPOArgs, pixels: bool = False) -> GapVecEnv:
     cfg = EnvConfig(max_episode_steps=args.max_episode_steps, noise=NoiseConfig.from_dict(args.noise),
                     reward=RewardConfig(**{
         "awareness": args.awareness, "shaping_lateral_weight": args.shaping_lateral_weight, **args.reward}),
                     informed_reset_prob=args.ir_prob if args.ir else 0.0, informed_reset_focus_s=args.ir_focus_s,
                     gap_scales=curriculum_scales(args))
-    return GapVecEnv(args.num_envs, args.gaps, config=cfg, informed_reset=args.ir)
+    return GapVecEnv(args.num_envs, args.gaps, config=cfg, informed_reset=args.ir, pixels=pixels)
 
 
 def make_networks(args: PPOArgs, n_geometries: int):
@@ -159,6 +159,23 @@ def make_networks(args: PPOArgs, n_geometries: int):
                         init_action=torch.tensor(HOVER_ACTION, dtype=torch.float32))
     critic = ValueNet(GapVecEnv.PRIVILEGED_DIM, n_geometries, args.critic_hidden)
     return actor, critic
+
+
+def gae(rew: torch.Tensor, val: torch.Tensor, done: torch.Tensor, next_val: torch.Tensor, gamma: float,
+        lam: float) -> torch.Tensor:
+    """Generalised advantage estimates [T, N] of a rollout: rewards, values and done flags
+    [T, N] (done[t]: the episode ended at step t; a time limit's bootstrap is already in its
+    reward), ``next_val`` [N] the value after the last step."""
+    T = rew.shape[0]
+    adv = torch.zeros_like(rew)
+    last = torch.zeros_like(next_val)
+    for t in reversed(range(T)):
+        nv = next_val if t == T - 1 else val[t + 1]
+        nonterminal = 1.0 - done[t]
+        delta = rew[t] + gamma * nv * nonterminal - val[t]
+        last = delta + gamma * lam * nonterminal * last
+        adv[t] = last
+    return adv
 
 
 def _rate(outcome: np.ndarray, from_bank: np.ndarray | None, bank: bool) -> float:
@@ -280,15 +297,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
                     ep_bank.append(e["from_bank"][m])
                     ep_scale.append(e["gap_scale"][m])
             next_val = critic(torch.from_numpy(priv), torch.from_numpy(env.gap_index))
-        # ---- GAE ----
-        adv = torch.zeros((T, N))
-        last_gae = torch.zeros(N)
-        for t in reversed(range(T)):
-            nv = next_val if t == T - 1 else b_val[t + 1]
-            nonterminal = 1.0 - b_done[t]
-            delta = b_rew[t] + args.gamma * nv * nonterminal - b_val[t]
-            last_gae = delta + args.gamma * args.gae_lambda * nonterminal * last_gae
-            adv[t] = last_gae
+        adv = gae(b_rew, b_val, b_done, next_val, args.gamma, args.gae_lambda)
         ret = adv + b_val
         # ---- update ----
         t_update = time.perf_counter()
