@@ -66,6 +66,9 @@ class CameraFrame:
     mask: np.ndarray  # [H, W] uint8, 1 = obstacle
     gap_points: np.ndarray | None = None  # [32, 3] float32 body FRD, m
     recv_ns: int = 0
+    # (min, max) of depth_m, set by decode_frame so that checks need not scan the image again;
+    # None (scan it) for frames built any other way or changed after decoding
+    depth_range_m: tuple[float, float] | None = None
 
     def image(self) -> np.ndarray:
         """The contract's image input [2, H, W] float32 (depth m, mask 0/1)."""
@@ -153,8 +156,10 @@ def decode_frame(buf: bytes | bytearray | memoryview, recv_ns: int = 0) -> Camer
     mask = np.frombuffer(buf, dtype=np.uint8, count=w * h, offset=off).reshape(h, w).copy()
     if mask.max(initial=0) > 1:
         raise FrameError(f"mask values must be 0 or 1, found {int(mask.max())} in frame seq {seq}")
-    depth = units.astype(np.float32) * np.float32(scale)
-    return CameraFrame(seq=seq, time_usec=time_usec, depth_m=depth, mask=mask, gap_points=pts, recv_ns=recv_ns)
+    depth = np.multiply(units, np.float32(scale), dtype=np.float32)  # copies: ``buf`` may be reused
+    rng = (float(units.min()) * scale, float(units.max()) * scale)  # on the integers: cheaper than on floats
+    return CameraFrame(seq=seq, time_usec=time_usec, depth_m=depth, mask=mask, gap_points=pts, recv_ns=recv_ns,
+                       depth_range_m=rng)
 
 
 def check_contract(frame: CameraFrame, camera: CameraModel = CAMERA) -> None:
@@ -225,6 +230,8 @@ class CameraReceiver:
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf_bytes))
         self.sock.bind(self.spec.address)
         self.sock.setblocking(False)
+        self._buf = bytearray(MAX_DATAGRAM + 1)  # one receive buffer: no 64 KB allocation per frame
+        self._view = memoryview(self._buf)
         self.latest: CameraFrame | None = None
         self.frames = 0
         self.errors = 0
@@ -243,14 +250,14 @@ class CameraReceiver:
         newest = None
         while True:
             try:
-                data = self.sock.recv(MAX_DATAGRAM + 1)
+                n = self.sock.recv_into(self._buf)
             except (BlockingIOError, InterruptedError):
                 break
             except ConnectionRefusedError:  # an ICMP error queued on the socket
                 continue
             now = time.monotonic_ns()
             try:
-                frame = decode_frame(data, recv_ns=now)
+                frame = decode_frame(self._view[:n], recv_ns=now)
             except FrameError as exc:
                 self.errors += 1
                 self.last_error = str(exc)

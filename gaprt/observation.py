@@ -31,9 +31,12 @@ def check_frame(frame: CameraFrame, kind: str, camera: CameraModel = CAMERA) -> 
             raise FrameError(f"gap points {frame.gap_points.shape} are not {N_GAP_POINTS} finite 3-D points")
     elif kind == "pixel":
         d = frame.depth_m
-        if not np.all(np.isfinite(d)):
+        if frame.depth_range_m is not None:  # decoded from integer units: finite, range known
+            lo, hi = frame.depth_range_m
+        elif not np.all(np.isfinite(d)):
             raise FrameError(f"non-finite depth in frame seq {frame.seq}")
-        lo, hi = float(d.min()), float(d.max())
+        else:
+            lo, hi = float(d.min()), float(d.max())
         if lo < 0.0 or hi > camera.max_depth_m + 1e-3:
             raise FrameError(f"depth {lo:.3f}..{hi:.3f} m outside 0..{camera.max_depth_m:g} m in frame seq {frame.seq}")
         if frame.mask.shape != d.shape or int(frame.mask.max(initial=0)) > 1:

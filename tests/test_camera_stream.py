@@ -44,6 +44,7 @@ def test_roundtrip_with_gap_points():
     np.testing.assert_array_equal(f.gap_points, pts)
     assert f.image().shape == IMAGE_SHAPE
     check_contract(f)
+    assert f.depth_range_m == pytest.approx((float(f.depth_m.min()), float(f.depth_m.max())))
 
 
 def test_roundtrip_without_gap_points():
@@ -63,6 +64,7 @@ def test_encoder_sanitises_depth():
     assert f.depth_m[0, 2] == 0.0
     assert f.depth_m[0, 3] == pytest.approx(CAMERA.max_depth_m)
     assert f.depth_m[1, 1] == pytest.approx(3.0)
+    assert f.depth_range_m == pytest.approx((0.0, CAMERA.max_depth_m))
     with pytest.raises(FrameError, match="the camera model is 128x128"):
         check_contract(f)
 
