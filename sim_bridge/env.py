@@ -13,7 +13,10 @@
 
 Observations (the contract's layouts): ``{"gap_points": [N, 32, 3] float32 body FRD m,
 "proprio": [N, 12] float32}``, and with ``pixels=True`` also ``"image": [N, 2, 128,
-128]`` (depth m, mask). ``privileged()`` gives the critic's state.
+128]`` (depth m, mask). With sensor noise or latency on (``EnvConfig.noise``) they also
+hold ``"gap_points_clean"`` and ``"proprio_clean"``: the same step without noise or delay,
+for a privileged teacher that labels a student's noisy experience. ``privileged()`` gives
+the critic's state.
 """
 from __future__ import annotations
 
@@ -421,6 +424,7 @@ class GapVecEnv:
         pts = pts_b
         pro = assemble_proprio(self.q[sel], v_body, self.accel_body[sel], self.last_action[sel])
         nz = self.cfg.noise
+        clean = {"gap_points_clean": pts.copy(), "proprio_clean": pro.copy()} if nz.any else None
         if nz.any:
             r, n = self._noise_rng, len(pro)
             if nz.gap_points_m > 0:
@@ -434,6 +438,8 @@ class GapVecEnv:
         if self._hist_len > 1:
             pts, pro = self._delay(pts, pro, idx)
         obs = {"gap_points": pts, "proprio": pro}
+        if clean is not None:  # what the sensors would read without noise or latency (a privileged teacher's)
+            obs.update(clean)
         if self.pixels:
             obs["image"] = self.render(idx)
         return obs

@@ -124,6 +124,35 @@ def test_collector_stores_the_students_state_and_episode_starts(teacher):
     assert st["frames"] >= 32 and st["render_s"] > 0
 
 
+def test_noisy_student_clean_teacher(teacher):
+    """With sensor noise the student's proprioception is noisy; the teacher labels from the
+    clean readings (a privileged teacher)."""
+    args = DistillArgs(teacher=teacher, num_envs=2, chunk_len=4, noise={"accel_m_s2": 0.5, "attitude_rad": 0.05},
+                       **SMALL)
+    groups = make_groups(args)
+    seen = []
+    real = groups[0].teacher
+
+    class Spy:
+        def __call__(self, obs):
+            seen.append({k: v.copy() for k, v in obs.items()})
+            return real(obs)
+
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+    groups[0].teacher = Spy()
+    col = Collector(groups, args.hidden, np.random.default_rng(0))
+    col.reset(0, beta=1.0)
+    buf = ChunkBuffer(64, 4, args.hidden)
+    obs_before = col.obs[0]
+    col.collect(make_student(args), buf, 4, beta=1.0)
+    first = seen[0]
+    np.testing.assert_array_equal(first["proprio"], obs_before["proprio_clean"])
+    assert np.abs(obs_before["proprio"] - obs_before["proprio_clean"])[:, 5:8].max() > 0.05  # the student's is noisy
+    np.testing.assert_array_equal(buf.get(np.array([0]))["proprio"][0, 0].numpy(), obs_before["proprio"][0])
+
+
 def test_behaviour_cloning_reduces_the_label_loss(teacher):
     torch.manual_seed(0)
     args = DistillArgs(teacher=teacher, num_envs=4, chunk_len=16, max_episode_steps=60, **SMALL)

@@ -422,6 +422,10 @@ def test_noise_changes_obs_not_tasks():
         assert not np.array_equal(a["gap_points"], b["gap_points"])
         assert not np.array_equal(a["proprio"], b["proprio"])
         assert np.abs(a["gap_points"] - b["gap_points"]).max() < 0.1
+        # ... and the noisy run also carries the clean readings, equal to the noise-free run's
+        assert "proprio_clean" not in a
+        np.testing.assert_array_equal(b["gap_points_clean"], a["gap_points"])
+        np.testing.assert_array_equal(b["proprio_clean"], a["proprio"])
     # the dynamics and rewards do not see the noise
     assert all(np.array_equal(a, b) for a, b in zip(r1, r2))
 

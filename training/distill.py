@@ -6,7 +6,9 @@ loop (log / checkpoint / resume) -> CLI.
 * The teacher is an exported ONNX point policy run through :class:`gaprt.policy.OnnxPolicy`
   (the runtime's inference code) on ``obs["gap_points"]`` / ``obs["proprio"]``; the very
   same env steps give the student its ``obs["image"]`` / ``obs["proprio"]``
-  (``GapVecEnv(pixels=True)``). A unified student (``teacher2`` / ``gaps2``) runs half the
+  (``GapVecEnv(pixels=True)``). With ``--noise`` the student's inputs are noisy (and
+  delayed) while the teacher reads the clean ones (``obs["*_clean"]``): a privileged
+  teacher, so the student learns to fly with the noise the teacher never had to handle. A unified student (``teacher2`` / ``gaps2``) runs half the
   envs on each gap set, each half labelled by its own teacher.
 * Iteration 0 is behaviour cloning: the teacher drives every env (beta = 1), the states
   are recorded with the teacher's action as the label, and the student is pre-trained.
@@ -340,7 +342,9 @@ class Collector:
             a_s, _, h_next = student.step(torch.from_numpy(image), torch.from_numpy(proprio), self.h)
             a_s = a_s.numpy()
             tt = time.perf_counter()
-            a_t = np.concatenate([g.teacher({"gap_points": o["gap_points"], "proprio": o["proprio"]})[0]
+            # the teacher labels (and drives) from the clean sensors when the student's are noisy
+            a_t = np.concatenate([g.teacher({"gap_points": o.get("gap_points_clean", o["gap_points"]),
+                                             "proprio": o.get("proprio_clean", o["proprio"])})[0]
                                   for g, o in zip(self.groups, self.obs)])
             t_teacher += time.perf_counter() - tt
             t_student += tt - ts
