@@ -92,6 +92,8 @@ def test_evaluate_model_and_report(workdir, capsys):
     assert res["episodes"] == 20 and set(res["per_geometry"]) == {"rectangle", "rhombus", "triangle", "ellipse",
                                                                    "parallelogram"}
     assert sum(r["episodes"] for r in res["per_geometry"].values()) == 20
+    assert list(res["per_tilt_deg"]) == ["0-15", "15-30", "30-45", "45-60", "60-75", "75-90"]
+    assert sum(r["episodes"] for r in res["per_tilt_deg"].values()) == 20
     rc2, o2, _ = _run(capsys, "evaluate", "--model", str(workdir / "p.onnx"), "--gaps", "hard", "--episodes", "20",
                       "--seed", "4", "--batch", "7", "--json")
     r2 = json.loads(o2)
@@ -108,6 +110,7 @@ def test_evaluate_model_and_report(workdir, capsys):
     assert (workdir / "report" / "curves.png").stat().st_size > 10_000
     md = (workdir / "report" / "README.md").read_text()
     assert "| run |" in md and "teacher" in md
+    assert (workdir / "report" / "by_bank_angle.png").stat().st_size > 5_000 and "| teacher | hard | " in md
 
 
 def test_bad_inputs_fail_clearly(workdir, capsys):

@@ -104,5 +104,37 @@ def write_report(runs: list[str], out: str | Path, evals: dict[str, str] | None 
             lines.append(f"| {name} | {e.get('policy')} | {e.get('gaps')} | {e.get('episodes')} | "
                          f"{e['success_rate']:.3f} | {e['collision_rate']:.3f} | {e['timeout_rate']:.3f} | "
                          f"{e['normalized_return']:.3f} |")
+    tilted = {n: e for n, e in ev.items() if "per_tilt_deg" in e and not e.get("noise")}
+    if tilted:
+        _plot_tilt(plt, tilted, out / "by_bank_angle.png")
+        bins = list(next(iter(tilted.values()))["per_tilt_deg"])
+        lines += ["", "## Success by the bank angle the gap needs", "",
+                  "The angle between the gap's long axis and the horizontal: 0° is a level pass, 90° a "
+                  "knife-edge one (`gaprt-train evaluate`'s `per_tilt_deg`).", "",
+                  "![success by bank angle](by_bank_angle.png)", "",
+                  "| name | gaps | " + " | ".join(f"{b}°" for b in bins) + " |",
+                  "|---|---|" + "---|" * len(bins)]
+        for name, e in tilted.items():
+            lines.append(f"| {name} | {e.get('gaps')} | "
+                         + " | ".join(f"{e['per_tilt_deg'][b]['success_rate']:.2f}" for b in bins) + " |")
     (out / "README.md").write_text("\n".join(lines) + "\n")
     return out
+
+
+def _plot_tilt(plt, evals: dict, path: Path) -> None:
+    """Grouped bars: success rate per bank-angle bin, one bar per evaluation."""
+    bins = list(next(iter(evals.values()))["per_tilt_deg"])
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(bins) + 0.5 * len(evals)), 3.8))
+    w = 0.8 / len(evals)
+    for i, (name, e) in enumerate(evals.items()):
+        ys = [e["per_tilt_deg"][b]["success_rate"] for b in bins]
+        ax.bar(np.arange(len(bins)) + (i - (len(evals) - 1) / 2) * w, ys, w, label=f"{name} ({e.get('gaps')})")
+    ax.set_xticks(np.arange(len(bins)), [f"{b}°" for b in bins])
+    ax.set_xlabel("bank angle the gap needs")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
