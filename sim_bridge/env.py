@@ -207,6 +207,9 @@ class GapVecEnv:
         self._hist_len = lmax + 1
         self._hist_pts = np.zeros((self._hist_len, n, N_GAP_POINTS, 3), np.float32)
         self._hist_pro = np.zeros((self._hist_len, n, PROPRIO_DIM), np.float32)
+        # the rendered images are delayed too (depth in mm as uint16 + mask: 48 KiB per env and step)
+        self._hist_img = (np.zeros((self._hist_len, n, 2, CAMERA.height, CAMERA.width), np.uint16)
+                          if self.pixels and self._hist_len > 1 else None)
         self._hist_i = 0
 
     # --- resets -------------------------------------------------------------------------
@@ -435,26 +438,40 @@ class GapVecEnv:
                 pro[:, 2:5] += r.normal(0.0, nz.velocity_m_s, (n, 3)).astype(np.float32)
             if nz.accel_m_s2 > 0:
                 pro[:, 5:8] += r.normal(0.0, nz.accel_m_s2, (n, 3)).astype(np.float32)
+        img = self.render(idx) if self.pixels else None
         if self._hist_len > 1:
-            pts, pro = self._delay(pts, pro, idx)
+            pts, pro, img = self._delay(pts, pro, img, idx)
         obs = {"gap_points": pts, "proprio": pro}
         if clean is not None:  # what the sensors would read without noise or latency (a privileged teacher's)
             obs.update(clean)
-        if self.pixels:
-            obs["image"] = self.render(idx)
+        if img is not None:
+            obs["image"] = img
         return obs
 
-    def _delay(self, pts, pro, idx):
-        """Observation latency: the observation from ``latency`` steps ago, per env."""
+    def _delay(self, pts, pro, img, idx):
+        """Observation latency: the observation (and image) from ``latency`` steps ago, per env.
+        Images are kept as depth mm (uint16) + mask, so a delayed depth is rounded to 1 mm."""
+        hi = self._hist_img
         if idx is None:
             self._hist_i = (self._hist_i + 1) % self._hist_len
             self._hist_pts[self._hist_i], self._hist_pro[self._hist_i] = pts, pro
+            if hi is not None:
+                hi[self._hist_i, :, 0] = np.rint(img[:, 0] * 1000.0)
+                hi[self._hist_i, :, 1] = img[:, 1]
             rows = np.arange(self.num_envs)
         else:  # a new episode has no past: fill its whole buffer
             self._hist_pts[:, idx], self._hist_pro[:, idx] = pts, pro
+            if hi is not None:
+                hi[:, idx, 0] = np.rint(img[:, 0] * 1000.0)
+                hi[:, idx, 1] = img[:, 1]
             rows = idx
         j = (self._hist_i - self.latency[rows]) % self._hist_len
-        return self._hist_pts[j, rows], self._hist_pro[j, rows]
+        if hi is not None:
+            h = hi[j, rows]
+            img = np.empty(h.shape, np.float32)
+            np.multiply(h[:, 0], np.float32(0.001), out=img[:, 0])
+            img[:, 1] = h[:, 1]
+        return self._hist_pts[j, rows], self._hist_pro[j, rows], img
 
     def render(self, idx: np.ndarray | None = None) -> np.ndarray:
         """Depth + mask frames [N, 2, 128, 128] float32 from the body-mounted fisheye

@@ -458,6 +458,22 @@ def test_latency_delays_proprio_by_two_steps():
             assert not np.array_equal(late_hist[t]["proprio"], clean_hist[t]["proprio"])
 
 
+def test_latency_delays_the_image_too():
+    n, steps = 2, 6
+    clean = GapVecEnv(n, "hard", pixels=True)
+    late = GapVecEnv(n, "hard", pixels=True, config=EnvConfig(noise=NoiseConfig(latency_steps=(2, 2))))
+    hist = [(clean.reset(seed=3)[0]["image"], late.reset(seed=3)[0]["image"])]
+    for _ in range(steps):
+        a = np.tile(HOVER_ACTION, (n, 1))
+        a[:, 2] = 0.3  # pitch forward: the view changes from step to step
+        hist.append((clean.step(a)[0]["image"], late.step(a)[0]["image"]))
+    for t in range(1, steps + 1):
+        want, got = hist[max(t - 2, 0)][0], hist[t][1]
+        assert np.abs(got[:, 0] - want[:, 0]).max() <= 0.0005 + 1e-6  # kept in mm
+        np.testing.assert_array_equal(got[:, 1], want[:, 1])
+    assert not np.array_equal(hist[steps][0][:, 1], hist[steps - 2][0][:, 1])  # the scene did move
+
+
 def test_latency_restarts_with_the_episode():
     """After an autoreset the delayed observation is the new episode's first, not the
     previous episode's history."""
