@@ -77,6 +77,12 @@ def test_teacher_fine_tunes_from_another_run_with_noise(workdir, capsys):
     counts = [k for k in src["actor"] if k.endswith("count")]
     assert counts and all(ck["actor"][k] > src["actor"][k] for k in counts)
     assert "initialised from" in (ft / "train.log").read_text()
+    ft3 = workdir / "ft3"
+    rc, o, _ = _run(capsys, "teacher", "--gaps", "hard", "--num-envs", "64", "--num-steps", "8", "--minibatches",
+                    "2", "--epochs", "1", "--lr", "1e-9", "--out", str(ft3), "--steps", str(64 * 8),
+                    "--init-from", str(workdir / "run"), "--reset-std", "--init-log-std", "-1.0", "--json")
+    ls = torch.load(ft3 / "checkpoint.pt", weights_only=False)["actor"]["log_std"]
+    assert rc == 0 and torch.allclose(ls, torch.full_like(ls, -1.0), atol=1e-4)
     rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "ft2"), "--steps", "1",
                       "--init-from", str(workdir / "missing"))
     assert rc == 2 and "no such run" in err

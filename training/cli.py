@@ -240,6 +240,8 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
                         "latency_steps=1,2")
     p.add_argument("--init-from", dest="init_from", default=None, metavar="RUN",
                    help="start from RUN/checkpoint.pt's weights (fresh optimizer and step count): fine-tuning")
+    p.add_argument("--reset-std", dest="reset_std", action="store_true",
+                   help="with --init-from: set the exploration std back to --init-log-std")
     p.add_argument("--gamma", type=float, default=d.gamma, help=f"discount (default {d.gamma})")
     p.add_argument("--threads", dest="torch_threads", type=int, default=d.torch_threads,
                    help=f"torch threads (default {d.torch_threads}; 1 when two runs share the machine)")

@@ -73,6 +73,8 @@ class PPOArgs:
     init_from: str | None = None
     """start from this run's (or checkpoint file's) actor and critic weights, with a fresh optimizer
     and step count: fine-tuning on another gap set, reward or noise"""
+    reset_std: bool = False
+    """with init_from: set the exploration std back to init_log_std (the source's has usually collapsed)"""
     max_episode_steps: int = 250
     curriculum_start: float = 1.0
     """gap-size curriculum: episodes start with the gaps scaled by this factor (1 = off)"""
@@ -225,7 +227,11 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         ck = torch.load(src, weights_only=False)
         actor.load_state_dict(ck["actor"])
         critic.load_state_dict(ck["critic"])
-        log(f"initialised from {src} ({ck['global_step']:,} env steps there); optimizer and step count fresh")
+        if args.reset_std:
+            with torch.no_grad():
+                actor.log_std.copy_(torch.full_like(actor.log_std, 1.0) * torch.as_tensor(args.init_log_std))
+        log(f"initialised from {src} ({ck['global_step']:,} env steps there); optimizer and step count fresh"
+            + (f"; exploration std reset to exp({args.init_log_std})" if args.reset_std else ""))
     (out / "args.json").write_text(json.dumps(asdict(args), indent=2))
 
     curriculum = GapCurriculum(env, args.curriculum_threshold, args.curriculum_full_prob, level)
