@@ -58,6 +58,14 @@ def write_card(model: str, evals: dict[str, str], commands: list[str], notes: st
                       "|---|---|---|---|"]
             for g, r in e.get("per_geometry", {}).items():
                 lines.append(f"| {g} | {r['episodes']} | {r['success_rate']:.3f} | {r['collision_rate']:.3f} |")
+        tilted = [(n, e) for n, e in per if "per_tilt_deg" in e]
+        if tilted:
+            bins = list(tilted[0][1]["per_tilt_deg"])
+            lines += ["", "Success by the bank angle the gap needs (its long axis from the horizontal):", "",
+                      "| evaluation | " + " | ".join(f"{b}°" for b in bins) + " |", "|---|" + "---|" * len(bins)]
+            for n, e in tilted:
+                lines.append(f"| {n} | " + " | ".join(f"{e['per_tilt_deg'][b]['success_rate']:.2f}" for b in bins)
+                             + " |")
     if notes:
         lines += ["", "## Notes", "", notes]
     out = Path(model).with_suffix(".md")
