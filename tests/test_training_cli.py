@@ -139,3 +139,5 @@ def test_model_card_from_metadata_and_eval(workdir, capsys):
     assert "gaprt-train teacher --gaps hard" in md
     assert f"| hard | 20 | 4 | {ev['success_rate']:.3f} |" in md
     assert "| env steps | 1,536 |" in md
+    t = ev["per_tilt_deg"]
+    assert "| hard | " + " | ".join(f"{t[b]['success_rate']:.2f}" for b in t) + " |" in md
