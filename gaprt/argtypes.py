@@ -9,15 +9,16 @@ import argparse
 import math
 
 
-def int_at_least(lo: int):
-    """Integers >= ``lo``."""
+def int_at_least(lo: int, hi: int | None = None):
+    """Integers >= ``lo`` (and <= ``hi``)."""
     def parse(text: str) -> int:
         try:
             v = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {v}")
+        if v < lo or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"must be >= {lo}" + (f" and <= {hi}" if hi is not None else "")
+                                             + f", got {v}")
         return v
     return parse
 

@@ -120,7 +120,7 @@ def bench_policy(model: str, threads: int = 1, calls: int = 10_000, warmup: int 
 
 
 def bench_loop(rate_hz: float = 50.0, seconds: float = 10.0, model: str | None = None, threads: int = 1,
-               say=None) -> dict:
+               say=None, rt_priority: int | None = None) -> dict:
     """Camera frame arrival -> its SET_ATTITUDE_TARGET leaving, against the simulated
     autopilot on loopback in real time, for ``seconds`` of flight at ``rate_hz``."""
     from .models import default_model
@@ -144,7 +144,8 @@ def bench_loop(rate_hz: float = 50.0, seconds: float = 10.0, model: str | None =
             return f"benchmark time of {seconds:g} s flown"
         return None
 
-    cfg = FlyConfig(rate_hz=rate_hz, episodes=None, connect_timeout_s=60.0, max_flight_s=max(30.0, seconds + 5))
+    cfg = FlyConfig(rate_hz=rate_hz, episodes=None, connect_timeout_s=60.0, max_flight_s=max(30.0, seconds + 5),
+                    rt_priority=rt_priority)
     try:
         sim.start()
         rt = Runtime(policy, link, camera, cfg, say=say, watchdog=sim.problem, stop_when=time_up)
@@ -161,7 +162,8 @@ def bench_loop(rate_hz: float = 50.0, seconds: float = 10.0, model: str | None =
            "imu_to_send_us": lat["imu_to_send"], "inference_us": lat["inference"],
            "sensor_to_obs_us": lat["sensor_to_obs"], "obs_to_send_us": lat["obs_to_send"],
            "policy": policy.path, "kind": policy.kind, "episodes": summary["episodes"], "status": summary["status"],
-           "reason": summary["reason"], "faults": summary["faults"]}
+           "reason": summary["reason"], "faults": summary["faults"], "rt_priority": rt_priority,
+           "realtime": next((e["text"] for e in rt.log.events if e["kind"] == "realtime"), None)}
     if sim.summary is not None:
         rt_s = sim.summary.get("realtime", {})
         res["autopilot"] = {"control_periods_per_s": sim.summary.get("control_periods_per_s"),

@@ -152,6 +152,7 @@ class FlyConfig:
     frame_grace: float = 0.25  # ... and after such a tick wait up to (1 + this) periods for the next
     duration_s: float | None = None  # stop after this much wall time (benchmarks)
     trim_streams: bool = True  # stop the streams the runtime does not read (UNUSED_STREAMS); restored at the end
+    rt_priority: int | None = None  # run the loop under SCHED_FIFO at this priority (1-99; Linux, needs the right)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
 
@@ -275,10 +276,31 @@ class Runtime:
 
         gc.collect()
         gc.freeze()
+        restore = self._enter_realtime()
         try:
             return self._run()
         finally:
             gc.unfreeze()
+            if restore is not None:
+                restore()
+
+    def _enter_realtime(self):
+        """With ``rt_priority``: SCHED_FIFO for this thread, as a flight stack runs its rate loop,
+        so other work on the companion computer cannot delay a tick. Returns the undo, or None.
+        Refused (no permission, no such policy): logged, and the loop runs as it is."""
+        prio = self.cfg.rt_priority
+        if prio is None:
+            return None
+        import os
+
+        try:
+            before = os.sched_getscheduler(0), os.sched_getparam(0)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(prio)))
+        except (AttributeError, OSError, ValueError) as exc:
+            self._event("realtime", f"SCHED_FIFO priority {prio} refused ({exc}); running at normal priority")
+            return None
+        self._event("realtime", f"SCHED_FIFO priority {prio}")
+        return lambda: os.sched_setscheduler(0, before[0], before[1])
 
     def _run(self) -> dict:
         self.t_start_ns = time.monotonic_ns()

@@ -299,3 +299,27 @@ def test_frame_trigger_ticks_after_the_frames_imu_sample_or_its_timeout():
     assert at(st) is None  # this frame was used already
     st.frame = None
     assert at(st) is None
+
+
+def test_realtime_priority_is_entered_and_undone_or_refused_with_a_reason():
+    import os
+    from types import SimpleNamespace
+
+    from gaprt.runtime import Runtime
+
+    events = []
+    st = SimpleNamespace(cfg=SimpleNamespace(rt_priority=1), _event=lambda kind, text: events.append((kind, text)))
+    before = os.sched_getscheduler(0)
+    restore = Runtime._enter_realtime(st)
+    try:
+        if restore is None:  # no permission here: the run goes on at normal priority, and says so
+            assert events and events[0][0] == "realtime" and "refused" in events[0][1]
+            assert os.sched_getscheduler(0) == before
+        else:
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO and events == [("realtime", "SCHED_FIFO priority 1")]
+    finally:
+        if restore is not None:
+            restore()
+    assert os.sched_getscheduler(0) == before
+    st.cfg.rt_priority = None
+    assert Runtime._enter_realtime(st) is None
