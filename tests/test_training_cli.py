@@ -139,5 +139,7 @@ def test_model_card_from_metadata_and_eval(workdir, capsys):
     assert "gaprt-train teacher --gaps hard" in md
     assert f"| hard | 20 | 4 | {ev['success_rate']:.3f} |" in md
     assert "| env steps | 1,536 |" in md
+    saved = json.loads((workdir / "p.json").read_text())
+    assert saved["card"] == "p.md" and saved["evaluations"]["hard"] == ev
     t = ev["per_tilt_deg"]
     assert "| hard | " + " | ".join(f"{t[b]['success_rate']:.2f}" for b in t) + " |" in md

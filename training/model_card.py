@@ -3,7 +3,8 @@
 ``gaprt-train card models/point_hard.onnx --eval hard=runs/eval_hard.json [--eval simple=...]
 --command "gaprt-train teacher ..."`` reads the model's own metadata (how it was trained:
 algorithm, gap set, env steps, wall time, seed, arguments) and the evaluation JSON files
-(``gaprt-train evaluate --json``) and writes ``models/point_hard.md`` next to the model.
+(``gaprt-train evaluate --json``) and writes ``models/point_hard.md`` next to the model, with
+the evaluations themselves in ``models/point_hard.json``.
 """
 from __future__ import annotations
 
@@ -32,8 +33,8 @@ def write_card(model: str, evals: dict[str, str], commands: list[str], notes: st
              f"for the gaprt contract {meta['contract_version']}, {meta['control_rate_hz']:.0f} Hz, outputs thrust-to-weight "
              f"in [{meta['action_low'][0]}, {meta['action_high'][0]}] and body rates in ±{meta['action_high'][1]} rad/s. "
              f"{size_kb:.0f} KiB.", "", "## How it was trained", ""]
-    for c in commands:
-        lines += ["```bash", c, "```"]
+    if commands:  # one script: the commands in order
+        lines += ["```bash", *commands, "```"]
     lines += ["", "| | |", "|---|---|"]
     for k in ("algorithm", "gaps", "env_steps", "wall_s", "seed", "awareness_reward", "run"):
         if k in tr:
@@ -70,4 +71,8 @@ def write_card(model: str, evals: dict[str, str], commands: list[str], notes: st
         lines += ["", "## Notes", "", notes]
     out = Path(model).with_suffix(".md")
     out.write_text("\n".join(lines) + "\n")
+    if evals:  # the evaluations themselves, next to the card (NAME.json)
+        Path(model).with_suffix(".json").write_text(json.dumps(
+            {"model": Path(model).name, "card": out.name,
+             "evaluations": {name: json.loads(Path(p).read_text()) for name, p in evals.items()}}, indent=1) + "\n")
     return out
