@@ -52,7 +52,8 @@ def cmd_inspect(args) -> int:
 _positive_int = argtypes.positive_int
 _rate = argtypes.float_in(1.0, 1000.0, "rate (Hz)")
 _positive_float = argtypes.positive_float
-_rt_priority = argtypes.int_at_least(1, 99)  # SCHED_FIFO priorities on Linux
+_rt_priority = argtypes.int_at_least(0, 99)  # SCHED_FIFO priorities on Linux; 0 = off
+RT_PRIORITY = 50  # the control loop's default SCHED_FIFO priority (below the kernel's threaded IRQs, 50 too)
 
 
 @contextmanager
@@ -90,7 +91,7 @@ def cmd_fly(args) -> int:
     from .runtime import FlyConfig, fly
 
     cfg = FlyConfig(rate_hz=args.rate, episodes=args.episodes, lockstep=args.lockstep,
-                    connect_timeout_s=args.connect_timeout, rt_priority=args.rt_priority)
+                    connect_timeout_s=args.connect_timeout, rt_priority=args.rt_priority or None)
     if args.rate is not None and args.rate != contract.CONTROL_RATE_HZ:
         print(f"gaprt fly: warning: the loop runs at {args.rate:g} Hz; the policy was trained at "
               f"{contract.CONTROL_RATE_HZ:g} Hz", file=sys.stderr)
@@ -150,7 +151,7 @@ def cmd_bench_loop(args) -> int:
     say = None if args.quiet else (lambda text: print(f"gaprt bench loop: {text}", file=sys.stderr, flush=True))
     with _sigterm_as_interrupt():
         res = bench_loop(rate_hz=args.rate, seconds=args.seconds, model=args.model, say=say,
-                         rt_priority=args.rt_priority)
+                         rt_priority=args.rt_priority or None)
     if args.json:
         print(json.dumps(res))
     else:
@@ -224,9 +225,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MAVLink system id of the autopilot (default 1); other systems are ignored")
     p.add_argument("--connect-timeout", type=_positive_float, default=10.0, metavar="S",
                    help="seconds to wait for the first heartbeat (default 10)")
-    p.add_argument("--rt-priority", type=_rt_priority, default=None, metavar="N",
-                   help="run the control loop under SCHED_FIFO at priority N (1-99; Linux, root or "
-                        "CAP_SYS_NICE), so other work on the computer cannot delay a tick")
+    p.add_argument("--rt-priority", type=_rt_priority, default=RT_PRIORITY, metavar="N",
+                   help=f"run the control loop under SCHED_FIFO at priority N (1-99, default {RT_PRIORITY}; "
+                        "0: normal scheduling), so other work on the computer cannot delay a tick. Needs root "
+                        "or CAP_SYS_NICE on Linux; without it the loop runs at normal priority and logs why")
     p.add_argument("--json", action="store_true", help="print the run's summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no phase log on stderr")
     p.set_defaults(func=cmd_fly)
@@ -259,8 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seconds", type=_positive_float, default=10.0, metavar="S",
                    help="seconds of flight measured (default 10)")
     q.add_argument("--model", default=None, help="ONNX policy (default: the shipped model, else hover)")
-    q.add_argument("--rt-priority", type=_rt_priority, default=None, metavar="N",
-                   help="run the loop under SCHED_FIFO at priority N (as `fly --rt-priority`)")
+    q.add_argument("--rt-priority", type=_rt_priority, default=RT_PRIORITY, metavar="N",
+                   help=f"SCHED_FIFO priority of the loop, as `fly --rt-priority` (default {RT_PRIORITY}; 0: off)")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.add_argument("--quiet", action="store_true", help="no phase log on stderr")
     q.set_defaults(func=cmd_bench_loop)

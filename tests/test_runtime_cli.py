@@ -127,3 +127,14 @@ def test_bench_loop_short_run(capsys, point_model):
     r = json.loads(out)
     assert r["rate_hz"] == 100.0 and r["frames"] >= 20 and r["status"] == "stopped"
     assert 0 < r["p50_us"] <= r["p99_us"] <= r["max_us"] and 0 <= r["deadline_miss_rate"] <= 1
+
+
+def test_rt_priority_flag_defaults_on_and_is_checked(capsys):
+    from gaprt.cli import RT_PRIORITY, build_parser
+
+    p = build_parser()
+    assert p.parse_args(["bench", "loop"]).rt_priority == RT_PRIORITY == 50
+    assert p.parse_args(["fly", "--model", "m.onnx", "--rt-priority", "0"]).rt_priority == 0  # off
+    with pytest.raises(SystemExit):
+        p.parse_args(["fly", "--model", "m.onnx", "--rt-priority", "100"])
+    assert "must be >= 0 and <= 99, got 100" in capsys.readouterr().err
