@@ -38,9 +38,12 @@ def read_run(run: str | Path) -> dict:
             cols[key] = cols[key + "_full"]
         elif curriculum:
             mixed.add(key)
-    label = args.get("extra", {}).get("label") or (("PPO+IR" if args.get("ir") else "PPO")
+    label = args.get("extra", {}).get("label") or (("pixel " if "hidden_gru" in args else "")  # a pixel-rl run
+                                                   + ("PPO+IR" if args.get("ir") else "PPO")
                                                    + (" +curriculum" if curriculum else "")
-                                                   + ("" if args.get("awareness", True) else " w/o DA"))
+                                                   + ("" if args.get("awareness", True) else " w/o DA")
+                                                   + (f" (fine-tuned from {Path(args['init_from']).name})"
+                                                      if args.get("init_from") else ""))
     return {"name": run.name, "label": label, "gaps": args.get("gaps", "?"), "cols": cols, "args": args,
             "mixed": mixed}
 
@@ -71,9 +74,10 @@ def write_report(runs: list[str], out: str | Path, evals: dict[str, str] | None 
                 x = d["cols"]["global_step"] / 1e6
                 tag = ", all gap sizes" if key in d["mixed"] else ""
                 ax.plot(x, _smooth(d["cols"][key]), label=f"{d['label']} ({d['name']}{tag})")
-            for name, e in ev.items():
-                if e.get("gaps") == gs and e.get("policy") == "to-pid":
-                    ax.axhline(e[key], color="k", ls="--", lw=1, label="TO+PID")
+            topid = [e for e in ev.values() if e.get("gaps") == gs and e.get("policy") == "to-pid"]
+            if topid:  # the evaluation with the most episodes
+                e = max(topid, key=lambda e: e.get("episodes", 0))
+                ax.axhline(e[key], color="k", ls="--", lw=1, label=f"TO+PID ({e.get('episodes')} episodes)")
             ax.set_title(f"{gs}: {title} (training episodes, real gap size)")
             ax.set_xlabel("env steps (millions)")
             ax.grid(alpha=0.3)
@@ -122,19 +126,24 @@ def write_report(runs: list[str], out: str | Path, evals: dict[str, str] | None 
 
 
 def _plot_tilt(plt, evals: dict, path: Path) -> None:
-    """Grouped bars: success rate per bank-angle bin, one bar per evaluation."""
+    """Grouped bars: success rate per bank-angle bin, one panel per gap set, one bar per evaluation."""
     bins = list(next(iter(evals.values()))["per_tilt_deg"])
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(bins) + 0.5 * len(evals)), 3.8))
-    w = 0.8 / len(evals)
-    for i, (name, e) in enumerate(evals.items()):
-        ys = [e["per_tilt_deg"][b]["success_rate"] for b in bins]
-        ax.bar(np.arange(len(bins)) + (i - (len(evals) - 1) / 2) * w, ys, w, label=f"{name} ({e.get('gaps')})")
-    ax.set_xticks(np.arange(len(bins)), [f"{b}°" for b in bins])
-    ax.set_xlabel("bank angle the gap needs")
-    ax.set_ylabel("success rate")
-    ax.set_ylim(0, 1)
-    ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    sets = sorted({e.get("gaps", "?") for e in evals.values()})
+    fig, axes = plt.subplots(1, len(sets), figsize=(6.5 * len(sets), 3.8), squeeze=False)
+    for ax, gs in zip(axes[0], sets):
+        mine = [(n, e) for n, e in evals.items() if e.get("gaps", "?") == gs]
+        w = 0.8 / len(mine)
+        colours = plt.get_cmap("tab10" if len(mine) <= 10 else "tab20")
+        for i, (name, e) in enumerate(mine):
+            ys = [e["per_tilt_deg"][b]["success_rate"] for b in bins]
+            ax.bar(np.arange(len(bins)) + (i - (len(mine) - 1) / 2) * w, ys, w, label=name, color=colours(i))
+        ax.set_xticks(np.arange(len(bins)), [f"{b}°" for b in bins])
+        ax.set_xlabel("bank angle the gap needs")
+        ax.set_ylabel("success rate")
+        ax.set_title(f"{gs}: success by the bank the gap needs")
+        ax.set_ylim(0, 1)
+        ax.grid(axis="y", alpha=0.3)
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
