@@ -166,7 +166,8 @@ def cmd_demo(args) -> int:
     with _sigterm_as_interrupt():
         summary = run_demo(model=args.model, episodes=args.episodes, gaps=args.gaps, lockstep=args.lockstep,
                            seed=args.seed, log_dir=args.log, rate_hz=args.rate, picture=not args.no_picture,
-                           out=None if args.json else print, verbose=args.verbose)
+                           out=None if args.json else print, verbose=args.verbose,
+                           rt_priority=args.rt_priority or None)
     if args.json:
         print(json.dumps(eval_json(summary)))
     else:
@@ -284,6 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true",
                    help="print one JSON object: episodes, success_rate, collision_rate, latency_p99_us, "
                         "deadline_misses, ...")
+    p.add_argument("--rt-priority", type=_rt_priority, default=RT_PRIORITY, metavar="N",
+                   help=f"SCHED_FIFO priority of the runtime's loop, as `fly --rt-priority` (default {RT_PRIORITY}; "
+                        "0: off)")
     p.add_argument("--verbose", action="store_true", help="print the runtime's phase log on stderr")
     p.set_defaults(func=cmd_demo)
     return parser

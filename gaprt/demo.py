@@ -37,8 +37,10 @@ def _check_gaps(gaps: str) -> None:
 def run_demo(model: str | None = None, episodes: int = 3, gaps: str = "hard", lockstep: bool = False,
              seed: int = 0, log_dir: str | Path = "runs/demo", rate_hz: float | None = None,
              picture: bool = True, say: Callable[[str], None] | None = _say_err,
-             out: Callable[[str], None] | None = print, verbose: bool = False) -> dict:
-    """Run the demo; returns the summary (the JSON the CLI prints with --json)."""
+             out: Callable[[str], None] | None = print, verbose: bool = False,
+             rt_priority: int | None = None) -> dict:
+    """Run the demo; returns the summary (the JSON the CLI prints with --json). ``rt_priority``:
+    the runtime's SCHED_FIFO priority (as ``gaprt fly``; None: normal scheduling)."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     _check_gaps(gaps)
@@ -64,7 +66,8 @@ def run_demo(model: str | None = None, episodes: int = 3, gaps: str = "hard", lo
                            gap_points=policy.kind == "point", work_dir=log_dir)
         sim.start()
         note(f"simulated autopilot started (pid {sim.pid}): {' '.join(sim.cmd[1:4])} ...")
-        cfg = FlyConfig(rate_hz=rate_hz, episodes=episodes, lockstep=lockstep, connect_timeout_s=60.0)
+        cfg = FlyConfig(rate_hz=rate_hz, episodes=episodes, lockstep=lockstep, connect_timeout_s=60.0,
+                        rt_priority=rt_priority)
         rt = Runtime(policy, link, camera, cfg, say=say if verbose else None, on_episode=on_episode,
                      watchdog=sim.problem)
         summary = rt.run()
