@@ -30,7 +30,7 @@ from gaprt.contract import HOVER_ACTION, IMAGE_SHAPE, PROPRIO_DIM
 from sim_bridge.env import COLLISION, SUCCESS, GapVecEnv
 
 from .networks import ValueNet, squashed_gaussian_logp
-from .ppo import GapCurriculum, PPOArgs, gae, make_env
+from .ppo import GapCurriculum, PPOArgs, gae, make_env, resume_checkpoint, save_checkpoint
 from .student import PixelPolicy
 
 
@@ -57,15 +57,6 @@ class PixelActor(nn.Module):
         self.log_std = nn.Parameter(torch.full((4,), 1.0) * torch.as_tensor(init_log_std, dtype=torch.float32))
 
 
-def _save(path: Path, actor: PixelActor, critic, opt, args: PixelPPOArgs, it: int, step: int, wall: float,
-          level: int) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save({"pixel_rl": actor.state_dict(), "critic": critic.state_dict(), "opt": opt.state_dict(),
-                "args": asdict(args), "iteration": it, "global_step": step, "wall_s": wall,
-                "curriculum_level": level}, tmp)
-    tmp.replace(path)
-
-
 def load_pixel_rl(run_dir: str | Path) -> tuple[PixelPolicy, dict]:
     """The deterministic student network of a pixel-RL run, with its checkpoint."""
     ck = torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False, map_location="cpu")
@@ -86,12 +77,9 @@ def train_pixel_rl(args: PixelPPOArgs, log=print) -> dict:
     opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=args.lr, eps=1e-5)
     ck_path = out / "checkpoint.pt"
     start_it, step, wall_prev, level = 0, 0, 0.0, None
-    if ck_path.exists():
-        ck = torch.load(ck_path, weights_only=False)
-        actor.load_state_dict(ck["pixel_rl"])
-        critic.load_state_dict(ck["critic"])
-        opt.load_state_dict(ck["opt"])
-        start_it, step, wall_prev, level = ck["iteration"], ck["global_step"], ck["wall_s"], ck["curriculum_level"]
+    state = resume_checkpoint(ck_path, actor, critic, opt, actor_key="pixel_rl")
+    if state is not None:
+        start_it, step, wall_prev, level = state
         log(f"resumed from {ck_path} at iteration {start_it}, {step:,} env steps")
     (out / "args.json").write_text(json.dumps(asdict(args), indent=2))
     curriculum = GapCurriculum(env, args.curriculum_threshold, args.curriculum_full_prob, level)
@@ -211,7 +199,7 @@ def train_pixel_rl(args: PixelPPOArgs, log=print) -> dict:
             f"(1x {row['success_rate_full']:.3f}, gaps {scale_now:.2f}x) ret {row['normalized_return']:.3f} | "
             f"kl {row['approx_kl']:.4f} vloss {row['value_loss']:.3f} std {row['std']:.3f}")
         if (it + 1) % args.checkpoint_every == 0 or it + 1 == iterations:
-            _save(ck_path, actor, critic, opt, args, it + 1, step, wall, curriculum.level)
+            save_checkpoint(ck_path, actor, critic, opt, args, it + 1, step, wall, curriculum.level, actor_key="pixel_rl")
     csv_f.close()
     elapsed = time.perf_counter() - t0
     done_steps = step - start_it * N * T

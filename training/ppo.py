@@ -188,13 +188,27 @@ def _rate(outcome: np.ndarray, from_bank: np.ndarray | None, bank: bool) -> floa
     return float(np.mean(outcome[m] == SUCCESS)) if m.any() else float("nan")
 
 
-def save_checkpoint(path: Path, actor, critic, opt, args: PPOArgs, iteration: int, global_step: int,
-                    wall_s: float, curriculum_level: int = 0) -> None:
+def save_checkpoint(path: Path, actor, critic, opt, args, iteration: int, global_step: int,
+                    wall_s: float, curriculum_level: int = 0, actor_key: str = "actor") -> None:
+    """Write a PPO run's state atomically (``actor_key`` names the actor's entry: "actor" for
+    the point teacher, "pixel_rl" for the pixel-RL baseline, so an export can tell them apart)."""
     tmp = path.with_suffix(".tmp")
-    torch.save({"actor": actor.state_dict(), "critic": critic.state_dict(), "opt": opt.state_dict(),
+    torch.save({actor_key: actor.state_dict(), "critic": critic.state_dict(), "opt": opt.state_dict(),
                 "args": asdict(args), "iteration": iteration, "global_step": global_step, "wall_s": wall_s,
                 "curriculum_level": curriculum_level}, tmp)
     os.replace(tmp, path)  # never leave a half-written checkpoint
+
+
+def resume_checkpoint(path: Path, actor, critic, opt, actor_key: str = "actor") -> tuple[int, int, float, int] | None:
+    """Load a run's state saved by :func:`save_checkpoint` into the modules; returns
+    (iteration, global_step, wall_s, curriculum_level), or None when there is no checkpoint."""
+    if not path.exists():
+        return None
+    ck = torch.load(path, weights_only=False)
+    actor.load_state_dict(ck[actor_key])
+    critic.load_state_dict(ck["critic"])
+    opt.load_state_dict(ck["opt"])
+    return ck["iteration"], ck["global_step"], ck["wall_s"], ck.get("curriculum_level", 0)
 
 
 def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
@@ -211,13 +225,9 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
     opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=args.lr, eps=1e-5)
     ckpt_path = out / "checkpoint.pt"
     start_iter, global_step, wall_prev, level = 0, 0, 0.0, None
-    if ckpt_path.exists():
-        ck = torch.load(ckpt_path, weights_only=False)
-        actor.load_state_dict(ck["actor"])
-        critic.load_state_dict(ck["critic"])
-        opt.load_state_dict(ck["opt"])
-        start_iter, global_step, wall_prev = ck["iteration"], ck["global_step"], ck["wall_s"]
-        level = ck.get("curriculum_level", 0)
+    state = resume_checkpoint(ckpt_path, actor, critic, opt)
+    if state is not None:
+        start_iter, global_step, wall_prev, level = state
         log(f"resumed from {ckpt_path} at iteration {start_iter}, {global_step:,} env steps")
     elif args.init_from:
         src = Path(args.init_from)
