@@ -30,7 +30,7 @@ from gaprt.contract import HOVER_ACTION, IMAGE_SHAPE, PROPRIO_DIM
 from sim_bridge.env import COLLISION, SUCCESS, GapVecEnv
 
 from .networks import ValueNet, squashed_gaussian_logp
-from .ppo import GapCurriculum, PPOArgs, gae, make_env, resume_checkpoint, save_checkpoint
+from .ppo import GapCurriculum, PPOArgs, clipped_surrogate, gae, make_env, resume_checkpoint, save_checkpoint
 from .student import PixelPolicy
 
 
@@ -155,11 +155,7 @@ def train_pixel_rl(args: PixelPPOArgs, log=print) -> dict:
                 idx = perm[k:k + per]
                 mean, _ = pol.sequence(b_img[idx], b_pro[idx], h0[:, idx], b_start[idx])
                 logp = squashed_gaussian_logp(mean, actor.log_std, b_u[idx])
-                log_ratio = logp - b_logp[idx]
-                ratio = log_ratio.exp()
-                a = adv[idx]
-                a = (a - a.mean()) / (a.std() + 1e-8)
-                pg = torch.max(-a * ratio, -a * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
+                pg, log_ratio, ratio = clipped_surrogate(logp, b_logp[idx], adv[idx], args.clip_coef)
                 v = critic(b_priv[:, idx].transpose(0, 1).reshape(-1, priv.shape[1]),
                            b_gi[:, idx].T.reshape(-1)).reshape(len(idx), T)
                 v_loss = 0.5 * ((v - ret[idx]) ** 2).mean()

@@ -180,6 +180,15 @@ def gae(rew: torch.Tensor, val: torch.Tensor, done: torch.Tensor, next_val: torc
     return adv
 
 
+def clipped_surrogate(logp: torch.Tensor, old_logp: torch.Tensor, adv: torch.Tensor, clip: float):
+    """PPO's clipped policy loss over a minibatch, the advantages normalised within it.
+    Returns (loss, log_ratio, ratio); the last two feed the KL and clip-fraction statistics."""
+    log_ratio = logp - old_logp
+    ratio = log_ratio.exp()
+    a = (adv - adv.mean()) / (adv.std() + 1e-8)
+    return torch.max(-a * ratio, -a * ratio.clamp(1 - clip, 1 + clip)).mean(), log_ratio, ratio
+
+
 def _rate(outcome: np.ndarray, from_bank: np.ndarray | None, bank: bool) -> float:
     """Success rate of the episodes that started from the informed-reset bank (or not)."""
     if from_bank is None:
@@ -330,11 +339,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
                 idx = perm[k * mb:(k + 1) * mb]
                 mean = actor(f_pts[idx], f_pro[idx])
                 logp = squashed_gaussian_logp(mean, actor.log_std, f_u[idx])
-                log_ratio = logp - f_logp[idx]
-                ratio = log_ratio.exp()
-                a = f_adv[idx]
-                a = (a - a.mean()) / (a.std() + 1e-8)
-                pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
+                pg_loss, log_ratio, ratio = clipped_surrogate(logp, f_logp[idx], f_adv[idx], args.clip_coef)
                 v = critic(f_priv[idx], f_gi[idx])
                 v_loss = 0.5 * ((v - f_ret[idx]) ** 2).mean()
                 loss = pg_loss + args.vf_coef * v_loss
