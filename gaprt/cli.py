@@ -53,7 +53,7 @@ _positive_int = argtypes.positive_int
 _rate = argtypes.float_in(1.0, 1000.0, "rate (Hz)")
 _positive_float = argtypes.positive_float
 _rt_priority = argtypes.int_at_least(0, 99)  # SCHED_FIFO priorities on Linux; 0 = off
-RT_PRIORITY = 50  # the control loop's default SCHED_FIFO priority (below the kernel's threaded IRQs, 50 too)
+RT_PRIORITY = 50  # the control loop's default SCHED_FIFO priority (that of the kernel's threaded IRQ handlers)
 
 
 @contextmanager

@@ -5,8 +5,8 @@ accelerometer it sees. The autopilot sends its velocity estimate (ODOMETRY or
 LOCAL_POSITION_NED, 30 Hz on PX4's onboard link) less often than the IMU (HIGHRES_IMU,
 50 Hz), and a message may arrive after IMU samples that are newer than it. This filter
 bridges both, with filterpy's Kalman predict and update (its functional forms: the
-state of every stored instant is kept here, not in one filter object); it is pure (no clock, no I/O): every input
-carries its own time stamp (µs, the autopilot's clock).
+state of every stored instant is kept here, not in one filter object); it is pure (no
+clock, no I/O): every input carries its own time stamp (µs, the autopilot's clock).
 
 Model
 -----

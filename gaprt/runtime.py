@@ -49,8 +49,8 @@ is held ``phase_margin_ms`` after the 95th percentile of the recent IMU arrival 
 0.25 ms per tick), so a tick follows the newest sample instead of waiting up to a period
 for it. A tick that starts a period or more late skips the ticks it missed (counted as
 deadline misses). In flight the camera sets the phase (``frame_trigger``): a new frame
-ticks the loop as soon as the IMU sample sent after it has arrived (2 ms at most), so a
-frame waits for nothing but the policy; the deadline, ``1 + frame_grace`` periods after
+ticks the loop as soon as the IMU sample of its instant (autopilot time) is in, before or
+after it (2 ms at most), so a frame waits for nothing but the policy; the deadline, ``1 + frame_grace`` periods after
 such a tick, is then the fallback that keeps the loop running when a frame is lost.
 Lockstep (``lockstep=True``): a tick runs on each new HIGHRES_IMU sample
 (as PX4's rate loop runs on gyro samples) -- the autopilot advances one period per

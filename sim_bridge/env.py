@@ -361,13 +361,16 @@ class GapVecEnv:
         None) when it is off, so the default reward pays nothing for it on the step path."""
         if self.cfg.reward.lambda_roll_align <= 0:
             return None, None
-        return self.R_wb[:, :, 1], np.einsum("nij,nj->ni", self.R_wg, self._axis_g[self.gap_index])
+        return self.R_wb[:, :, 1], self._gap_axis_world()
+
+    def _gap_axis_world(self) -> np.ndarray:
+        """[N, 3] each gap's principal (long) axis in the world frame (a line: sign arbitrary)."""
+        return np.einsum("nij,nj->ni", self.R_wg, self._axis_g[self.gap_index])
 
     def gap_tilt_rad(self) -> np.ndarray:
         """[N] angle (rad, 0..pi/2) between each gap's principal axis and the horizontal: the
         bank angle a body needs to pass with its y axis along the gap (0 = a level pass)."""
-        axis_w = np.einsum("nij,nj->ni", self.R_wg, self._axis_g[self.gap_index])
-        return np.arcsin(np.clip(np.abs(axis_w[:, 2]), 0.0, 1.0))
+        return np.arcsin(np.clip(np.abs(self._gap_axis_world()[:, 2]), 0.0, 1.0))
 
     def _shaping_distance(self, xg: np.ndarray, dist: np.ndarray) -> np.ndarray:
         k = self.cfg.reward.shaping_lateral_weight

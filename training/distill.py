@@ -8,7 +8,8 @@ loop (log / checkpoint / resume) -> CLI.
   same env steps give the student its ``obs["image"]`` / ``obs["proprio"]``
   (``GapVecEnv(pixels=True)``). With ``--noise`` the student's inputs are noisy (and
   delayed) while the teacher reads the clean ones (``obs["*_clean"]``): a privileged
-  teacher, so the student learns to fly with the noise the teacher never had to handle. A unified student (``teacher2`` / ``gaps2``) runs half the
+  teacher, so the student learns to fly with the noise the teacher never had to handle.
+  A unified student (``teacher2`` / ``gaps2``) runs half the
   envs on each gap set, each half labelled by its own teacher.
 * Iteration 0 is behaviour cloning: the teacher drives every env (beta = 1), the states
   are recorded with the teacher's action as the label, and the student is pre-trained.
