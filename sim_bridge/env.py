@@ -105,6 +105,11 @@ class WorldBox:
     vertical_m: float = 2.0  # |vertical offset|
 
 
+TILT_BIN_DEG = 15.0  # width of the bank-angle bins of GapVecEnv.set_tilt_weights (6 bins over 0..90 deg)
+N_TILT_BINS = 6
+TILT_CANDIDATES = 4  # candidates drawn per reset under tilt weights (importance resampling)
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     max_episode_steps: int = 250  # 5 s at 50 Hz
@@ -148,6 +153,7 @@ class GapVecEnv:
             raise ValueError(f"gap_scales must start with 1.0 and be > 0, got {self.cfg.gap_scales}")
         self.scale_probs = np.zeros(len(self.gap_scales))
         self.scale_probs[0] = 1.0
+        self.tilt_weights: np.ndarray | None = None  # [N_TILT_BINS] or None (the task distribution as is)
         # the kernels index polygons by gap * n_scales + scale level (one table, all sizes)
         polys, self._nverts = self.gapset.padded_polygons()
         L = len(self.gap_scales)
@@ -192,6 +198,7 @@ class GapVecEnv:
         self.roll, self.yaw, self.center, self.R_wg = z(), z(), z(3), z(3, 3)
         self.gap_pts_w = z(N_GAP_POINTS, 3)
         self.subspace = z(dt=np.int64)
+        self.tilt_bin = z(dt=np.int64)  # bank-angle bin of each episode's gap (TILT_BIN_DEG wide)
         self.steps = z(dt=np.int64)
         self.xg, self.dist, self.start_dist, self.shape_dist = z(), z(), z(), z()
         self.ep_task = z()
@@ -230,7 +237,11 @@ class GapVecEnv:
             return
         given = tasks is not None
         if tasks is None:
-            tasks = self.tasks.sample(self._rng, m)
+            if self.tilt_weights is None:
+                tasks = self.tasks.sample(self._rng, m)
+            else:
+                cand = self.tasks.sample(self._rng, TILT_CANDIDATES * m)
+                tasks = cand.take(self._weighted_pick(self.task_tilt_bin(cand.gap_index, cand.roll_rad), m))
         elif len(tasks) != m:
             raise ValueError(f"{len(tasks)} tasks given for {m} envs")
         self.gap_index[idx] = tasks.gap_index
@@ -249,6 +260,7 @@ class GapVecEnv:
         self.scale_level[idx] = 0 if L == 1 else self._rng.choice(L, size=m, p=self.scale_probs)
         self._kgi[idx] = self.gap_index[idx] * L + self.scale_level[idx]
         self.R_wg[idx] = gap_rotation(self.yaw[idx], self.roll[idx])
+        self.tilt_bin[idx] = self.task_tilt_bin(self.gap_index[idx], self.roll[idx])
         # [m, 32, 2] (y^g, z^g)
         pts = self._edge_pts[self.gap_index[idx]] * self.gap_scales[self.scale_level[idx], None, None]
         pts_g = np.concatenate([np.zeros(pts.shape[:2] + (1,)), pts], axis=2)
@@ -282,9 +294,34 @@ class GapVecEnv:
             raise ValueError(f"scale probabilities must be {len(self.gap_scales)} values >= 0 summing to 1, got {probs}")
         self.scale_probs = p / p.sum()
 
+    def set_tilt_weights(self, weights) -> None:
+        """Weights [N_TILT_BINS] >= 0 of the bank-angle bins (0-15, 15-30, ... 75-90 deg, the bank a
+        gap needs, :meth:`gap_tilt_rad`) for the episodes that start from now on, random and
+        informed resets alike: the task distribution's density is multiplied by them (importance
+        resampling from TILT_CANDIDATES candidates per reset). ``None``: the distribution as is."""
+        if weights is None:
+            self.tilt_weights = None
+            return
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (N_TILT_BINS,) or np.any(w < 0) or not np.isfinite(w).all() or w.sum() <= 0:
+            raise ValueError(f"tilt weights must be {N_TILT_BINS} finite values >= 0, not all 0, got {weights}")
+        self.tilt_weights = w / w.max()
+
+    def _weighted_pick(self, bins: np.ndarray, m: int) -> np.ndarray:
+        """Indices of ``m`` of the candidates, drawn without replacement with probability
+        proportional to the weight of their tilt bin (Gumbel top-k)."""
+        with np.errstate(divide="ignore"):
+            key = np.log(self.tilt_weights[bins]) - np.log(-np.log(self._rng.random(len(bins))))
+        return np.argpartition(-key, m - 1)[:m] if m < len(bins) else np.arange(len(bins))
+
     def _reset_from_bank(self, idx: np.ndarray) -> None:
         b = self.bank
-        traj, rows = b.sample(self._rng, len(idx), focus_s=self.cfg.informed_reset_focus_s)
+        if self.tilt_weights is None:
+            traj, rows = b.sample(self._rng, len(idx), focus_s=self.cfg.informed_reset_focus_s)
+        else:
+            traj, rows = b.sample(self._rng, TILT_CANDIDATES * len(idx), focus_s=self.cfg.informed_reset_focus_s)
+            pick = self._weighted_pick(self.task_tilt_bin(b.traj_gap_index[traj], b.traj_roll_rad[traj]), len(idx))
+            traj, rows = traj[pick], rows[pick]
         self.gap_index[idx] = b.traj_gap_index[traj]
         self.roll[idx] = b.traj_roll_rad[traj]
         self.yaw[idx] = b.traj_yaw_rad[traj]
@@ -370,7 +407,19 @@ class GapVecEnv:
     def gap_tilt_rad(self) -> np.ndarray:
         """[N] angle (rad, 0..pi/2) between each gap's principal axis and the horizontal: the
         bank angle a body needs to pass with its y axis along the gap (0 = a level pass)."""
-        return np.arcsin(np.clip(np.abs(self._gap_axis_world()[:, 2]), 0.0, 1.0))
+        return self.task_tilt_rad(self.gap_index, self.roll)
+
+    def task_tilt_rad(self, gap_index: np.ndarray, roll_rad: np.ndarray) -> np.ndarray:
+        """:meth:`gap_tilt_rad` of tasks given by geometry and gap roll [N] (the wall's yaw does
+        not change the angle between the gap's axis and the horizontal)."""
+        a = self._axis_g[gap_index]  # gap frame (0, y^g, z^g); world z after Rx(roll): s*y + c*z
+        up = np.sin(roll_rad) * a[:, 1] + np.cos(roll_rad) * a[:, 2]
+        return np.arcsin(np.clip(np.abs(up), 0.0, 1.0))
+
+    def task_tilt_bin(self, gap_index: np.ndarray, roll_rad: np.ndarray) -> np.ndarray:
+        """Bank-angle bin [N] (TILT_BIN_DEG wide, 0..N_TILT_BINS-1) of tasks given by geometry and gap roll."""
+        deg = np.degrees(self.task_tilt_rad(gap_index, roll_rad))
+        return np.minimum((deg / TILT_BIN_DEG).astype(np.int64), N_TILT_BINS - 1)
 
     def _shaping_distance(self, xg: np.ndarray, dist: np.ndarray) -> np.ndarray:
         k = self.cfg.reward.shaping_lateral_weight
@@ -402,6 +451,7 @@ class GapVecEnv:
             "subspace": self.subspace.copy(),
             "from_bank": self.from_bank.copy(),
             "gap_scale": self.gap_scales[self.scale_level],
+            "tilt_bin": self.tilt_bin.copy(),
             "terms": {name: np.where(done, self.ep_terms[:, i], 0.0) for i, name in enumerate(TERMS)},
         }
 

@@ -7,7 +7,7 @@ from ``k`` (its prime factors dealt round-robin to lateral, vertical, distance).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -30,6 +30,10 @@ class TaskBatch:
 
     def __len__(self) -> int:
         return len(self.gap_index)
+
+    def take(self, idx: np.ndarray) -> "TaskBatch":
+        """The tasks at ``idx``, as a new batch."""
+        return TaskBatch(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
 
     @property
     def R_wg(self) -> np.ndarray:

@@ -495,6 +495,12 @@ def test_latency_restarts_with_the_episode():
 def _line_bank(n_states=60, roll=0.0):
     """One synthetic trajectory: a straight line along the normal through the rectangle's
     centre, x^g from -2 m to +0.5 m at 2 m/s, level, hovering thrust."""
+    states, task, xs = _line_trajectory(n_states, roll)
+    return StateBank.from_trajectories("hard", HARD.names, [task], [states]), xs
+
+
+def _line_trajectory(n_states=60, roll=0.0, subspace=0):
+    """(states, task, x^g) of :func:`_line_bank`'s trajectory."""
     xs = np.linspace(-2.0, 0.5, n_states)
     R = gap_rotation(np.array(0.0), np.array(roll))
     p = CENTER + (R @ np.stack([xs, np.zeros_like(xs), np.zeros_like(xs)], axis=0)).T
@@ -506,8 +512,8 @@ def _line_bank(n_states=60, roll=0.0):
         "omega_rad_s": np.zeros((n_states, 3)),
         "twr": np.linspace(0.9, 1.3, n_states),
     }
-    task = {"gap_index": RECT, "roll_rad": roll, "yaw_rad": 0.0, "center_m": CENTER, "subspace": 0}
-    return StateBank.from_trajectories("hard", HARD.names, [task], [states]), xs
+    task = {"gap_index": RECT, "roll_rad": roll, "yaw_rad": 0.0, "center_m": CENTER, "subspace": subspace}
+    return states, task, xs
 
 
 def test_informed_reset_from_bank():
@@ -643,3 +649,39 @@ def test_gap_tilt_is_the_bank_a_rectangle_needs(roll_deg):
     env.reset(seed=0, options={"tasks": tasks_at([[-2.0, 0.0, 0.0]], roll=np.radians(roll_deg), yaw=0.7)})
     want = abs((roll_deg + 90.0) % 180.0 - 90.0)
     assert np.degrees(env.gap_tilt_rad()[0]) == pytest.approx(want, abs=0.01)  # the axis is fitted to edge points
+
+
+# --- task weighting by the bank angle a gap needs ------------------------------------------------
+def test_tilt_bin_agrees_with_gap_tilt():
+    env = GapVecEnv(512, "hard")
+    env.reset(seed=3)
+    want = np.minimum((np.degrees(env.gap_tilt_rad()) / 15.0).astype(int), 5)
+    assert np.array_equal(env.tilt_bin, want)
+    assert np.bincount(env.tilt_bin, minlength=6).min() > 40  # uniform rolls reach every bin
+
+
+def test_tilt_weights_reshape_random_and_informed_resets():
+    """Weights on the steep bins (>= 45 deg) make most episodes steep, the IR ones too; None
+    restores the task distribution as it is."""
+    trajs = [_line_trajectory(roll=np.radians(r), subspace=i) for i, r in enumerate((0.0, 10.0, 60.0, 80.0))]
+    bank = StateBank.from_trajectories("hard", HARD.names, [t[1] for t in trajs], [t[0] for t in trajs])
+    n = 2000
+    env = GapVecEnv(n, "hard", informed_reset=bank, config=EnvConfig(informed_reset_prob=0.5))
+    env.reset(seed=1)
+    steep_before = np.mean(env.tilt_bin >= 3)
+    assert 0.35 < steep_before < 0.65
+    env.set_tilt_weights([0.01, 0.01, 0.01, 1.0, 1.0, 1.0])
+    env.reset(seed=2)
+    assert np.mean(env.tilt_bin[~env.from_bank] >= 3) > 0.9
+    assert np.mean(env.tilt_bin[env.from_bank] >= 3) > 0.9
+    assert set(np.round(np.degrees(env.roll[env.from_bank]))) <= {0.0, 10.0, 60.0, 80.0}
+    env.set_tilt_weights(None)
+    env.reset(seed=3)
+    assert abs(np.mean(env.tilt_bin >= 3) - steep_before) < 0.08
+
+
+@pytest.mark.parametrize("bad", [[1, 1, 1], [1, 1, 1, 1, 1, -1], [0, 0, 0, 0, 0, 0], [1, 1, 1, 1, 1, np.nan]])
+def test_tilt_weights_reject_bad_input(bad):
+    env = GapVecEnv(2, "hard")
+    with pytest.raises(ValueError):
+        env.set_tilt_weights(bad)

@@ -88,6 +88,27 @@ def test_teacher_fine_tunes_from_another_run_with_noise(workdir, capsys):
     assert rc == 2 and "no such run" in err
     rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "ft2"), "--steps", "1", "--noise", "fog=1")
     assert rc == 2 and "unknown noise setting" in err
+    rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "ft2"), "--steps", "1", "--tilt-priority", "-1")
+    assert rc == 2 and "--tilt-priority" in err
+
+
+def test_teacher_with_tilt_priority_and_std_floor(workdir, capsys):
+    """--tilt-priority draws more of the gaps the policy fails (steep ones, at first) and the
+    std floor holds the exploration noise up while the loss pulls it down."""
+    import torch
+
+    run = workdir / "tp"
+    rc, o, _ = _run(capsys, "teacher", "--gaps", "hard", "--num-envs", "128", "--num-steps", "16", "--minibatches",
+                    "2", "--out", str(run), "--steps", str(128 * 16 * 3), "--tilt-priority", "2",
+                    "--init-log-std", "-3.0", "--min-log-std", "-3.0", "--lr", "0.05", "--json")
+    assert rc == 0
+    ls = torch.load(run / "checkpoint.pt", weights_only=False)["actor"]["log_std"]
+    assert torch.all(ls >= -3.0 - 1e-6) and not torch.allclose(ls, torch.full_like(ls, -3.0))  # moved, not below
+    rows = list(csv.DictReader(open(run / "progress.csv")))
+    # an untrained policy fails everywhere, so the weights stay near uniform; the column is logged
+    assert all(0.0 <= float(r["steep_frac"]) <= 1.0 for r in rows if r["steep_frac"] != "nan")
+    rc, _, err = _run(capsys, "pixel-rl", "--out", str(workdir / "prl"), "--steps", "1", "--tilt-priority", "1")
+    assert rc == 2 and "point teacher" in err
 
 
 def test_evaluate_model_and_report(workdir, capsys):

@@ -43,6 +43,9 @@ def cmd_pixel_rl(args) -> int:
     if args.init_from:
         print("error: --init-from is for the point teacher; pixel-rl resumes from OUT/checkpoint.pt", file=sys.stderr)
         return 2
+    if args.tilt_priority or args.min_log_std is not None:
+        print("error: --tilt-priority and --min-log-std are for the point teacher", file=sys.stderr)
+        return 2
     return _run_ppo(args, PixelPPOArgs, train_pixel_rl)
 
 
@@ -59,6 +62,9 @@ def _run_ppo(args, args_cls, train) -> int:
         return 2
     if args.init_from and not os.path.exists(args.init_from):
         print(f"error: --init-from {args.init_from}: no such run or checkpoint", file=sys.stderr)
+        return 2
+    if args.tilt_priority < 0:
+        print(f"error: --tilt-priority must be >= 0, got {args.tilt_priority}", file=sys.stderr)
         return 2
     if len(args.init_log_std) not in (1, 4):
         print(f"error: --init-log-std takes 1 or 4 values, got {len(args.init_log_std)}", file=sys.stderr)
@@ -242,6 +248,12 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
                    help="start from RUN/checkpoint.pt's weights (fresh optimizer and step count): fine-tuning")
     p.add_argument("--reset-std", dest="reset_std", action="store_true",
                    help="with --init-from: set the exploration std back to --init-log-std")
+    p.add_argument("--min-log-std", dest="min_log_std", type=float, default=d.min_log_std,
+                   help="floor of the exploration log std (default: none)")
+    p.add_argument("--tilt-priority", dest="tilt_priority", type=float, default=d.tilt_priority, metavar="ALPHA",
+                   help="draw the gaps the policy fails more often: each 15-degree bin of the bank angle a gap "
+                        "needs gets the weight (failure rate + 0.05)**ALPHA, random and informed resets alike "
+                        "(default 0: the uniform task distribution)")
     p.add_argument("--gamma", type=float, default=d.gamma, help=f"discount (default {d.gamma})")
     p.add_argument("--threads", dest="torch_threads", type=int, default=d.torch_threads,
                    help=f"torch threads (default {d.torch_threads}; 1 when two runs share the machine)")

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from gaprt.contract import HOVER_ACTION, PROPRIO_DIM
-from sim_bridge.env import COLLISION, SUCCESS, TIMEOUT, EnvConfig, GapVecEnv, NoiseConfig
+from sim_bridge.env import COLLISION, N_TILT_BINS, SUCCESS, TIMEOUT, EnvConfig, GapVecEnv, NoiseConfig
 from sim_bridge.rewards import RewardConfig
 
 from .networks import PointPolicy, ValueNet, squashed_gaussian_logp
@@ -84,6 +84,12 @@ class PPOArgs:
     """success rate at the current scale that moves the curriculum one level smaller"""
     curriculum_full_prob: float = 0.2
     """fraction of episodes at the real gap size while the curriculum runs"""
+    tilt_priority: float = 0.0
+    """prioritise the gaps the policy fails: episodes are drawn with the weight of their
+    bank-angle bin set to (failure rate of the bin + 0.05) ** tilt_priority (0 = off, the paper's
+    uniform task distribution); see TiltPriority"""
+    min_log_std: float | None = None
+    """floor of the exploration log std (None: none; without one PPO lets it collapse)"""
     seed: int = 0
     out: str = "runs/teacher"
     checkpoint_every: int = 20
@@ -147,6 +153,39 @@ class GapCurriculum:
         return True
 
 
+class TiltPriority:
+    """Task prioritisation by bank angle: tracks the success rate of finished episodes per
+    bank-angle bin (exponential average over iterations, all gap scales) and weights new
+    episodes by ``(1 - success + 0.05) ** alpha``, so that the gaps the policy cannot pass yet
+    (the steep ones) come up more often. Its statistics start afresh on resume."""
+
+    def __init__(self, env: GapVecEnv, alpha: float, decay: float = 0.9):
+        self.env, self.alpha, self.decay = env, float(alpha), float(decay)
+        self.success = np.zeros(N_TILT_BINS)
+        self._seen = np.zeros(N_TILT_BINS, dtype=bool)
+        self._apply()
+
+    @property
+    def weights(self) -> np.ndarray:
+        return (1.0 - self.success + 0.05) ** self.alpha
+
+    def _apply(self) -> None:
+        self.env.set_tilt_weights(self.weights)
+
+    def update(self, outcome: np.ndarray, tilt_bin: np.ndarray) -> None:
+        """Feed one iteration's finished episodes (outcomes and tilt bins)."""
+        n = np.bincount(tilt_bin, minlength=N_TILT_BINS)
+        k = np.bincount(tilt_bin, weights=(outcome == SUCCESS).astype(np.float64), minlength=N_TILT_BINS)
+        has = n > 0
+        rate = np.divide(k, n, out=np.zeros(N_TILT_BINS), where=has)
+        first = has & ~self._seen
+        self.success[first] = rate[first]
+        upd = has & self._seen
+        self.success[upd] = self.decay * self.success[upd] + (1.0 - self.decay) * rate[upd]
+        self._seen |= has
+        self._apply()
+
+
 def make_env(args: PPOArgs, pixels: bool = False) -> GapVecEnv:
     cfg = EnvConfig(max_episode_steps=args.max_episode_steps, noise=NoiseConfig.from_dict(args.noise),
                     reward=RewardConfig(**{
@@ -189,11 +228,12 @@ def clipped_surrogate(logp: torch.Tensor, old_logp: torch.Tensor, adv: torch.Ten
     return torch.max(-a * ratio, -a * ratio.clamp(1 - clip, 1 + clip)).mean(), log_ratio, ratio
 
 
-def _rate(outcome: np.ndarray, from_bank: np.ndarray | None, bank: bool) -> float:
-    """Success rate of the episodes that started from the informed-reset bank (or not)."""
-    if from_bank is None:
+def _rate(outcome: np.ndarray, group: np.ndarray | None, member: bool) -> float:
+    """Success rate of the episodes whose ``group`` flag (e.g. started from the informed-reset
+    bank) equals ``member``; nan when there are none."""
+    if group is None:
         return float("nan")
-    m = from_bank == bank
+    m = group == member
     return float(np.mean(outcome[m] == SUCCESS)) if m.any() else float("nan")
 
 
@@ -254,6 +294,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
     (out / "args.json").write_text(json.dumps(asdict(args), indent=2))
 
     curriculum = GapCurriculum(env, args.curriculum_threshold, args.curriculum_full_prob, level)
+    priority = TiltPriority(env, args.tilt_priority) if args.tilt_priority > 0 else None
     N, T = args.num_envs, args.num_steps
     obs, _ = env.reset(seed=args.seed + 1000 * start_iter)
     priv = env.privileged()
@@ -269,7 +310,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
 
     csv_path = out / "progress.csv"
     fields = ["iteration", "global_step", "wall_s", "env_steps_per_s", "episodes", "success_rate",
-              "success_rate_full", "normalized_return_full", "gap_scale", "collision_rate", "timeout_rate", "normalized_return", "return", "ep_length", "from_bank_frac", "success_rate_bank", "success_rate_random",
+              "success_rate_full", "normalized_return_full", "gap_scale", "collision_rate", "timeout_rate", "normalized_return", "return", "ep_length", "from_bank_frac", "success_rate_bank", "success_rate_random", "success_rate_steep", "steep_frac",
               "lr", "approx_kl", "clip_frac", "value_loss", "explained_variance", "policy_loss", "std", "rollout_s", "update_s"]
     new_file = not csv_path.exists()
     if not new_file:  # a run resumed by a newer version keeps the columns its file started with
@@ -288,7 +329,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         lr = args.lr * (0.1 + 0.9 * frac)
         for g in opt.param_groups:
             g["lr"] = lr
-        ep_out, ep_ret, ep_nret, ep_len, ep_bank, ep_scale = [], [], [], [], [], []
+        ep_out, ep_ret, ep_nret, ep_len, ep_bank, ep_scale, ep_tilt = [], [], [], [], [], [], []
         # ---- rollout ----
         with torch.no_grad():
             std = torch.exp(actor.log_std)
@@ -321,6 +362,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
                     ep_len.append(e["length"][m])
                     ep_bank.append(e["from_bank"][m])
                     ep_scale.append(e["gap_scale"][m])
+                    ep_tilt.append(e["tilt_bin"][m])
             next_val = critic(torch.from_numpy(priv), torch.from_numpy(env.gap_index))
         adv = gae(b_rew, b_val, b_done, next_val, args.gamma, args.gae_lambda)
         ret = adv + b_val
@@ -349,6 +391,9 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
                 torch.nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
                 torch.nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
                 opt.step()
+                if args.min_log_std is not None:
+                    with torch.no_grad():
+                        actor.log_std.clamp_(min=args.min_log_std)
                 with torch.no_grad():
                     kls.append(((ratio - 1) - log_ratio).mean().item())
                     clips.append(((ratio - 1).abs() > args.clip_coef).float().mean().item())
@@ -371,6 +416,9 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         scale_now = curriculum.scale
         if curriculum.update(outc, scl):
             log(f"curriculum: gaps now {curriculum.scale:.2f}x")
+        tilt = np.concatenate(ep_tilt) if ep_tilt else np.zeros(0, dtype=np.int64)
+        if priority is not None:
+            priority.update(outc, tilt)
         wall = wall_prev + time.perf_counter() - t_start
         row = {
             "iteration": it + 1, "global_step": global_step, "wall_s": round(wall, 1),
@@ -388,6 +436,9 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
             "from_bank_frac": float(np.mean(np.concatenate(ep_bank))) if n_ep else float("nan"),
             "success_rate_bank": _rate(outc, np.concatenate(ep_bank) if n_ep else None, True),
             "success_rate_random": _rate(outc, np.concatenate(ep_bank) if n_ep else None, False),
+            # gaps that need >= 45 deg of bank (tilt bins 3..5), all scales
+            "success_rate_steep": _rate(outc, tilt >= 3 if n_ep else None, True),
+            "steep_frac": float(np.mean(tilt >= 3)) if n_ep else float("nan"),
             "lr": lr, "approx_kl": float(np.mean(kls)), "clip_frac": float(np.mean(clips)),
             "value_loss": float(np.mean(vls)), "policy_loss": float(np.mean(pls)),
             "explained_variance": float(1.0 - torch.var(f_ret - b_val.reshape(B)) / (torch.var(f_ret) + 1e-8)),
@@ -399,7 +450,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         last = row
         if progress:
             log(f"it {it + 1}/{args.iterations} steps {global_step:,} | {row['env_steps_per_s']:,} steps/s | "
-                f"SR {row['success_rate']:.3f} (1x {row['success_rate_full']:.3f}, gaps {scale_now:.2f}x; IR {row['success_rate_bank']:.3f}) coll {row['collision_rate']:.3f} ret {row['normalized_return']:.3f} "
+                f"SR {row['success_rate']:.3f} (1x {row['success_rate_full']:.3f}, gaps {scale_now:.2f}x; IR {row['success_rate_bank']:.3f}; >45deg {row['success_rate_steep']:.3f}) coll {row['collision_rate']:.3f} ret {row['normalized_return']:.3f} "
                 f"len {row['ep_length']:.0f} | kl {row['approx_kl']:.4f} std {row['std']:.3f} vloss {row['value_loss']:.3f} ev {row['explained_variance']:.2f} "
                 f"| rollout {row['rollout_s']}s update {row['update_s']}s")
         if (it + 1) % args.checkpoint_every == 0 or it + 1 == args.iterations:
