@@ -213,6 +213,15 @@ def test_tiny_distill_run_checkpoints_resumes_and_exports(teacher, tmp_path):
     pol.reset(2)
     a, c = pol({"image": np.full((2, *IMAGE_SHAPE), 5.0, np.float32), "proprio": np.zeros((2, 12), np.float32)})
     assert a.shape == (2, 4) and np.all(np.isfinite(c))
+    # every iteration's student is kept (without the optimizer) and exports on its own
+    snaps = sorted(p.name for p in (out / "snapshots").iterdir())
+    assert snaps == ["iter_01.pt", "iter_02.pt", "iter_03.pt"]
+    s1 = torch.load(out / "snapshots" / "iter_01.pt", weights_only=False)
+    assert s1["iteration"] == 1 and "opt" not in s1
+    assert any(not torch.equal(v, s1["student"][k]) for k, v in ck["student"].items())  # iteration 2 trained on
+    assert is_distill_run(out / "snapshots" / "iter_01.pt")
+    p1 = OnnxPolicy(str(export_run(out / "snapshots" / "iter_01.pt", tmp_path / "it1.onnx")), threads=1)
+    assert p1.meta["training"]["iterations"] == 1
 
 
 def test_unified_student_splits_envs_between_teachers(teacher, tmp_path):

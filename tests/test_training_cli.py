@@ -55,6 +55,8 @@ def test_teacher_trains_resumes_and_exports(workdir, capsys):
     assert "resumed from" in (run / "train.log").read_text()
     rc, o, _ = _run(capsys, "export", str(run), "--out", str(workdir / "p.onnx"))
     assert rc == 0 and (workdir / "p.onnx").is_file()
+    rc, _, err = _run(capsys, "export", str(workdir / "no_run"), "--out", str(workdir / "x.onnx"))
+    assert rc == 2 and "no checkpoint" in err and not (workdir / "x.onnx").exists()
 
 
 def test_teacher_fine_tunes_from_another_run_with_noise(workdir, capsys):

@@ -130,8 +130,12 @@ def cmd_trajopt(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from .export import export_run
+    from .export import export_run, run_kind
 
+    if run_kind(args.run) is None:
+        print(f"error: {args.run}: no checkpoint (a run directory with checkpoint.pt, or a checkpoint file)",
+              file=sys.stderr)
+        return 2
     out = export_run(args.run, args.out)
     print(f"wrote {out}")
     return 0
@@ -315,7 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="export a run to ONNX",
                        description="Export RUN/checkpoint.pt to ONNX: normalisation and action mapping inside the "
                                    "graph, outputs in physical units, metadata per the contract.")
-    p.add_argument("run", help="run directory (holds checkpoint.pt)")
+    p.add_argument("run", help="run directory (holds checkpoint.pt) or a checkpoint file, e.g. a distillation's "
+                               "RUN/snapshots/iter_NN.pt")
     p.add_argument("--out", required=True, help="output .onnx path")
     p.set_defaults(func=cmd_export)
 

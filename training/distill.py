@@ -56,6 +56,7 @@ from gaprt.contract import ACTION_DIM, CAMERA, HOVER_ACTION, IMAGE_SHAPE, PROPRI
 from sim_bridge.env import COLLISION, SUCCESS, TIMEOUT, EnvConfig, GapVecEnv, NoiseConfig
 from sim_bridge.rewards import RewardConfig
 
+from .runlog import checkpoint_file
 from .student import PixelPolicy, chunk_loss
 
 
@@ -431,15 +432,22 @@ def make_student(args: DistillArgs | dict) -> PixelPolicy:
 
 def save_checkpoint(path: Path, student, opt, args: DistillArgs, iteration: int, counters: dict,
                     teachers: list[dict]) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save({"student": student.state_dict(), "opt": opt.state_dict(), "args": asdict(args),
-                "iteration": iteration, "teachers": teachers, **counters}, tmp)
-    os.replace(tmp, path)  # never leave a half-written checkpoint
+    """Write the resumable checkpoint ``path`` and, next to it, ``snapshots/iter_NN.pt`` (the
+    same without the optimizer): the student changes from one DAgger iteration to the next by
+    more than it improves, so every iteration is kept for evaluation and export."""
+    state = {"student": student.state_dict(), "args": asdict(args), "iteration": iteration,
+             "teachers": teachers, **counters}
+    snap = path.parent / "snapshots" / f"iter_{iteration:02d}.pt"
+    snap.parent.mkdir(exist_ok=True)
+    for target, extra in ((snap, {}), (path, {"opt": opt.state_dict()})):
+        tmp = target.with_suffix(".tmp")
+        torch.save({**state, **extra}, tmp)
+        os.replace(tmp, target)  # never leave a half-written checkpoint
 
 
 def load_student(run_dir: str | Path) -> tuple[PixelPolicy, dict]:
     """The student of a distillation run's checkpoint, with the checkpoint."""
-    ck = torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False, map_location="cpu")
+    ck = torch.load(checkpoint_file(run_dir), weights_only=False, map_location="cpu")
     student = make_student(ck["args"])
     student.load_state_dict(ck["student"])
     student.eval()
@@ -608,7 +616,10 @@ the envs fly each gap set, each labelled by its own teacher (the unified student
 Resumes from OUT/checkpoint.pt (written after every iteration; the replay buffer is not
 saved and is refilled by one collection pass). Logs to OUT/train.log and OUT/progress.csv
 (student success rate and normalised return of the episodes it drove, label loss,
-rendering frames/s, training samples/s). Export with `gaprt-train export OUT --out M.onnx`.
+rendering frames/s, training samples/s). Every iteration's student is also kept as
+OUT/snapshots/iter_NN.pt (NN = iterations done, 01 = after behaviour cloning): export the last
+with `gaprt-train export OUT --out M.onnx`, any other with `gaprt-train export
+OUT/snapshots/iter_NN.pt --out M.onnx`.
 """
 
 

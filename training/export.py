@@ -16,6 +16,7 @@ import torch
 from gaprt.contract import IMAGE_SHAPE, N_GAP_POINTS, ONNX_METADATA_KEY, PROPRIO_DIM, ModelMetadata
 
 from .networks import DeterministicPointPolicy, PointPolicy
+from .runlog import checkpoint_file
 
 
 def export_point_policy(actor: PointPolicy, out: str | Path, training: dict) -> Path:
@@ -94,9 +95,9 @@ def torch_pixel_reference(student, image: np.ndarray, proprio: np.ndarray, h: np
 
 
 def run_kind(run_dir: str | Path) -> str | None:
-    """What ``run_dir/checkpoint.pt`` holds: "distill" (a pixel student), "pixel_rl" (the
+    """What ``run_dir/checkpoint.pt`` (or a checkpoint file) holds: "distill" (a pixel student), "pixel_rl" (the
     pixel-RL baseline), "teacher" (a point policy); None without a checkpoint."""
-    path = Path(run_dir) / "checkpoint.pt"
+    path = checkpoint_file(run_dir)
     if not path.exists():
         return None
     ck = torch.load(path, weights_only=False, map_location="cpu")

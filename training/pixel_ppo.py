@@ -30,6 +30,7 @@ from gaprt.contract import HOVER_ACTION, IMAGE_SHAPE, PROPRIO_DIM
 from sim_bridge.env import COLLISION, SUCCESS, GapVecEnv
 
 from .networks import ValueNet, squashed_gaussian_logp
+from .runlog import checkpoint_file
 from .ppo import GapCurriculum, PPOArgs, clipped_surrogate, gae, make_env, resume_checkpoint, save_checkpoint
 from .student import PixelPolicy
 
@@ -59,7 +60,7 @@ class PixelActor(nn.Module):
 
 def load_pixel_rl(run_dir: str | Path) -> tuple[PixelPolicy, dict]:
     """The deterministic student network of a pixel-RL run, with its checkpoint."""
-    ck = torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False, map_location="cpu")
+    ck = torch.load(checkpoint_file(run_dir), weights_only=False, map_location="cpu")
     actor = PixelActor(ck["args"]["hidden_gru"], ck["args"]["init_log_std"])
     actor.load_state_dict(ck["pixel_rl"])
     return actor.policy.eval(), ck

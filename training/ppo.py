@@ -29,6 +29,7 @@ from sim_bridge.env import COLLISION, N_TILT_BINS, SUCCESS, TIMEOUT, EnvConfig, 
 from sim_bridge.rewards import RewardConfig
 
 from .networks import PointPolicy, ValueNet, squashed_gaussian_logp
+from .runlog import checkpoint_file
 
 
 @dataclass
@@ -279,8 +280,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         start_iter, global_step, wall_prev, level = state
         log(f"resumed from {ckpt_path} at iteration {start_iter}, {global_step:,} env steps")
     elif args.init_from:
-        src = Path(args.init_from)
-        src = src / "checkpoint.pt" if src.is_dir() else src
+        src = checkpoint_file(args.init_from)
         if not src.exists():
             raise FileNotFoundError(f"--init-from: no checkpoint at {src}")
         ck = torch.load(src, weights_only=False)
@@ -464,7 +464,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
 
 def load_actor(run_dir: str | Path) -> tuple[PointPolicy, dict]:
     """The actor of a run's checkpoint, with its arguments."""
-    ck = torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False)
+    ck = torch.load(checkpoint_file(run_dir), weights_only=False)
     a = ck["args"]
     ls = a["init_log_std"]
     actor = PointPolicy(tuple(a["point_widths"]), tuple(a["hidden"]), tuple(ls) if isinstance(ls, list) else ls)
