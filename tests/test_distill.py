@@ -223,6 +223,15 @@ def test_tiny_distill_run_checkpoints_resumes_and_exports(teacher, tmp_path):
     p1 = OnnxPolicy(str(export_run(out / "snapshots" / "iter_01.pt", tmp_path / "it1.onnx")), threads=1)
     assert p1.meta["training"]["iterations"] == 1
 
+    from training.select_snapshot import select_snapshot
+
+    res = select_snapshot(out, ["hard", "simple"], tmp_path / "best.onnx", episodes=4, first=2, log=lambda m: None)
+    assert [r["iteration"] for r in res["snapshots"]] == [2, 3]
+    assert set(res["best"]["success_rate"]) == {"hard", "simple"}
+    best = max(res["snapshots"], key=lambda r: (r["mean_success_rate"], r["iteration"]))
+    assert res["best"] == best
+    assert OnnxPolicy(str(tmp_path / "best.onnx"), threads=1).meta["training"]["iterations"] == best["iteration"]
+
 
 def test_unified_student_splits_envs_between_teachers(teacher, tmp_path):
     args = DistillArgs(teacher=teacher, gaps="hard", teacher2=teacher, gaps2="simple", num_envs=3, chunk_len=4,

@@ -6,6 +6,7 @@ Subcommands:
   pixel-rl  the pixel-RL baseline: PPO from pixels with the student's network
   distill   distil a teacher into the pixel student (behaviour cloning, then DAgger)
   export    export a run's policy to ONNX with the contract's metadata
+  select    export the best of a distillation's per-iteration snapshots (evaluates each)
   evaluate  fly a policy (an ONNX model, or a built-in baseline) on seeded episodes
   report    learning curves (PNG) and a Markdown table from runs and evaluations
   card      write a shipped model's card (models/NAME.md) from its metadata and evaluations
@@ -186,6 +187,21 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_select(args) -> int:
+    from .select_snapshot import select_snapshot, snapshots
+
+    if not snapshots(args.run):
+        print(f"error: {args.run}: no snapshots/iter_NN.pt (distillation runs write one per iteration)",
+              file=sys.stderr)
+        return 2
+    res = select_snapshot(args.run, args.gaps, args.out, episodes=args.episodes, seed=args.seed,
+                          first=args.first, threads=args.threads,
+                          log=(lambda m: print(m, file=sys.stderr, flush=True)) if args.json else print)
+    if args.json:
+        print(json.dumps(res))
+    return 0
+
+
 def cmd_report(args) -> int:
     from .report import write_report
 
@@ -323,6 +339,21 @@ def build_parser() -> argparse.ArgumentParser:
                                "RUN/snapshots/iter_NN.pt")
     p.add_argument("--out", required=True, help="output .onnx path")
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("select", help="export the best of a run's per-iteration snapshots",
+                       description="Export every RUN/snapshots/iter_NN.pt (a distillation keeps one per iteration), "
+                                   "fly each on the same seeded episodes of the given gap sets and export the one "
+                                   "with the highest mean success rate. Select on a seed other than the one you "
+                                   "report on (default 1; evaluate defaults to 0).")
+    p.add_argument("run", help="run directory with snapshots/")
+    p.add_argument("--gaps", nargs="+", default=["hard"], help="gap sets to score on (default hard)")
+    p.add_argument("--episodes", type=int, default=300, help="episodes per snapshot and gap set (default 300)")
+    p.add_argument("--seed", type=int, default=1, help="episode seed (default 1)")
+    p.add_argument("--first", type=int, default=1, help="skip snapshots before this iteration (default 1)")
+    p.add_argument("--threads", type=int, default=1, help="inference threads (default 1)")
+    p.add_argument("--out", required=True, help="output .onnx path of the best snapshot")
+    p.add_argument("--json", action="store_true", help="print one JSON summary (the table and the choice)")
+    p.set_defaults(func=cmd_select)
 
     p = sub.add_parser("evaluate", help="evaluate a policy on seeded episodes",
                        description="Fly a policy in the built-in simulator on EPISODES seeded episodes (the same "

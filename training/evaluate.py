@@ -50,10 +50,6 @@ def sample_episodes(gapset: GapSet, episodes: int, seed: int) -> TaskBatch:
     return TaskDistribution(gapset).sample(np.random.default_rng(seed), episodes)
 
 
-def _take(tasks: TaskBatch, sl: slice) -> TaskBatch:
-    return TaskBatch(**{k: getattr(tasks, k)[sl] for k in tasks.__dataclass_fields__})
-
-
 def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int = 0, batch: int = 1000,
              config: EnvConfig | None = None, progress: Callable[[int, int], None] | None = None) -> dict:
     """Fly ``episodes`` seeded episodes; return success / collision / timeout rates and the
@@ -71,7 +67,7 @@ def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int
         sl = slice(start, min(start + batch, episodes))
         n = sl.stop - sl.start
         env = GapVecEnv(n, gapset, config=cfg, pixels=getattr(policy, "pixels", False), autoreset=False)
-        obs, _ = env.reset(seed=seed + start, options={"tasks": _take(tasks, sl)})
+        obs, _ = env.reset(seed=seed + start, options={"tasks": tasks.take(sl)})
         tilt[sl] = env.gap_tilt_rad()
         policy.reset(n)
         finished = np.zeros(n, dtype=bool)

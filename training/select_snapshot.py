@@ -1,0 +1,54 @@
+"""Pick the best of a run's snapshots by evaluating each one.
+
+A distillation's student changes from one DAgger iteration to the next by more than it
+improves (in-training success 11-25% over the last ten iterations of the shipped unified
+student), so the last iteration is not necessarily the best. ``gaprt-train select`` exports
+every ``RUN/snapshots/iter_NN.pt``, flies each on the same seeded episodes of one or more gap
+sets, and exports the one with the highest mean success rate.
+
+Select on a seed other than the one the model is then reported on (the default selection
+seed is 1; ``gaprt-train evaluate`` defaults to 0): the best of twenty on the same episodes is
+an optimistic estimate of itself.
+"""
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable
+
+from .evaluate import OnnxEvalPolicy, evaluate
+from .export import export_run
+
+
+def snapshots(run_dir: str | Path) -> list[Path]:
+    """The run's snapshot files, in iteration order (``RUN/snapshots/iter_NN.pt``)."""
+    return sorted((Path(run_dir) / "snapshots").glob("iter_*.pt"))
+
+
+def select_snapshot(run_dir: str | Path, gaps: list[str], out: str | Path, episodes: int = 300, seed: int = 1,
+                    first: int = 1, threads: int = 1, log: Callable[[str], None] = print) -> dict:
+    """Evaluate snapshots ``iter_NN`` with NN >= ``first`` on ``episodes`` seeded episodes of each
+    gap set, export the best (mean success over the gap sets; ties go to the later one) to
+    ``out``; returns the table and the choice."""
+    snaps = [p for p in snapshots(run_dir) if int(p.stem.split("_")[1]) >= first]
+    if not snaps:
+        raise FileNotFoundError(f"{run_dir}: no snapshots/iter_NN.pt (NN >= {first}); "
+                                "distillation runs write one per iteration")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for p in snaps:
+            t0 = time.perf_counter()
+            model = export_run(p, Path(tmp) / f"{p.stem}.onnx")
+            policy = OnnxEvalPolicy(str(model), threads=threads)
+            rates = {g: evaluate(policy, g, episodes=episodes, seed=seed)["success_rate"] for g in gaps}
+            row = {"snapshot": p.name, "iteration": int(p.stem.split("_")[1]), "success_rate": rates,
+                   "mean_success_rate": sum(rates.values()) / len(rates), "wall_s": round(time.perf_counter() - t0, 1)}
+            rows.append(row)
+            log(f"{p.name}: " + "  ".join(f"{g} {r:.3f}" for g, r in rates.items())
+                + f"  mean {row['mean_success_rate']:.3f}  ({row['wall_s']} s)")
+    best = max(rows, key=lambda r: (r["mean_success_rate"], r["iteration"]))
+    export_run(Path(run_dir) / "snapshots" / best["snapshot"], out)
+    log(f"best: {best['snapshot']} (mean success {best['mean_success_rate']:.3f} on seed {seed}); wrote {out}")
+    return {"run": str(run_dir), "gaps": gaps, "episodes": episodes, "seed": seed, "snapshots": rows,
+            "best": best, "out": str(out)}
