@@ -102,13 +102,24 @@ def test_teacher_with_tilt_priority_and_std_floor(workdir, capsys):
     run = workdir / "tp"
     rc, o, _ = _run(capsys, "teacher", "--gaps", "hard", "--num-envs", "128", "--num-steps", "16", "--minibatches",
                     "2", "--out", str(run), "--steps", str(128 * 16 * 3), "--tilt-priority", "2",
-                    "--init-log-std", "-3.0", "--min-log-std", "-3.0", "--lr", "0.05", "--json")
+                    "--init-log-std", "-3.0", "--min-log-std", "-3.0", "--lr", "0.05", "--eval-every", "2",
+                    "--eval-episodes", "20", "--json")
     assert rc == 0
+    # the in-run evaluation: logged at iteration 2, the checkpoint kept, and select picks among them
+    assert sorted(p.name for p in (run / "snapshots").iterdir()) == ["iter_0002.pt"]
+    assert "eval at" in (run / "train.log").read_text()
+    rc, o, _ = _run(capsys, "select", str(run), "--gaps", "hard", "--episodes", "20", "--out",
+                    str(workdir / "tp_best.onnx"), "--json")
+    sel = json.loads(o)
+    assert rc == 0 and sel["best"]["snapshot"] == "iter_0002.pt" and (workdir / "tp_best.onnx").is_file()
     ls = torch.load(run / "checkpoint.pt", weights_only=False)["actor"]["log_std"]
     assert torch.all(ls >= -3.0 - 1e-6) and not torch.allclose(ls, torch.full_like(ls, -3.0))  # moved, not below
     rows = list(csv.DictReader(open(run / "progress.csv")))
     # an untrained policy fails everywhere, so the weights stay near uniform; the column is logged
     assert all(0.0 <= float(r["steep_frac"]) <= 1.0 for r in rows if r["steep_frac"] != "nan")
+    assert [r["eval_success_rate"] != "" for r in rows] == [False, True, False]
+    # the same 20 seed-1 episodes, flown by the exported snapshot: the same success rate
+    assert sel["snapshots"][0]["success_rate"]["hard"] == pytest.approx(float(rows[1]["eval_success_rate"]))
     rc, _, err = _run(capsys, "pixel-rl", "--out", str(workdir / "prl"), "--steps", "1", "--tilt-priority", "1")
     assert rc == 2 and "point teacher" in err
 

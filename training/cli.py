@@ -6,7 +6,7 @@ Subcommands:
   pixel-rl  the pixel-RL baseline: PPO from pixels with the student's network
   distill   distil a teacher into the pixel student (behaviour cloning, then DAgger)
   export    export a run's policy to ONNX with the contract's metadata
-  select    export the best of a distillation's per-iteration snapshots (evaluates each)
+  select    export the best of a run's snapshots (evaluates each)
   evaluate  fly a policy (an ONNX model, or a built-in baseline) on seeded episodes
   report    learning curves (PNG) and a Markdown table from runs and evaluations
   card      write a shipped model's card (models/NAME.md) from its metadata and evaluations
@@ -44,8 +44,8 @@ def cmd_pixel_rl(args) -> int:
     if args.init_from:
         print("error: --init-from is for the point teacher; pixel-rl resumes from OUT/checkpoint.pt", file=sys.stderr)
         return 2
-    if args.tilt_priority or args.min_log_std is not None:
-        print("error: --tilt-priority and --min-log-std are for the point teacher", file=sys.stderr)
+    if args.tilt_priority or args.min_log_std is not None or args.eval_every != PixelPPOArgs.eval_every:
+        print("error: --tilt-priority, --min-log-std and --eval-every are for the point teacher", file=sys.stderr)
         return 2
     return _run_ppo(args, PixelPPOArgs, train_pixel_rl)
 
@@ -191,7 +191,8 @@ def cmd_select(args) -> int:
     from .select_snapshot import select_snapshot, snapshots
 
     if not snapshots(args.run):
-        print(f"error: {args.run}: no snapshots/iter_NN.pt (distillation runs write one per iteration)",
+        print(f"error: {args.run}: no snapshots/iter_NN.pt (distillations write one per iteration, teachers one "
+              "per --eval-every)",
               file=sys.stderr)
         return 2
     res = select_snapshot(args.run, args.gaps, args.out, episodes=args.episodes, seed=args.seed,
@@ -274,6 +275,12 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
                    help="draw the gaps the policy fails more often: each 15-degree bin of the bank angle a gap "
                         "needs gets the weight (failure rate + 0.05)**ALPHA, random and informed resets alike "
                         "(default 0: the uniform task distribution)")
+    p.add_argument("--eval-every", dest="eval_every", type=int, default=d.eval_every, metavar="ITERS",
+                   help=f"teacher: every ITERS iterations fly --eval-episodes seeded episodes with the deterministic "
+                        f"policy, log eval_success_rate and keep the checkpoint in OUT/snapshots/ for "
+                        f"`gaprt-train select` (default {d.eval_every}; 0 = never)")
+    p.add_argument("--eval-episodes", dest="eval_episodes", type=int, default=d.eval_episodes,
+                   help=f"episodes per evaluation (default {d.eval_episodes}, seed {d.eval_seed})")
     p.add_argument("--gamma", type=float, default=d.gamma, help=f"discount (default {d.gamma})")
     p.add_argument("--threads", dest="torch_threads", type=int, default=d.torch_threads,
                    help=f"torch threads (default {d.torch_threads}; 1 when two runs share the machine)")
@@ -340,8 +347,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output .onnx path")
     p.set_defaults(func=cmd_export)
 
-    p = sub.add_parser("select", help="export the best of a run's per-iteration snapshots",
-                       description="Export every RUN/snapshots/iter_NN.pt (a distillation keeps one per iteration), "
+    p = sub.add_parser("select", help="export the best of a run's snapshots (evaluates each)",
+                       description="Export every RUN/snapshots/iter_NN.pt (a distillation keeps one per iteration, "
+                                   "a teacher one per --eval-every), "
                                    "fly each on the same seeded episodes of the given gap sets and export the one "
                                    "with the highest mean success rate. Select on a seed other than the one you "
                                    "report on (default 1; evaluate defaults to 0).")

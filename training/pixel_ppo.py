@@ -47,6 +47,7 @@ class PixelPPOArgs(PPOArgs):
     out: str = "runs/pixel_rl"
     checkpoint_every: int = 10
     hidden_gru: int = 128
+    eval_every: int = 0  # the pixel-RL loop does not evaluate in-run (use gaprt-train evaluate)
 
 
 class PixelActor(nn.Module):

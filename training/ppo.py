@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -28,6 +29,7 @@ from gaprt.contract import HOVER_ACTION, PROPRIO_DIM
 from sim_bridge.env import COLLISION, N_TILT_BINS, SUCCESS, TIMEOUT, EnvConfig, GapVecEnv, NoiseConfig
 from sim_bridge.rewards import RewardConfig
 
+from .evaluate import evaluate
 from .networks import PointPolicy, ValueNet, squashed_gaussian_logp
 from .runlog import checkpoint_file
 
@@ -91,6 +93,13 @@ class PPOArgs:
     uniform task distribution); see TiltPriority"""
     min_log_std: float | None = None
     """floor of the exploration log std (None: none; without one PPO lets it collapse)"""
+    eval_every: int = 150
+    """iterations between deterministic evaluations (0 = none): each one flies eval_episodes
+    seeded episodes of the run's gap set, logs eval_success_rate and keeps the checkpoint as
+    out/snapshots/iter_NNNN.pt (pick the best with `gaprt-train select`)"""
+    eval_episodes: int = 1000
+    eval_seed: int = 1
+    """episode seed of those evaluations: not 0, the seed shipped models are reported on"""
     seed: int = 0
     out: str = "runs/teacher"
     checkpoint_every: int = 20
@@ -185,6 +194,23 @@ class TiltPriority:
         self.success[upd] = self.decay * self.success[upd] + (1.0 - self.decay) * rate[upd]
         self._seen |= has
         self._apply()
+
+
+class TorchEvalPolicy:
+    """The actor's deterministic action (tanh of the mean) for :func:`training.evaluate.evaluate`."""
+
+    pixels = False
+
+    def __init__(self, actor: PointPolicy):
+        self.actor = actor
+
+    def reset(self, n: int, mask=None) -> None:
+        pass
+
+    def __call__(self, obs: dict, env) -> np.ndarray:
+        with torch.no_grad():
+            mean = self.actor(torch.from_numpy(obs["gap_points"]), torch.from_numpy(obs["proprio"]))
+        return torch.tanh(mean).numpy().astype(np.float64)
 
 
 def make_env(args: PPOArgs, pixels: bool = False) -> GapVecEnv:
@@ -311,7 +337,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
     csv_path = out / "progress.csv"
     fields = ["iteration", "global_step", "wall_s", "env_steps_per_s", "episodes", "success_rate",
               "success_rate_full", "normalized_return_full", "gap_scale", "collision_rate", "timeout_rate", "normalized_return", "return", "ep_length", "from_bank_frac", "success_rate_bank", "success_rate_random", "success_rate_steep", "steep_frac",
-              "lr", "approx_kl", "clip_frac", "value_loss", "explained_variance", "policy_loss", "std", "rollout_s", "update_s"]
+              "lr", "approx_kl", "clip_frac", "value_loss", "explained_variance", "policy_loss", "std", "rollout_s", "update_s", "eval_success_rate"]
     new_file = not csv_path.exists()
     if not new_file:  # a run resumed by a newer version keeps the columns its file started with
         with open(csv_path, newline="") as f:
@@ -445,16 +471,28 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
             "std": float(torch.exp(actor.log_std.detach()).mean()),
             "rollout_s": round(t_update - t_iter, 2), "update_s": round(time.perf_counter() - t_update, 2),
         }
-        writer.writerow(row)
-        csv_f.flush()
         last = row
         if progress:
             log(f"it {it + 1}/{args.iterations} steps {global_step:,} | {row['env_steps_per_s']:,} steps/s | "
                 f"SR {row['success_rate']:.3f} (1x {row['success_rate_full']:.3f}, gaps {scale_now:.2f}x; IR {row['success_rate_bank']:.3f}; >45deg {row['success_rate_steep']:.3f}) coll {row['collision_rate']:.3f} ret {row['normalized_return']:.3f} "
                 f"len {row['ep_length']:.0f} | kl {row['approx_kl']:.4f} std {row['std']:.3f} vloss {row['value_loss']:.3f} ev {row['explained_variance']:.2f} "
                 f"| rollout {row['rollout_s']}s update {row['update_s']}s")
-        if (it + 1) % args.checkpoint_every == 0 or it + 1 == args.iterations:
+        evaluate_now = args.eval_every > 0 and (it + 1) % args.eval_every == 0
+        if evaluate_now:
+            res = evaluate(TorchEvalPolicy(actor), env.gapset, episodes=args.eval_episodes, seed=args.eval_seed,
+                           config=EnvConfig(max_episode_steps=args.max_episode_steps))
+            row["eval_success_rate"] = res["success_rate"]
+            log(f"eval at {global_step:,} steps: success {res['success_rate']:.3f} on {args.eval_episodes} "
+                f"episodes (seed {args.eval_seed}); by bank angle "
+                + " ".join(f"{k} {v['success_rate']:.2f}" for k, v in res["per_tilt_deg"].items()))
+        writer.writerow(row)
+        csv_f.flush()
+        if (it + 1) % args.checkpoint_every == 0 or it + 1 == args.iterations or evaluate_now:
             save_checkpoint(ckpt_path, actor, critic, opt, args, it + 1, global_step, wall, curriculum.level)
+        if evaluate_now:
+            snap = out / "snapshots" / f"iter_{it + 1:04d}.pt"
+            snap.parent.mkdir(exist_ok=True)
+            shutil.copyfile(ckpt_path, snap)
     csv_f.close()
     elapsed = time.perf_counter() - t_start
     steps_done = global_step - start_iter * args.batch_size if start_iter else global_step

@@ -2,7 +2,9 @@
 
 A distillation's student changes from one DAgger iteration to the next by more than it
 improves (in-training success 11-25% over the last ten iterations of the shipped unified
-student), so the last iteration is not necessarily the best. ``gaprt-train select`` exports
+student), and a PPO teacher's deterministic policy by a few points from one evaluation to the
+next, so the last iteration is not necessarily the best. Distillations keep a snapshot per
+iteration, teachers one per ``--eval-every``. ``gaprt-train select`` exports
 every ``RUN/snapshots/iter_NN.pt``, flies each on the same seeded episodes of one or more gap
 sets, and exports the one with the highest mean success rate.
 
@@ -33,8 +35,7 @@ def select_snapshot(run_dir: str | Path, gaps: list[str], out: str | Path, episo
     ``out``; returns the table and the choice."""
     snaps = [p for p in snapshots(run_dir) if int(p.stem.split("_")[1]) >= first]
     if not snaps:
-        raise FileNotFoundError(f"{run_dir}: no snapshots/iter_NN.pt (NN >= {first}); "
-                                "distillation runs write one per iteration")
+        raise FileNotFoundError(f"{run_dir}: no snapshots/iter_NN.pt (NN >= {first})")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for p in snaps:
