@@ -30,7 +30,7 @@ from sim_bridge.env import COLLISION, N_TILT_BINS, SUCCESS, TIMEOUT, EnvConfig, 
 from sim_bridge.rewards import RewardConfig
 
 from .evaluate import evaluate
-from .networks import PointPolicy, ValueNet, squashed_gaussian_logp
+from .networks import DeterministicPointPolicy, PointPolicy, ValueNet, squashed_gaussian_logp
 from .runlog import checkpoint_file
 
 
@@ -202,15 +202,15 @@ class TorchEvalPolicy:
     pixels = False
 
     def __init__(self, actor: PointPolicy):
-        self.actor = actor
+        self.policy = DeterministicPointPolicy(actor)  # what export ships, so the two agree
 
     def reset(self, n: int, mask=None) -> None:
         pass
 
     def __call__(self, obs: dict, env) -> np.ndarray:
         with torch.no_grad():
-            mean = self.actor(torch.from_numpy(obs["gap_points"]), torch.from_numpy(obs["proprio"]))
-        return torch.tanh(mean).numpy().astype(np.float64)
+            action, _ = self.policy(torch.from_numpy(obs["gap_points"]), torch.from_numpy(obs["proprio"]))
+        return action.numpy().astype(np.float64)
 
 
 def make_env(args: PPOArgs, pixels: bool = False) -> GapVecEnv:
