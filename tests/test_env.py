@@ -685,3 +685,23 @@ def test_tilt_weights_reject_bad_input(bad):
     env = GapVecEnv(2, "hard")
     with pytest.raises(ValueError):
         env.set_tilt_weights(bad)
+
+
+def test_pose_in_gap_measures_bank_error_and_offsets():
+    """A level body before a gap rolled 40 deg is 40 deg off its axis; one banked 40 deg is
+    aligned; offsets come back along the gap's axis / across it and the normal."""
+    roll = np.radians(40.0)
+    pos = [[-0.5, 0.06, -0.02], [-0.3, 0.0, 0.0]]  # gap frame: normal, y^g (the rectangle's long axis), z^g
+    # the gap's roll is about the wall normal (north); a body facing north banks by the same angle
+    body = [[0.0, 0.0, 0.0], [roll, 0.0, 0.0]]
+    env = GapVecEnv(2, "hard", autoreset=False)
+    env.reset(seed=0, options={"tasks": tasks_at(pos, roll=roll, yaw=0.0, body_rpy=body)})
+    pose = env.pose_in_gap()
+    assert pose["align_deg"][0] == pytest.approx(40.0, abs=0.5)
+    assert pose["align_deg"][1] == pytest.approx(0.0, abs=0.5)
+    assert np.allclose(pose["nose_deg"], 0.0, atol=1e-6)
+    assert abs(pose["long_m"][0]) == pytest.approx(0.06, abs=1e-3)
+    assert abs(pose["short_m"][0]) == pytest.approx(0.02, abs=1e-3)
+    assert pose["xg_m"] == pytest.approx([-0.5, -0.3])
+    sub = env.pose_in_gap(np.array([1]))
+    assert sub["align_deg"].shape == (1,) and sub["xg_m"][0] == pytest.approx(-0.3)

@@ -180,10 +180,14 @@ def cmd_evaluate(args) -> int:
         for name, r in res["per_geometry"].items():
             print(f"  {name:>14}: success {r['success_rate']:.3f}  collision {r['collision_rate']:.3f}  "
                   f"n={r['episodes']}")
-        print("  by the bank angle the gap needs (its long axis from the horizontal):")
+        print("  by the bank angle the gap needs (its long axis from the horizontal); at the wall's approach, the "
+              "median misalignment of body y with the gap's axis and offset along it, succeeded / failed:")
         for b, r in res["per_tilt_deg"].items():
+            ap = r.get("approach", {})
+            pose = " / ".join(f"{ap[k]['align_deg']:4.1f} deg {ap[k]['long_cm']:3.1f} cm" if k in ap else "-"
+                              for k in ("success", "failure"))
             print(f"  {b + ' deg':>14}: success {r['success_rate']:.3f}  collision {r['collision_rate']:.3f}  "
-                  f"n={r['episodes']}")
+                  f"n={r['episodes']}  approach {pose}")
     return 0
 
 

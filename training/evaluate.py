@@ -62,6 +62,7 @@ def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int
     nret = np.zeros(episodes)
     length = np.zeros(episodes, dtype=np.int64)
     tilt = np.zeros(episodes)
+    approach = {k: np.full(episodes, np.nan) for k in APPROACH_KEYS}
     done_count = 0
     for start in range(0, episodes, batch):
         sl = slice(start, min(start + batch, episodes))
@@ -71,9 +72,16 @@ def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int
         tilt[sl] = env.gap_tilt_rad()
         policy.reset(n)
         finished = np.zeros(n, dtype=bool)
+        reached = np.zeros(n, dtype=bool)
         for _ in range(cfg.max_episode_steps):
             act = policy(obs, env)
             obs, _, term, trunc, info = env.step(act)
+            hit = np.flatnonzero(~reached & ~finished & (env.xg >= -APPROACH_XG_M))
+            if len(hit):  # the pose at the wall's approach (the step's end; also a terminal one)
+                pose = env.pose_in_gap(hit)
+                for k in APPROACH_KEYS:
+                    approach[k][sl][hit] = pose[k]
+                reached[hit] = True
             new = (term | trunc) & ~finished
             if new.any():
                 e = info["episode"]
@@ -87,24 +95,45 @@ def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int
                     progress(done_count, episodes)
             if finished.all():
                 break
-    return summarize(outcome, nret, length, tasks.gap_index, gapset.names, np.degrees(tilt))
+    return summarize(outcome, nret, length, tasks.gap_index, gapset.names, np.degrees(tilt), approach)
 
 
 TILT_BINS_DEG = (0, 15, 30, 45, 60, 75, 90)
+APPROACH_XG_M = 0.25  # the approach pose is taken where the centre first comes this close to the wall's centre plane
+APPROACH_KEYS = ("align_deg", "nose_deg", "long_m", "short_m")
 
 
-def summarize(outcome, nret, length, gap_index, names, tilt_deg=None) -> dict:
+def approach_summary(approach: dict, ok: np.ndarray) -> dict:
+    """Medians of the approach pose (:meth:`GapVecEnv.pose_in_gap`, offsets as |cm|) of the
+    successful and the failed episodes among those that reached the approach."""
+    out = {}
+    for label, m in (("success", ok), ("failure", ~ok)):
+        m = m & ~np.isnan(approach["align_deg"])
+        if not m.any():
+            continue
+        out[label] = {"episodes": int(m.sum()),
+                      "align_deg": round(float(np.median(approach["align_deg"][m])), 2),
+                      "nose_deg": round(float(np.median(approach["nose_deg"][m])), 2),
+                      "long_cm": round(float(np.median(np.abs(approach["long_m"][m]))) * 100, 2),
+                      "short_cm": round(float(np.median(np.abs(approach["short_m"][m]))) * 100, 2)}
+    return out
+
+
+def summarize(outcome, nret, length, gap_index, names, tilt_deg=None, approach=None) -> dict:
     """Rates overall, per geometry and (with ``tilt_deg``, the bank angle each gap needs,
-    :meth:`GapVecEnv.gap_tilt_rad`) per 15-degree tilt bin."""
+    :meth:`GapVecEnv.gap_tilt_rad`) per 15-degree tilt bin; with ``approach`` (the pose at the
+    wall's approach per episode, NaN where never reached) its medians, succeeded against failed."""
     def block(m):
         k = max(int(m.sum()), 1)
+        extra = {} if approach is None else {"approach": approach_summary({a: v[m] for a, v in approach.items()},
+                                                                           outcome[m] == SUCCESS)}
         return {"episodes": int(m.sum()),
                 "success_rate": float((outcome[m] == SUCCESS).sum() / k),
                 "collision_rate": float((outcome[m] == COLLISION).sum() / k),
                 "timeout_rate": float((outcome[m] == TIMEOUT).sum() / k),
                 "out_of_box_rate": float((outcome[m] == OUT_OF_BOX).sum() / k),
                 "normalized_return": float(nret[m].mean()) if m.any() else float("nan"),
-                "mean_steps": float(length[m].mean()) if m.any() else float("nan")}
+                "mean_steps": float(length[m].mean()) if m.any() else float("nan"), **extra}
 
     res = block(np.ones(len(outcome), dtype=bool))
     res["per_geometry"] = {name: block(gap_index == i) for i, name in enumerate(names)}

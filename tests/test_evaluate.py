@@ -1,0 +1,29 @@
+"""training.evaluate: the approach-pose breakdown of an evaluation."""
+import numpy as np
+import pytest
+
+from training.baselines import make_baseline
+from training.evaluate import APPROACH_KEYS, approach_summary, evaluate
+
+
+def test_approach_pose_is_recorded_for_every_episode_that_reaches_the_wall():
+    res = evaluate(make_baseline("to-pid", "simple"), "simple", episodes=6, seed=2, batch=6)
+    ap = res["approach"]
+    n_succ = round(res["success_rate"] * 6)
+    assert n_succ > 0 and ap["success"]["episodes"] == n_succ  # a pass goes through the approach
+    for side in ap.values():
+        assert 0.0 <= side["align_deg"] <= 90.0 and 0.0 <= side["nose_deg"] <= 180.0
+        assert side["long_cm"] < 40.0 and side["short_cm"] < 40.0  # within the simple gaps' extent
+    per_bin = sum(r["approach"].get(k, {}).get("episodes", 0) for r in res["per_tilt_deg"].values()
+                  for k in ("success", "failure"))
+    assert per_bin == sum(s["episodes"] for s in ap.values())
+
+
+def test_approach_summary_splits_and_skips_unreached():
+    a = {k: np.array([10.0, 20.0, np.nan, 40.0]) for k in APPROACH_KEYS}
+    a["long_m"] = np.array([-0.02, 0.04, np.nan, 0.1])
+    out = approach_summary(a, np.array([True, True, False, False]))
+    assert out["success"]["episodes"] == 2 and out["success"]["align_deg"] == pytest.approx(15.0)
+    assert out["success"]["long_cm"] == pytest.approx(3.0)  # median of |offsets|, in cm
+    assert out["failure"]["episodes"] == 1 and out["failure"]["align_deg"] == pytest.approx(40.0)
+    assert approach_summary({k: np.full(2, np.nan) for k in APPROACH_KEYS}, np.array([True, False])) == {}
