@@ -124,6 +124,24 @@ def test_collector_stores_the_students_state_and_episode_starts(teacher):
     assert st["frames"] >= 32 and st["render_s"] > 0
 
 
+def test_near_gap_labels_weigh_more(teacher):
+    """label_weight: 1 far out, 1 + W at the wall and past it; the collector stores it per sample."""
+    args = DistillArgs(teacher=teacher, num_envs=2, chunk_len=4, max_episode_steps=6, near_gap_weight=3.0,
+                       near_gap_scale_m=0.5, **SMALL)
+    np.testing.assert_allclose(args.label_weight(np.array([-50.0, -0.5, 0.0, 0.2])),
+                               [1.0, 1.0 + 3.0 * np.exp(-1.0), 4.0, 4.0], rtol=1e-6)
+    assert np.all(DistillArgs().label_weight(np.array([-0.1, -3.0])) == 1.0)
+    groups = make_groups(args)
+    buf = ChunkBuffer(64, 4, args.hidden)
+    col = Collector(groups, args.hidden, np.random.default_rng(0), label_weight=args.label_weight)
+    col.reset(0, beta=1.0)
+    xg0 = np.concatenate([g.env.xg for g in groups])
+    st = col.collect(make_student(args), buf, 4, beta=1.0)
+    first = buf.weight[st["slots"].reshape(-1, 2)[0], 0]  # step 0 of each env's first chunk
+    np.testing.assert_allclose(first, args.label_weight(xg0), rtol=1e-6)
+    assert np.all(buf.get(st["slots"])["weight"].numpy() >= 1.0)
+
+
 def test_noisy_student_clean_teacher(teacher):
     """With sensor noise the student's proprioception is noisy; the teacher labels from the
     clean readings (a privileged teacher)."""

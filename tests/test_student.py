@@ -150,6 +150,11 @@ def test_chunk_loss_ignores_masked_steps():
         se = (torch.tanh(pre) - label).pow(2).mean(-1)
         want = (se[0].sum() + se[1, :k].sum()) / (T + k)
         torch.testing.assert_close(loss, want, atol=1e-6, rtol=1e-5)
+        # per-step weights: a weighted mean over the valid steps
+        w = torch.from_numpy(rng.uniform(1, 4, (B, T)).astype(np.float32))
+        wv = w * valid
+        torch.testing.assert_close(chunk_loss(s, img, pro, label, starts, valid, weight=w), (se * wv).sum() / wv.sum(),
+                                   atol=1e-6, rtol=1e-5)
 
 
 def test_initial_student_hovers():

@@ -20,7 +20,8 @@ loop (log / checkpoint / resume) -> CLI.
   on the whole buffer.
 * Loss: MSE between the student's squashed (normalised, [-1, 1]) action and the
   teacher's normalised action. Not on pre-squash values: the teacher's saturated actions
-  have no finite atanh, and the normalised action is what reaches the vehicle.
+  have no finite atanh, and the normalised action is what reaches the vehicle. With
+  ``near_gap_weight`` the labels close to the wall weigh more (each stores its weight).
 * Truncated BPTT over chunks of ``chunk_len`` consecutive steps of one env. The chunks tile
   each env's step stream, episode boundaries included: each chunk stores the student's
   GRU state at its first step as it was computed during collection (R2D2's "stored
@@ -46,6 +47,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -98,6 +100,19 @@ class DistillArgs:
     beta_min: float = 0.0
     refill_steps: int | None = None
     """samples collected to refill the buffer on resume (None: bc_steps)"""
+    near_gap_weight: float = 0.0
+    """extra weight of the labels close to the wall: a sample counts 1 + near_gap_weight *
+    exp(-d / near_gap_scale_m) in the loss, d the vehicle's distance in front of the wall's
+    centre plane (m, 0 from there on; 0 = every label alike)"""
+    near_gap_scale_m: float = 0.5
+    """length scale of near_gap_weight's decay, m"""
+
+    def label_weight(self, xg: np.ndarray) -> np.ndarray:
+        """Loss weight [N] of samples whose vehicle is at ``xg`` (m along the wall normal, < 0 in front)."""
+        if self.near_gap_weight <= 0:
+            return np.ones(len(xg), np.float32)
+        d = np.maximum(-np.asarray(xg, dtype=np.float64), 0.0)
+        return (1.0 + self.near_gap_weight * np.exp(-d / self.near_gap_scale_m)).astype(np.float32)
     max_episode_steps: int = 250
     noise: dict = field(default_factory=dict)
     """sensor noise (sim_bridge.env.NoiseConfig fields), e.g. {"depth_m": 0.02, "latency_steps": [0, 2]}"""
@@ -187,8 +202,8 @@ class ChunkBuffer:
     """Ring buffer of training chunks (``chunk_len`` consecutive steps of one env).
 
     Per chunk: depth [L, H, W] uint16 (mm), mask [L, H, W] uint8, proprio [L, 12], label
-    [L, 4] (the teacher's normalised action), start [L] (episode starts: the GRU state is
-    zeroed before that step), valid [L] (written steps), h0 [hidden] (the student's GRU
+    [L, 4] (the teacher's normalised action), weight [L] (the label's loss weight), start [L]
+    (episode starts: the GRU state is zeroed before that step), valid [L] (written steps), h0 [hidden] (the student's GRU
     state at the chunk's first step, as computed during collection). When full, new chunks
     overwrite the oldest."""
 
@@ -201,6 +216,7 @@ class ChunkBuffer:
         self.mask = np.zeros((C, L, H, W), np.uint8)
         self.proprio = np.zeros((C, L, PROPRIO_DIM), np.float32)
         self.label = np.zeros((C, L, ACTION_DIM), np.float32)
+        self.weight = np.ones((C, L), np.float32)
         self.start = np.zeros((C, L), bool)
         self.valid = np.zeros((C, L), bool)
         self.h0 = np.zeros((C, hidden), np.float32)
@@ -215,7 +231,7 @@ class ChunkBuffer:
     @staticmethod
     def bytes_per_sample() -> int:
         _, H, W = IMAGE_SHAPE
-        return H * W * (2 + 1) + 4 * (PROPRIO_DIM + ACTION_DIM) + 2
+        return H * W * (2 + 1) + 4 * (PROPRIO_DIM + ACTION_DIM + 1) + 2
 
     def check_fits(self, n: int) -> None:
         if n > self.capacity:
@@ -235,12 +251,14 @@ class ChunkBuffer:
         return slots
 
     def write(self, slots: np.ndarray, j: int, image: np.ndarray, proprio: np.ndarray, label: np.ndarray,
-              start: np.ndarray) -> None:
-        """Write step ``j`` of the chunks ``slots`` (one per env): image [n, 2, H, W] float (depth m)."""
+              start: np.ndarray, weight: np.ndarray | None = None) -> None:
+        """Write step ``j`` of the chunks ``slots`` (one per env): image [n, 2, H, W] float (depth m),
+        ``weight`` [n] the labels' loss weights (default 1)."""
         self.depth[slots, j] = np.rint(image[:, 0] * (1.0 / CAMERA.depth_scale_m)).astype(np.uint16)
         self.mask[slots, j] = image[:, 1] > 0.5
         self.proprio[slots, j] = proprio
         self.label[slots, j] = label
+        self.weight[slots, j] = 1.0 if weight is None else weight
         self.start[slots, j] = start
         self.valid[slots, j] = True
 
@@ -259,7 +277,7 @@ class ChunkBuffer:
 
     def get(self, idx: np.ndarray) -> dict:
         """Torch tensors of the chunks ``idx``: image [B, L, 2, H, W] float32 (depth m, mask),
-        proprio, label, start, valid, h0 [1, B, hidden]."""
+        proprio, label, weight, start, valid, h0 [1, B, hidden]."""
         idx = np.sort(np.asarray(idx))  # sequential reads
         n, (C, H, W) = len(idx), IMAGE_SHAPE
         # built channels-last ([..., H, W, C] in memory), the layout the student's CNN trains fastest in
@@ -268,7 +286,8 @@ class ChunkBuffer:
         hwc[..., 1] = torch.from_numpy(self.mask[idx])
         image = hwc.permute(0, 1, 4, 2, 3)  # [n, L, C, H, W] view
         return {"image": image, "proprio": torch.from_numpy(self.proprio[idx]),
-                "label": torch.from_numpy(self.label[idx]), "start": torch.from_numpy(self.start[idx]),
+                "label": torch.from_numpy(self.label[idx]), "weight": torch.from_numpy(self.weight[idx]),
+                "start": torch.from_numpy(self.start[idx]),
                 "valid": torch.from_numpy(self.valid[idx]), "h0": torch.from_numpy(self.h0[idx]).unsqueeze(0)}
 
     def held(self) -> np.ndarray:
@@ -282,8 +301,10 @@ class Collector:
     and writes chunks into the buffer. The student's GRU state and who drives each env
     persist across calls (the envs keep running between iterations)."""
 
-    def __init__(self, groups: list[Group], hidden: int, rng: np.random.Generator):
+    def __init__(self, groups: list[Group], hidden: int, rng: np.random.Generator,
+                 label_weight: Callable[[np.ndarray], np.ndarray] | None = None):
         self.groups = groups
+        self.label_weight = label_weight  # x^g [N] (m) -> loss weight [N]; None: 1
         self.N = sum(g.env.num_envs for g in groups)
         self.rng = rng
         self.h = torch.zeros(1, self.N, hidden)
@@ -350,7 +371,8 @@ class Collector:
                                   for g, o in zip(self.groups, self.obs)])
             t_teacher += time.perf_counter() - tt
             t_student += tt - ts
-            buffer.write(slots[k], j, image, proprio, a_t, self.start)
+            w = None if self.label_weight is None else self.label_weight(np.concatenate([g.env.xg for g in self.groups]))
+            buffer.write(slots[k], j, image, proprio, a_t, self.start, w)
             se = ((a_s - a_t) ** 2).mean(axis=1)
             se_all += float(se.sum())
             se_student += float(se[self.student_drives].sum())
@@ -396,7 +418,7 @@ def train_on_buffer(student: PixelPolicy, opt: torch.optim.Optimizer, buffer: Ch
         losses = []
         for i in range(0, len(perm), batch):
             b = buffer.get(perm[i:i + batch])
-            loss = chunk_loss(student, b["image"], b["proprio"], b["label"], b["start"], b["valid"], b["h0"])
+            loss = chunk_loss(student, b["image"], b["proprio"], b["label"], b["start"], b["valid"], b["h0"], b["weight"])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(student.parameters(), max_grad_norm)
@@ -418,7 +440,7 @@ def buffer_loss(student: PixelPolicy, buffer: ChunkBuffer, batch: int = 16) -> f
     for i in range(0, len(held), batch):
         b = buffer.get(held[i:i + batch])
         v = int(b["valid"].sum())
-        tot += chunk_loss(student, b["image"], b["proprio"], b["label"], b["start"], b["valid"], b["h0"]).item() * v
+        tot += chunk_loss(student, b["image"], b["proprio"], b["label"], b["start"], b["valid"], b["h0"], b["weight"]).item() * v
         n += v
     return tot / max(n, 1)
 
@@ -510,7 +532,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     teachers = _teacher_info(groups)
 
     rng = np.random.default_rng([args.seed, start_iter])
-    collector = Collector(groups, args.hidden, rng)
+    collector = Collector(groups, args.hidden, rng, label_weight=args.label_weight if args.near_gap_weight > 0 else None)
     collector.reset(args.seed + 1000 * start_iter, args.beta(start_iter))
 
     csv_path = out / "progress.csv"
@@ -659,6 +681,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"floor of beta (default {d.beta_min})")
     p.add_argument("--refill-steps", dest="refill_steps", type=int, default=None,
                    help="samples collected to refill the buffer on resume (default: --bc-steps)")
+    p.add_argument("--near-gap-weight", dest="near_gap_weight", type=float, default=d.near_gap_weight,
+                   help="extra loss weight of the labels close to the wall: 1 + W * exp(-d / --near-gap-scale), d the "
+                        "distance in front of the wall (m); the last metres decide a pass (default 0: all alike)")
+    p.add_argument("--near-gap-scale", dest="near_gap_scale_m", type=float, default=d.near_gap_scale_m,
+                   help=f"decay length of --near-gap-weight, m (default {d.near_gap_scale_m})")
     p.add_argument("--noise", nargs="*", metavar="KEY=VALUE",
                    help="sensor noise for robustness runs (NoiseConfig fields), e.g. depth_m=0.02 "
                         "velocity_m_s=0.05 latency_steps=0,2")

@@ -137,15 +137,18 @@ class PixelPolicy(nn.Module):
 
 
 def chunk_loss(student: PixelPolicy, image: torch.Tensor, proprio: torch.Tensor, label: torch.Tensor,
-               starts: torch.Tensor, valid: torch.Tensor, h0: torch.Tensor | None = None) -> torch.Tensor:
+               starts: torch.Tensor, valid: torch.Tensor, h0: torch.Tensor | None = None,
+               weight: torch.Tensor | None = None) -> torch.Tensor:
     """Behaviour-cloning loss of one batch of chunks: MSE between the student's squashed
     (normalised, [-1, 1]) action and the teacher's normalised action ``label [B, T, 4]``,
-    averaged over the ``valid [B, T]`` steps only. The GRU starts from ``h0`` and is zeroed
-    where ``starts`` is True (truncated BPTT over the chunk)."""
+    averaged over the ``valid [B, T]`` steps only (weighted by ``weight [B, T]`` if given).
+    The GRU starts from ``h0`` and is zeroed where ``starts`` is True (truncated BPTT over the chunk)."""
     pre, _ = student.sequence(image, proprio, h0, starts)
     se = (torch.tanh(pre) - label).pow(2).mean(-1)
     v = valid.to(se.dtype)
-    return (se * v).sum() / v.sum().clamp_min(1.0)
+    if weight is not None:
+        v = v * weight.to(se.dtype)
+    return (se * v).sum() / v.sum().clamp_min(1e-9)
 
 
 def count_parameters(module: nn.Module) -> int:
