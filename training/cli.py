@@ -306,8 +306,10 @@ def build_parser() -> argparse.ArgumentParser:
                                    "(finished subspaces are kept in OUT.parts/), and write the states along the solved "
                                    "ones as the informed-reset dataset (.npz). --plot draws one solution.")
     p.add_argument("--gaps", default="hard", help="gap set: shipped name or TOML file (default hard)")
-    p.add_argument("--roll-bins", dest="roll_bins", type=int, default=40, help="gap-roll bins J (default 40)")
-    p.add_argument("--start-bins", dest="start_bins", type=int, default=8, help="start-state cells K (default 8)")
+    p.add_argument("--roll-bins", dest="roll_bins", type=int, default=80, help="gap-roll bins J (default 80)")
+    p.add_argument("--start-bins", dest="start_bins", type=int, default=20,
+                   help="start-state cells K (default 20: with 5 geometries and 80 roll bins, the paper's ~8000 "
+                        "trajectories; docs/teacher-experiments.md, session 5, compares them with 40 x 8)")
     p.add_argument("--out", default=None, help="output dataset (.npz)")
     p.add_argument("--seed", type=int, default=0, help="seed of the tasks drawn per subspace (default 0)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="solver processes (default: cores)")
