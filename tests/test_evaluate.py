@@ -27,3 +27,25 @@ def test_approach_summary_splits_and_skips_unreached():
     assert out["success"]["long_cm"] == pytest.approx(3.0)  # median of |offsets|, in cm
     assert out["failure"]["episodes"] == 1 and out["failure"]["align_deg"] == pytest.approx(40.0)
     assert approach_summary({k: np.full(2, np.nan) for k in APPROACH_KEYS}, np.array([True, False])) == {}
+
+
+def test_report_tables_the_approach_pose(tmp_path):
+    pytest.importorskip("matplotlib")
+    import json
+
+    from training.report import write_report
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "progress.csv").write_text("iteration,global_step,wall_s,success_rate,normalized_return\n"
+                                      "1,1000,1.0,0.1,0.2\n2,2000,2.0,0.2,0.3\n")
+    (run / "args.json").write_text(json.dumps({"gaps": "simple"}))
+    res = evaluate(make_baseline("to-pid", "simple"), "simple", episodes=6, seed=2, batch=6)
+    (tmp_path / "ev.json").write_text(json.dumps({"policy": "to-pid", "gaps": "simple", **res}))
+    md = (write_report([str(run)], tmp_path / "rep", {"topid": str(tmp_path / "ev.json")}, command="gaprt-train x")
+          / "README.md").read_text()
+    assert md.startswith("# Training report\n\nMade by `gaprt-train x`.")
+    assert "## How the failures meet the wall" in md
+    row = next(line for line in md.splitlines() if line.startswith("| topid | simple |") and "°" in line)
+    first = res["per_tilt_deg"]["0-15"]["approach"]["success"]["align_deg"]
+    assert f"{first:.0f}° / " in row

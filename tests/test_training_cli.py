@@ -150,6 +150,7 @@ def test_evaluate_model_and_report(workdir, capsys):
     assert (workdir / "report" / "curves.png").stat().st_size > 10_000
     md = (workdir / "report" / "README.md").read_text()
     assert "| run |" in md and "teacher" in md
+    assert f"Made by `gaprt-train report --runs {workdir / 'run'} --eval teacher={workdir / 'ev.json'}" in md
     assert (workdir / "report" / "by_bank_angle.png").stat().st_size > 5_000 and "| teacher | hard | " in md
 
 

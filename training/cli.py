@@ -210,7 +210,10 @@ def cmd_select(args) -> int:
 def cmd_report(args) -> int:
     from .report import write_report
 
-    out = write_report(args.runs, args.out, _name_eq_path(args.eval, "--eval"))
+    import shlex
+
+    out = write_report(args.runs, args.out, _name_eq_path(args.eval, "--eval"),
+                       command="gaprt-train " + shlex.join(args.argv))
     print(f"wrote {out / 'curves.png'} and {out / 'README.md'}")
     return 0
 
@@ -408,6 +411,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # the command line, for what records it
     if getattr(args, "reexec", False) and argv is None:
         _reexec_with_malloc_env()
     from sim_bridge.gapset import GapSetError

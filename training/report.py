@@ -55,7 +55,10 @@ def _smooth(y: np.ndarray, k: int = 5) -> np.ndarray:
     return np.convolve(np.pad(yy, (k - 1, 0), mode="edge"), np.ones(k) / k, mode="valid")
 
 
-def write_report(runs: list[str], out: str | Path, evals: dict[str, str] | None = None) -> Path:
+def write_report(runs: list[str], out: str | Path, evals: dict[str, str] | None = None,
+                 command: str | None = None) -> Path:
+    """Write ``out/curves.png``, ``out/by_bank_angle.png`` (with evaluations) and ``out/README.md``;
+    ``command``, the command line that made it, heads the README so the report can be regenerated."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -88,7 +91,10 @@ def write_report(runs: list[str], out: str | Path, evals: dict[str, str] | None 
     fig.savefig(out / "curves.png", dpi=110)
     plt.close(fig)
 
-    lines = ["# Training report", "", "![learning curves](curves.png)", "",
+    lines = ["# Training report", ""]
+    if command:
+        lines += [f"Made by `{command}`.", ""]
+    lines += ["![learning curves](curves.png)", "",
              "## Runs (last iteration, stochastic training episodes)", "",
              "| run | method | gaps | env steps | wall (min) | success | normalized return | 97% success reached at |",
              "|---|---|---|---|---|---|---|---|"]
@@ -121,6 +127,22 @@ def write_report(runs: list[str], out: str | Path, evals: dict[str, str] | None 
         for name, e in tilted.items():
             lines.append(f"| {name} | {e.get('gaps')} | "
                          + " | ".join(f"{e['per_tilt_deg'][b]['success_rate']:.2f}" for b in bins) + " |")
+        posed = {n: e for n, e in tilted.items() if any("approach" in r for r in e["per_tilt_deg"].values())}
+        if posed:
+            lines += ["", "## How the failures meet the wall", "",
+                      "The median angle between body y and the gap's long axis where the centre first comes "
+                      "within 25 cm of the wall's centre plane, passes / failures (`per_tilt_deg[...]['approach']`): "
+                      "a failure further off than the passes did not bank as the gap needs.", "",
+                      "| name | gaps | " + " | ".join(f"{b}°" for b in bins) + " |",
+                      "|---|---|" + "---|" * len(bins)]
+
+            def cell(r):
+                ap = r.get("approach", {})
+                return " / ".join(f"{ap[k]['align_deg']:.0f}°" if k in ap else "–" for k in ("success", "failure"))
+
+            for name, e in posed.items():
+                lines.append(f"| {name} | {e.get('gaps')} | "
+                             + " | ".join(cell(e["per_tilt_deg"][b]) for b in bins) + " |")
     (out / "README.md").write_text("\n".join(lines) + "\n")
     return out
 
