@@ -203,9 +203,9 @@ class ChunkBuffer:
 
     Per chunk: depth [L, H, W] uint16 (mm), mask [L, H, W] uint8, proprio [L, 12], label
     [L, 4] (the teacher's normalised action), weight [L] (the label's loss weight), start [L]
-    (episode starts: the GRU state is zeroed before that step), valid [L] (written steps), h0 [hidden] (the student's GRU
-    state at the chunk's first step, as computed during collection). When full, new chunks
-    overwrite the oldest."""
+    (episode starts: the GRU state is zeroed before that step), valid [L] (written steps), h0
+    [hidden] (the student's GRU state at the chunk's first step, as computed during
+    collection). When full, new chunks overwrite the oldest."""
 
     def __init__(self, capacity_samples: int, chunk_len: int, hidden: int):
         self.L = int(chunk_len)
@@ -334,6 +334,10 @@ class Collector:
         self.h.zero_()
         self.student_drives[:] = self.rng.random(self.N) >= beta
 
+    def _xg(self) -> np.ndarray:
+        """[N] every env's distance along its wall normal now (m, < 0 in front)."""
+        return np.concatenate([g.env.xg for g in self.groups])
+
     def _cat(self, key: str) -> np.ndarray:
         return self.obs[0][key] if len(self.obs) == 1 else np.concatenate([o[key] for o in self.obs])
 
@@ -371,7 +375,7 @@ class Collector:
                                   for g, o in zip(self.groups, self.obs)])
             t_teacher += time.perf_counter() - tt
             t_student += tt - ts
-            w = None if self.label_weight is None else self.label_weight(np.concatenate([g.env.xg for g in self.groups]))
+            w = None if self.label_weight is None else self.label_weight(self._xg())
             buffer.write(slots[k], j, image, proprio, a_t, self.start, w)
             se = ((a_s - a_t) ** 2).mean(axis=1)
             se_all += float(se.sum())
@@ -406,6 +410,11 @@ class Collector:
 
 
 # --- training ---------------------------------------------------------------------------------
+def batch_loss(student: PixelPolicy, b: dict) -> torch.Tensor:
+    """:func:`chunk_loss` of a batch from :meth:`ChunkBuffer.get` (its label weights included)."""
+    return chunk_loss(student, b["image"], b["proprio"], b["label"], b["start"], b["valid"], b["h0"], b["weight"])
+
+
 def train_on_buffer(student: PixelPolicy, opt: torch.optim.Optimizer, buffer: ChunkBuffer, epochs: int,
                     batch: int, rng: np.random.Generator, max_grad_norm: float = 1.0) -> dict:
     """``epochs`` passes over the buffer's chunks in random batches of ``batch`` chunks."""
@@ -418,7 +427,7 @@ def train_on_buffer(student: PixelPolicy, opt: torch.optim.Optimizer, buffer: Ch
         losses = []
         for i in range(0, len(perm), batch):
             b = buffer.get(perm[i:i + batch])
-            loss = chunk_loss(student, b["image"], b["proprio"], b["label"], b["start"], b["valid"], b["h0"], b["weight"])
+            loss = batch_loss(student, b)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(student.parameters(), max_grad_norm)
@@ -440,7 +449,7 @@ def buffer_loss(student: PixelPolicy, buffer: ChunkBuffer, batch: int = 16) -> f
     for i in range(0, len(held), batch):
         b = buffer.get(held[i:i + batch])
         v = int(b["valid"].sum())
-        tot += chunk_loss(student, b["image"], b["proprio"], b["label"], b["start"], b["valid"], b["h0"], b["weight"]).item() * v
+        tot += batch_loss(student, b).item() * v
         n += v
     return tot / max(n, 1)
 
@@ -532,7 +541,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     teachers = _teacher_info(groups)
 
     rng = np.random.default_rng([args.seed, start_iter])
-    collector = Collector(groups, args.hidden, rng, label_weight=args.label_weight if args.near_gap_weight > 0 else None)
+    collector = Collector(groups, args.hidden, rng,
+                          label_weight=args.label_weight if args.near_gap_weight > 0 else None)
     collector.reset(args.seed + 1000 * start_iter, args.beta(start_iter))
 
     csv_path = out / "progress.csv"
