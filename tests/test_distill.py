@@ -142,6 +142,25 @@ def test_near_gap_labels_weigh_more(teacher):
     assert np.all(buf.get(st["slots"])["weight"].numpy() >= 1.0)
 
 
+def test_buffer_loss_is_the_label_weighted_mean():
+    """Two chunks, the second weighing 3x: buffer_loss is the weighted mean of their losses."""
+    from training.student import chunk_loss
+
+    torch.manual_seed(0)
+    student = make_student(DistillArgs(**SMALL))
+    rng = np.random.default_rng(3)
+    buf = ChunkBuffer(8, 4, 16)
+    slots = buf.add(*_chunks(rng, 2, 4))
+    buf.weight[slots[1]] = 3.0
+    with torch.no_grad():
+        per = [chunk_loss(student, **{k: v for k, v in zip(("image", "proprio", "label", "starts", "valid", "h0"),
+                                                           (b["image"], b["proprio"], b["label"], b["start"],
+                                                            b["valid"], b["h0"]))}).item()
+               for b in (buf.get(slots[:1]), buf.get(slots[1:]))]
+    assert per[0] != pytest.approx(per[1])  # otherwise any weighting would pass
+    assert buffer_loss(student, buf) == pytest.approx((per[0] + 3.0 * per[1]) / 4.0, rel=1e-5)
+
+
 def test_noisy_student_clean_teacher(teacher):
     """With sensor noise the student's proprioception is noisy; the teacher labels from the
     clean readings (a privileged teacher)."""

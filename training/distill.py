@@ -442,16 +442,17 @@ def train_on_buffer(student: PixelPolicy, opt: torch.optim.Optimizer, buffer: Ch
 
 @torch.no_grad()
 def buffer_loss(student: PixelPolicy, buffer: ChunkBuffer, batch: int = 16) -> float:
-    """Label loss over the whole buffer (sample-weighted), without training."""
+    """Label loss over the whole buffer, without training: the mean over every valid sample,
+    with the samples' label weights (the loss training minimises)."""
     student.eval()
     held = buffer.held()
-    tot, n = 0.0, 0
+    tot, n = 0.0, 0.0
     for i in range(0, len(held), batch):
         b = buffer.get(held[i:i + batch])
-        v = int(b["valid"].sum())
-        tot += batch_loss(student, b).item() * v
-        n += v
-    return tot / max(n, 1)
+        w = float((b["valid"] * b["weight"]).sum())  # batch_loss is the weighted mean over this
+        tot += batch_loss(student, b).item() * w
+        n += w
+    return tot / max(n, 1e-9)
 
 
 # --- checkpoints ------------------------------------------------------------------------------
@@ -541,8 +542,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     teachers = _teacher_info(groups)
 
     rng = np.random.default_rng([args.seed, start_iter])
-    collector = Collector(groups, args.hidden, rng,
-                          label_weight=args.label_weight if args.near_gap_weight > 0 else None)
+    collector = Collector(groups, args.hidden, rng, label_weight=args.label_weight)
     collector.reset(args.seed + 1000 * start_iter, args.beta(start_iter))
 
     csv_path = out / "progress.csv"
