@@ -85,6 +85,22 @@ def test_teacher_fine_tunes_from_another_run_with_noise(workdir, capsys):
                     "--init-from", str(workdir / "run"), "--reset-std", "--init-log-std", "-1.0", "--json")
     ls = torch.load(ft3 / "checkpoint.pt", weights_only=False)["actor"]["log_std"]
     assert rc == 0 and torch.allclose(ls, torch.full_like(ls, -1.0), atol=1e-4)
+    ft4 = workdir / "ft4"  # a wider actor and critic grown from the source
+    rc, o, _ = _run(capsys, "teacher", "--gaps", "simple", "--num-envs", "64", "--num-steps", "8", "--minibatches",
+                    "2", "--epochs", "1", "--out", str(ft4), "--steps", str(64 * 8), "--init-from",
+                    str(workdir / "run"), "--hidden", "160", "128", "--critic-hidden", "128", "144", "--json")
+    assert rc == 0
+    ck4 = torch.load(ft4 / "checkpoint.pt", weights_only=False)
+    assert ck4["actor"]["head.0.weight"].shape[0] == 160 and list(ck4["args"]["hidden"]) == [160, 128]
+    log4 = (ft4 / "train.log").read_text()
+    assert "actor grown" in log4 and "critic grown" in log4
+    from training.ppo import PPOArgs, train
+
+    with pytest.raises(ValueError, match="point encoder"):
+        train(PPOArgs(gaps="simple", num_envs=8, num_steps=4, steps=32, out=str(workdir / "ft5"),
+                      init_from=str(workdir / "run"), point_widths=(8, 16)), log=lambda *a, **k: None)
+    rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "ft2"), "--steps", "1", "--hidden", "0")
+    assert rc == 2 and "--hidden" in err
     rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "ft2"), "--steps", "1",
                       "--init-from", str(workdir / "missing"))
     assert rc == 2 and "no such run" in err

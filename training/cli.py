@@ -44,8 +44,10 @@ def cmd_pixel_rl(args) -> int:
     if args.init_from:
         print("error: --init-from is for the point teacher; pixel-rl resumes from OUT/checkpoint.pt", file=sys.stderr)
         return 2
-    if args.tilt_priority or args.min_log_std is not None or args.eval_every != PixelPPOArgs.eval_every:
-        print("error: --tilt-priority, --min-log-std and --eval-every are for the point teacher", file=sys.stderr)
+    if (args.tilt_priority or args.min_log_std is not None or args.eval_every != PixelPPOArgs.eval_every
+            or tuple(args.hidden) != PixelPPOArgs.hidden):
+        print("error: --tilt-priority, --min-log-std, --eval-every and --hidden are for the point teacher",
+              file=sys.stderr)
         return 2
     return _run_ppo(args, PixelPPOArgs, train_pixel_rl)
 
@@ -70,6 +72,12 @@ def _run_ppo(args, args_cls, train) -> int:
     if len(args.init_log_std) not in (1, 4):
         print(f"error: --init-log-std takes 1 or 4 values, got {len(args.init_log_std)}", file=sys.stderr)
         return 2
+    for name in ("hidden", "critic_hidden"):
+        if name in kw:
+            if not kw[name] or min(kw[name]) < 1:
+                print(f"error: --{name.replace('_', '-')} takes positive widths, got {kw[name]}", file=sys.stderr)
+                return 2
+            kw[name] = tuple(kw[name])
     kw["init_log_std"] = args.init_log_std[0] if len(args.init_log_std) == 1 else tuple(args.init_log_std)
     pargs = args_cls(**kw)
     if args.ir:
@@ -274,6 +282,11 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
                         "latency_steps=1,2")
     p.add_argument("--init-from", dest="init_from", default=None, metavar="RUN",
                    help="start from RUN/checkpoint.pt's weights (fresh optimizer and step count): fine-tuning")
+    p.add_argument("--hidden", type=int, nargs="+", default=list(d.hidden), metavar="N",
+                   help=f"actor MLP hidden widths (default {' '.join(map(str, d.hidden))}); with --init-from, wider "
+                        f"layers than the source's grow it with the function kept (new units' outputs start at 0)")
+    p.add_argument("--critic-hidden", dest="critic_hidden", type=int, nargs="+", default=list(d.critic_hidden),
+                   metavar="N", help=f"critic MLP hidden widths (default {' '.join(map(str, d.critic_hidden))})")
     p.add_argument("--reset-std", dest="reset_std", action="store_true",
                    help="with --init-from: set the exploration std back to --init-log-std")
     p.add_argument("--min-log-std", dest="min_log_std", type=float, default=d.min_log_std,

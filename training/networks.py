@@ -118,6 +118,38 @@ class PointPolicy(nn.Module):
         self.proprio_norm.update(proprio)
 
 
+def grow_state_dict(src: dict[str, torch.Tensor], dst: nn.Module) -> tuple[dict[str, torch.Tensor], list[str]]:
+    """Embed a smaller network's weights into ``dst``'s wider ones, preserving the function.
+
+    For MLP chains whose new units are appended after the old ones (wider hidden layers):
+    a weight's old block is copied, its new rows (the new units' inputs) keep ``dst``'s fresh
+    initialisation and its new columns (the new units' outputs) are zero, so the new units
+    contribute nothing until training moves those weights; new bias entries keep their fresh
+    values. Tensors of equal shape are copied. Returns the state dict for ``dst`` and the
+    names of the grown tensors. Raises ``ValueError`` where a tensor would shrink or change rank."""
+    out, grown = {}, []
+    own = dst.state_dict()
+    missing = sorted(set(own) ^ set(src))
+    if missing:
+        raise ValueError(f"the networks differ in structure, not only in width: {missing}")
+    for k, new in own.items():
+        old = src[k]
+        if old.shape == new.shape:
+            out[k] = old.clone()
+            continue
+        if old.dim() != new.dim() or any(a > b for a, b in zip(old.shape, new.shape)):
+            raise ValueError(f"cannot grow {k} from {tuple(old.shape)} to {tuple(new.shape)}")
+        t = new.clone()
+        if t.dim() == 2:
+            t[:, old.shape[1]:] = 0.0
+            t[: old.shape[0], : old.shape[1]] = old
+        else:
+            t[tuple(slice(0, n) for n in old.shape)] = old
+        out[k] = t
+        grown.append(f"{k} {tuple(old.shape)} -> {tuple(new.shape)}")
+    return out, grown
+
+
 class ValueNet(nn.Module):
     """Critic on privileged state (asymmetric actor-critic) plus the geometry one-hot."""
 

@@ -30,7 +30,7 @@ from sim_bridge.env import COLLISION, N_TILT_BINS, SUCCESS, TIMEOUT, EnvConfig, 
 from sim_bridge.rewards import RewardConfig
 
 from .evaluate import evaluate
-from .networks import DeterministicPointPolicy, PointPolicy, ValueNet, squashed_gaussian_logp
+from .networks import DeterministicPointPolicy, PointPolicy, ValueNet, grow_state_dict, squashed_gaussian_logp
 from .runlog import checkpoint_file
 
 
@@ -310,8 +310,15 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         if not src.exists():
             raise FileNotFoundError(f"--init-from: no checkpoint at {src}")
         ck = torch.load(src, weights_only=False)
-        actor.load_state_dict(ck["actor"])
-        critic.load_state_dict(ck["critic"])
+        src_widths = tuple(ck.get("args", {}).get("point_widths", args.point_widths))
+        if src_widths != tuple(args.point_widths):
+            raise ValueError(f"--init-from: the source's point encoder is {src_widths}, this run's "
+                             f"{tuple(args.point_widths)}; only the MLP layers (--hidden, --critic-hidden) can grow")
+        for name, net, key in (("actor", actor, "actor"), ("critic", critic, "critic")):
+            sd, grown = grow_state_dict(ck[key], net)  # a wider --hidden grows the source, function kept
+            net.load_state_dict(sd)
+            if grown:
+                log(f"{name} grown from {src}: " + "; ".join(grown))
         if args.reset_std:
             with torch.no_grad():
                 actor.log_std.copy_(torch.full_like(actor.log_std, 1.0) * torch.as_tensor(args.init_log_std))
