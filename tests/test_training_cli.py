@@ -87,9 +87,13 @@ def test_teacher_fine_tunes_from_another_run_with_noise(workdir, capsys):
     assert rc == 0 and torch.allclose(ls, torch.full_like(ls, -1.0), atol=1e-4)
     ft4 = workdir / "ft4"  # a wider actor and critic grown from the source
     rc, o, _ = _run(capsys, "teacher", "--gaps", "simple", "--num-envs", "64", "--num-steps", "8", "--minibatches",
-                    "2", "--epochs", "1", "--out", str(ft4), "--steps", str(64 * 8), "--init-from",
-                    str(workdir / "run"), "--hidden", "160", "128", "--critic-hidden", "128", "144", "--json")
+                    "2", "--epochs", "1", "--out", str(ft4), "--steps", str(2 * 64 * 8), "--init-from",
+                    str(workdir / "run"), "--hidden", "160", "128", "--critic-hidden", "128", "144",
+                    "--lr", "1e-3", "--lr-warmup", "2", "--json")
     assert rc == 0
+    with open(ft4 / "progress.csv") as f:  # warm-up x the linear decay: 1e-3 * 1.0 * 1/2, then 1e-3 * 0.55 * 2/2
+        lrs = [float(r["lr"]) for r in csv.DictReader(f)]
+    assert lrs == pytest.approx([5e-4, 5.5e-4])
     ck4 = torch.load(ft4 / "checkpoint.pt", weights_only=False)
     assert ck4["actor"]["head.0.weight"].shape[0] == 160 and list(ck4["args"]["hidden"]) == [160, 128]
     log4 = (ft4 / "train.log").read_text()
@@ -101,6 +105,8 @@ def test_teacher_fine_tunes_from_another_run_with_noise(workdir, capsys):
                       init_from=str(workdir / "run"), point_widths=(8, 16)), log=lambda *a, **k: None)
     rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "ft2"), "--steps", "1", "--hidden", "0")
     assert rc == 2 and "--hidden" in err
+    rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "ft2"), "--steps", "1", "--lr-warmup", "-1")
+    assert rc == 2 and "--lr-warmup" in err
     rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "ft2"), "--steps", "1",
                       "--init-from", str(workdir / "missing"))
     assert rc == 2 and "no such run" in err

@@ -45,8 +45,8 @@ def cmd_pixel_rl(args) -> int:
         print("error: --init-from is for the point teacher; pixel-rl resumes from OUT/checkpoint.pt", file=sys.stderr)
         return 2
     if (args.tilt_priority or args.min_log_std is not None or args.eval_every != PixelPPOArgs.eval_every
-            or tuple(args.hidden) != PixelPPOArgs.hidden):
-        print("error: --tilt-priority, --min-log-std, --eval-every and --hidden are for the point teacher",
+            or tuple(args.hidden) != PixelPPOArgs.hidden or args.lr_warmup_iters):
+        print("error: --tilt-priority, --min-log-std, --eval-every, --hidden and --lr-warmup are for the point teacher",
               file=sys.stderr)
         return 2
     return _run_ppo(args, PixelPPOArgs, train_pixel_rl)
@@ -71,6 +71,9 @@ def _run_ppo(args, args_cls, train) -> int:
         return 2
     if len(args.init_log_std) not in (1, 4):
         print(f"error: --init-log-std takes 1 or 4 values, got {len(args.init_log_std)}", file=sys.stderr)
+        return 2
+    if args.lr_warmup_iters < 0:
+        print(f"error: --lr-warmup must be >= 0, got {args.lr_warmup_iters}", file=sys.stderr)
         return 2
     for name in ("hidden", "critic_hidden"):
         if name in kw:
@@ -287,6 +290,9 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
                         f"layers than the source's grow it with the function kept (new units' outputs start at 0)")
     p.add_argument("--critic-hidden", dest="critic_hidden", type=int, nargs="+", default=list(d.critic_hidden),
                    metavar="N", help=f"critic MLP hidden widths (default {' '.join(map(str, d.critic_hidden))})")
+    p.add_argument("--lr-warmup", dest="lr_warmup_iters", type=int, default=d.lr_warmup_iters, metavar="ITERS",
+                   help="ramp the learning rate up over the first ITERS iterations (default 0; use ~30 with "
+                        "--init-from: a fresh optimizer's first steps otherwise knock a converged policy back)")
     p.add_argument("--reset-std", dest="reset_std", action="store_true",
                    help="with --init-from: set the exploration std back to --init-log-std")
     p.add_argument("--min-log-std", dest="min_log_std", type=float, default=d.min_log_std,

@@ -73,6 +73,10 @@ class PPOArgs:
     """overrides of RewardConfig fields, e.g. {"w_traverse": 50.0}"""
     noise: dict = field(default_factory=dict)
     """sensor noise during training (sim_bridge.env.NoiseConfig fields), e.g. {"accel_m_s2": 0.2}"""
+    lr_warmup_iters: int = 0
+    """ramp the learning rate up linearly over the first N iterations: a fresh Adam's first steps
+    move every weight by ~lr whatever its gradient, which on a fine-tune (--init-from) from a
+    policy with a small std costs ~10 points of success before it recovers"""
     init_from: str | None = None
     """start from this run's (or checkpoint file's) actor and critic weights, with a fresh optimizer
     and step count: fine-tuning on another gap set, reward or noise"""
@@ -360,6 +364,8 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         t_iter = time.perf_counter()
         frac = 1.0 - it / args.iterations
         lr = args.lr * (0.1 + 0.9 * frac)
+        if it < args.lr_warmup_iters:
+            lr *= (it + 1) / args.lr_warmup_iters
         for g in opt.param_groups:
             g["lr"] = lr
         ep_out, ep_ret, ep_nret, ep_len, ep_bank, ep_scale, ep_tilt = [], [], [], [], [], [], []
