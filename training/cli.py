@@ -141,6 +141,27 @@ def cmd_trajopt(args) -> int:
     return 0
 
 
+def cmd_average(args) -> int:
+    from .averaging import average_to_file, snapshot_files
+
+    files = []
+    for src in args.sources:
+        if os.path.isdir(src):
+            found = snapshot_files(src, args.first, args.last)
+            if not found:
+                print(f"error: {src}: no snapshots/iter_NN.pt with {args.first} <= NN <= {args.last}", file=sys.stderr)
+                return 2
+            files += found
+        else:
+            files.append(src)
+    out = average_to_file(files, args.out)
+    if args.json:
+        print(json.dumps({"out": str(out), "averaged_from": [str(f) for f in files]}))
+    else:
+        print(f"averaged {len(files)} checkpoints -> {out}")
+    return 0
+
+
 def cmd_export(args) -> int:
     from .export import export_run, run_kind
 
@@ -366,6 +387,20 @@ def build_parser() -> argparse.ArgumentParser:
     from .distill import add_parser as add_distill
 
     add_distill(sub)
+
+    p = sub.add_parser("average", help="average the weights of a run's snapshots into one checkpoint",
+                       description="Stochastic weight averaging after the run: the element-wise mean of the "
+                                   "network weights (and observation statistics) of SOURCES -- checkpoint files, or "
+                                   "run directories standing for their snapshots/iter_NN.pt -- written as one "
+                                   "checkpoint that `export` and `--init-from` accept. The snapshots of one run (or of "
+                                   "runs forked from one checkpoint) fly better averaged than alone "
+                                   "(docs/teacher-experiments.md, session 6).")
+    p.add_argument("sources", nargs="+", metavar="SOURCE", help="checkpoint files or run directories")
+    p.add_argument("--first", type=int, default=0, help="run directories: the first iteration to take (default 0)")
+    p.add_argument("--last", type=int, default=None, help="run directories: the last iteration to take (default all)")
+    p.add_argument("--out", required=True, help="the averaged checkpoint (.pt)")
+    p.add_argument("--json", action="store_true", help="print one JSON object: out, averaged_from")
+    p.set_defaults(func=cmd_average)
 
     p = sub.add_parser("export", help="export a run to ONNX",
                        description="Export RUN/checkpoint.pt to ONNX: normalisation and action mapping inside the "

@@ -495,7 +495,8 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
             "iterations": int(ck["iteration"]), "env_steps": int(ck["env_steps"]),
             "samples_trained": int(ck["samples_trained"]), "wall_s": round(float(ck["wall_s"]), 1),
             "seed": a["seed"], "noise": a.get("noise", {}), "run": str(run_dir),
-            "args": json.loads(json.dumps(a, default=str))}
+            "args": json.loads(json.dumps(a, default=str)),
+            **({"averaged_from": ck["averaged_from"]} if ck.get("averaged_from") else {})}
 
 
 def _teacher_info(groups: list[Group]) -> list[dict]:

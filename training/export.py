@@ -140,4 +140,6 @@ def export_run(run_dir: str | Path, out: str | Path) -> Path:
                 "env_steps": int(ck["global_step"]), "wall_s": round(float(ck["wall_s"]), 1),
                 "seed": args["seed"], "awareness_reward": args["awareness"], "run": str(run_dir),
                 "args": json.loads(json.dumps(args, default=str))}
+    if ck.get("averaged_from"):  # `gaprt-train average`: the mean of these snapshots' weights
+        training["averaged_from"] = ck["averaged_from"]
     return export_point_policy(actor, out, training)

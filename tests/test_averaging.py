@@ -1,0 +1,75 @@
+"""`gaprt-train average`: the mean of snapshot weights as one exportable checkpoint."""
+import json
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from training.averaging import average_checkpoints  # noqa: E402
+from training.cli import main  # noqa: E402
+from training.networks import PointPolicy  # noqa: E402
+from training.ppo import PPOArgs  # noqa: E402
+
+
+def _teacher_snapshot(path, seed, hidden=(32, 32), step=1000):
+    torch.manual_seed(seed)
+    actor = PointPolicy((8, 16), hidden, -2.0)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.normal_(0.0, 0.2)
+        actor.proprio_norm.mean.normal_()
+    args = asdict(PPOArgs(point_widths=(8, 16), hidden=hidden, init_log_std=-2.0))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"actor": actor.state_dict(), "critic": {"w": torch.full((2, 2), float(seed))}, "opt": {"x": 1},
+                "args": args, "iteration": seed, "global_step": step * seed, "wall_s": 1.0}, path)
+    return actor
+
+
+def test_average_is_the_elementwise_mean_and_exports(tmp_path, capsys):
+    run = tmp_path / "run"
+    a = _teacher_snapshot(run / "snapshots" / "iter_0010.pt", 1)
+    b = _teacher_snapshot(run / "snapshots" / "iter_0020.pt", 2)
+    _teacher_snapshot(run / "snapshots" / "iter_0030.pt", 3)
+    ck = average_checkpoints([run / "snapshots" / "iter_0010.pt", run / "snapshots" / "iter_0020.pt"])
+    w = "head.0.weight"
+    torch.testing.assert_close(ck["actor"][w], (a.state_dict()[w] + b.state_dict()[w]) / 2)
+    torch.testing.assert_close(ck["critic"]["w"], torch.full((2, 2), 1.5))
+    assert "opt" not in ck and ck["global_step"] == 2000  # the rest comes from the last file
+
+    out = tmp_path / "avg.pt"
+    assert main(["average", str(run), "--first", "15", "--out", str(out), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert [p.rsplit("/", 1)[1] for p in res["averaged_from"]] == ["iter_0020.pt", "iter_0030.pt"]
+    onnx_path = tmp_path / "avg.onnx"
+    assert main(["export", str(out), "--out", str(onnx_path)]) == 0
+    import onnx
+
+    meta = json.loads({p.key: p.value for p in onnx.load(str(onnx_path)).metadata_props}["gaprt"])
+    assert meta["training"]["averaged_from"] == res["averaged_from"]
+    # the exported network is the averaged one
+    import onnxruntime as ort
+
+    avg = PointPolicy((8, 16), (32, 32), -2.0)
+    avg.load_state_dict(torch.load(out, weights_only=False)["actor"])
+    pts = np.random.default_rng(0).normal(size=(3, 32, 3)).astype(np.float32)
+    pro = np.random.default_rng(1).normal(size=(3, 12)).astype(np.float32)
+    got = ort.InferenceSession(str(onnx_path)).run(["action"], {"gap_points": pts, "proprio": pro})[0]
+    want = torch.tanh(avg(torch.from_numpy(pts), torch.from_numpy(pro))).detach().numpy()
+    np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_average_refuses_what_does_not_match(tmp_path, capsys):
+    _teacher_snapshot(tmp_path / "a.pt", 1)
+    _teacher_snapshot(tmp_path / "b.pt", 2, hidden=(64, 32))
+    with pytest.raises(ValueError, match="architecture"):
+        average_checkpoints([tmp_path / "a.pt", tmp_path / "b.pt"])
+    torch.save({"student": {}, "args": {}}, tmp_path / "s.pt")
+    with pytest.raises(ValueError, match="same kind"):
+        average_checkpoints([tmp_path / "a.pt", tmp_path / "s.pt"])
+    assert main(["average", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "o.pt")]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    (tmp_path / "empty_run").mkdir()
+    assert main(["average", str(tmp_path / "empty_run"), "--out", str(tmp_path / "o.pt")]) == 2
+    assert "no snapshots" in capsys.readouterr().err

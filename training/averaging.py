@@ -1,0 +1,73 @@
+"""Weight averaging of a run's snapshots (stochastic weight averaging, done after the run).
+
+A PPO teacher's deterministic policy moves by a few points of success from one evaluation to
+the next around its plateau (session 5: 54.5-58.0% on the same 1000 seed-2 'hard' episodes for
+five snapshots of one run), and a DAgger student by more. The snapshots of one run, or of runs
+forked from one checkpoint, lie in one basin: the mean of their weights is itself a policy and
+flies better than the snapshots it averages (docs/teacher-experiments.md, session 6).
+
+:func:`average_checkpoints` takes the element-wise mean of every floating-point tensor of the
+networks (``actor``/``critic`` of a teacher, ``student`` of a distillation), observation
+statistics included, and keeps the rest (arguments, step counts) from the last file; the
+optimizer state is dropped (a mean of Adam moments is no optimizer state). The result is a
+checkpoint that ``gaprt-train export`` and ``--init-from`` accept, with ``averaged_from``
+naming its sources.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+NETWORK_KEYS = ("actor", "critic", "student")
+
+
+def snapshot_files(run_dir: str | Path, first: int = 0, last: int | None = None) -> list[Path]:
+    """``RUN/snapshots/iter_NN.pt`` with ``first <= NN <= last``, in iteration order."""
+    files = sorted(Path(run_dir).glob("snapshots/iter_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
+    return [p for p in files if int(p.stem.split("_")[1]) >= first and (last is None or int(p.stem.split("_")[1]) <= last)]
+
+
+def average_checkpoints(paths: list[str | Path]) -> dict:
+    """The checkpoint whose network weights are the mean of ``paths``' (same architecture).
+
+    Raises ``ValueError`` for fewer than one file, checkpoints of different kinds or networks
+    whose tensors differ in name or shape."""
+    paths = [Path(p) for p in paths]
+    if not paths:
+        raise ValueError("nothing to average: no checkpoint files given")
+    cks = []
+    for p in paths:
+        if not p.is_file():
+            raise FileNotFoundError(f"no checkpoint at {p}")
+        cks.append(torch.load(p, weights_only=False))
+    nets = [k for k in NETWORK_KEYS if k in cks[0]]
+    if not nets:
+        raise ValueError(f"{paths[0]} holds none of the networks {NETWORK_KEYS}")
+    for p, ck in zip(paths[1:], cks[1:]):
+        if [k for k in NETWORK_KEYS if k in ck] != nets:
+            raise ValueError(f"{p} is not the same kind of checkpoint as {paths[0]}")
+        for net in nets:
+            a, b = cks[0][net], ck[net]
+            if a.keys() != b.keys() or any(a[k].shape != b[k].shape for k in a):
+                raise ValueError(f"{p}: its {net} differs in architecture from {paths[0]}'s")
+    out = {k: v for k, v in cks[-1].items() if k != "opt"}
+    for net in nets:
+        avg = {}
+        for k, v in cks[-1][net].items():
+            if torch.is_floating_point(v):
+                avg[k] = (sum(ck[net][k].double() for ck in cks) / len(cks)).to(v.dtype)
+            else:
+                avg[k] = v.clone()
+        out[net] = avg
+    out["averaged_from"] = [str(p) for p in paths]
+    return out
+
+
+def average_to_file(paths: list[str | Path], out: str | Path) -> Path:
+    """Average ``paths`` and save the checkpoint to ``out`` (its folders made)."""
+    ck = average_checkpoints(paths)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(ck, out)
+    return out
