@@ -48,6 +48,8 @@ def test_average_is_the_elementwise_mean_and_exports(tmp_path, capsys):
 
     meta = json.loads({p.key: p.value for p in onnx.load(str(onnx_path)).metadata_props}["gaprt"])
     assert meta["training"]["averaged_from"] == res["averaged_from"]
+    assert main(["card", str(onnx_path)]) == 0
+    assert "the mean of 2 checkpoints" in (tmp_path / "avg.md").read_text()
     # the exported network is the averaged one
     import onnxruntime as ort
 

@@ -44,6 +44,9 @@ def write_card(model: str, evals: dict[str, str], commands: list[str], notes: st
             elif k == "env_steps":
                 v = f"{v:,}"
             lines.append(f"| {k.replace('_', ' ')} | {v} |")
+    if tr.get("averaged_from"):  # `gaprt-train average`
+        src = tr["averaged_from"]
+        lines.append(f"| weights | the mean of {len(src)} checkpoints: {', '.join(src)} |")
     if evals:
         lines += ["", "## Scores (deterministic policy, seeded episodes of the built-in simulator)", "",
                   "| gap set | episodes | seed | success | collision | timeout | normalized return |",
