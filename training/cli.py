@@ -312,8 +312,9 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
     p.add_argument("--critic-hidden", dest="critic_hidden", type=int, nargs="+", default=list(d.critic_hidden),
                    metavar="N", help=f"critic MLP hidden widths (default {' '.join(map(str, d.critic_hidden))})")
     p.add_argument("--lr-warmup", dest="lr_warmup_iters", type=int, default=d.lr_warmup_iters, metavar="ITERS",
-                   help="ramp the learning rate up over the first ITERS iterations (default 0; use ~30 with "
-                        "--init-from: a fresh optimizer's first steps otherwise knock a converged policy back)")
+                   help="ramp the learning rate up over the first ITERS iterations (default 0). With --init-from it "
+                        "keeps the training success from dipping while the fresh optimizer settles; measured in "
+                        "docs/teacher-experiments.md (session 6), it did not give a better evaluated policy")
     p.add_argument("--reset-std", dest="reset_std", action="store_true",
                    help="with --init-from: set the exploration std back to --init-log-std")
     p.add_argument("--min-log-std", dest="min_log_std", type=float, default=d.min_log_std,

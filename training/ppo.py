@@ -75,8 +75,9 @@ class PPOArgs:
     """sensor noise during training (sim_bridge.env.NoiseConfig fields), e.g. {"accel_m_s2": 0.2}"""
     lr_warmup_iters: int = 0
     """ramp the learning rate up linearly over the first N iterations: a fresh Adam's first steps
-    move every weight by ~lr whatever its gradient, which on a fine-tune (--init-from) from a
-    policy with a small std costs ~10 points of success before it recovers"""
+    move every weight by ~lr whatever its gradient; on a fine-tune (--init-from) of a policy with
+    a small std the training success dips by ~20 points and recovers over ~10M steps. The ramp
+    avoids the dip (the evaluated policy was not better for it, session 6)"""
     init_from: str | None = None
     """start from this run's (or checkpoint file's) actor and critic weights, with a fresh optimizer
     and step count: fine-tuning on another gap set, reward or noise"""
