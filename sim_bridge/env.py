@@ -204,6 +204,7 @@ class GapVecEnv:
         self.ep_task = z()
         self.region = z(dt=np.int64)
         self.collided = z(dt=bool)
+        self.n_visible = z(dt=np.int64)  # gap points inside the camera's FOV after the last step
         self.from_bank = z(dt=bool)
         self.ep_terms = z(len(TERMS))
         self.latency = z(dt=np.int64)
@@ -358,6 +359,7 @@ class GapVecEnv:
         self.dist = np.linalg.norm(d, axis=1)
         self.shape_dist = self._shaping_distance(self.xg, self.dist)
         pts_b, v_body, n_vis = self._body_quantities()
+        self.n_visible = n_vis
         nu_x = self.R_wb[:, :, 0]
         nu_g = -d / np.maximum(self.dist, 1e-9)[:, None]
         speed = np.linalg.norm(self.v, axis=1)

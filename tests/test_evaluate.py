@@ -49,3 +49,29 @@ def test_report_tables_the_approach_pose(tmp_path):
     row = next(line for line in md.splitlines() if line.startswith("| topid | simple |") and "°" in line)
     first = res["per_tilt_deg"]["0-15"]["approach"]["success"]["align_deg"]
     assert f"{first:.0f}° / " in row
+
+
+class _Spin:
+    """Hover thrust, yawing at 3 rad/s: the gap leaves the camera's view for most of each turn."""
+
+    pixels = False
+
+    def reset(self, n, mask=None):
+        pass
+
+    def __call__(self, obs, env):
+        from gaprt.contract import HOVER_ACTION
+
+        a = np.tile(HOVER_ACTION, (env.num_envs, 1))
+        a[:, 3] = 0.6
+        return a
+
+
+def test_view_of_the_gap_over_the_approach():
+    hover = evaluate(make_baseline("hover", "simple"), "simple", episodes=8, seed=0, batch=8)
+    spin = evaluate(_Spin(), "simple", episodes=8, seed=0, batch=8)
+    assert hover["visible_fraction"] > 0.9 and hover["heading_deg"] < 45.0  # starts facing the gap, stays so
+    assert spin["visible_fraction"] < 0.7 and spin["heading_deg"] > 60.0
+    for res in (hover, spin):
+        for g in res["per_geometry"].values():
+            assert 0.0 <= g["visible_fraction"] <= 1.0 and 0.0 <= g["heading_deg"] <= 180.0

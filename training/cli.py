@@ -220,6 +220,8 @@ def cmd_evaluate(args) -> int:
                               for k in ("success", "failure"))
             print(f"  {b + ' deg':>14}: success {r['success_rate']:.3f}  collision {r['collision_rate']:.3f}  "
                   f"n={r['episodes']}  approach {pose}")
+        print(f"  on the way in (until 25 cm from the wall): {100 * res['visible_fraction']:.1f}% of the gap points "
+              f"in the camera's view, body x {res['heading_deg']:.1f} deg off the line to the gap (means)")
     return 0
 
 

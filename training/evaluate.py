@@ -10,6 +10,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from gaprt.contract import N_GAP_POINTS
 from sim_bridge.env import COLLISION, OUT_OF_BOX, SUCCESS, TIMEOUT, EnvConfig, GapVecEnv
 from sim_bridge.gapset import GapSet, load_gapset
 from sim_bridge.tasks import TaskBatch, TaskDistribution
@@ -63,6 +64,9 @@ def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int
     length = np.zeros(episodes, dtype=np.int64)
     tilt = np.zeros(episodes)
     approach = {k: np.full(episodes, np.nan) for k in APPROACH_KEYS}
+    # over the approach (the steps before the centre comes APPROACH_XG_M from the wall's centre plane):
+    # the fraction of the gap points in view and the angle between body x and the line to the gap
+    vis_sum, head_sum, vis_n = np.zeros(episodes), np.zeros(episodes), np.zeros(episodes)
     done_count = 0
     for start in range(0, episodes, batch):
         sl = slice(start, min(start + batch, episodes))
@@ -76,6 +80,12 @@ def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int
         for _ in range(cfg.max_episode_steps):
             act = policy(obs, env)
             obs, _, term, trunc, info = env.step(act)
+            before = np.flatnonzero(~finished & (env.xg < -APPROACH_XG_M))  # in front of the wall, flying
+            to_gap = env.center[before] - env.p[before]
+            cos_h = np.einsum("ni,ni->n", env.R_wb[before, :, 0], to_gap) / np.maximum(np.linalg.norm(to_gap, axis=1), 1e-9)
+            vis_sum[sl][before] += env.n_visible[before] / N_GAP_POINTS
+            head_sum[sl][before] += np.degrees(np.arccos(np.clip(cos_h, -1.0, 1.0)))
+            vis_n[sl][before] += 1
             hit = np.flatnonzero(~reached & ~finished & (env.xg >= -APPROACH_XG_M))
             if len(hit):  # the pose at the wall's approach (the step's end; also a terminal one)
                 pose = env.pose_in_gap(hit)
@@ -95,7 +105,9 @@ def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int
                     progress(done_count, episodes)
             if finished.all():
                 break
-    return summarize(outcome, nret, length, tasks.gap_index, gapset.names, np.degrees(tilt), approach)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        view = {"visible_fraction": vis_sum / vis_n, "heading_deg": head_sum / vis_n}
+    return summarize(outcome, nret, length, tasks.gap_index, gapset.names, np.degrees(tilt), approach, view)
 
 
 TILT_BINS_DEG = (0, 15, 30, 45, 60, 75, 90)
@@ -119,14 +131,20 @@ def approach_summary(approach: dict, ok: np.ndarray) -> dict:
     return out
 
 
-def summarize(outcome, nret, length, gap_index, names, tilt_deg=None, approach=None) -> dict:
+def summarize(outcome, nret, length, gap_index, names, tilt_deg=None, approach=None, view=None) -> dict:
     """Rates overall, per geometry and (with ``tilt_deg``, the bank angle each gap needs,
     :meth:`GapVecEnv.gap_tilt_rad`) per 15-degree tilt bin; with ``approach`` (the pose at the
-    wall's approach per episode, NaN where never reached) its medians, succeeded against failed."""
+    wall's approach per episode, NaN where never reached) its medians, succeeded against failed;
+    with ``view`` (per episode, over the approach: ``visible_fraction``, the mean fraction of the
+    gap points inside the camera's FOV, and ``heading_deg``, the mean angle between body x and
+    the line to the gap's centre -- what the distillation-awareness reward pays for) their means."""
     def block(m):
         k = max(int(m.sum()), 1)
         extra = {} if approach is None else {"approach": approach_summary({a: v[m] for a, v in approach.items()},
                                                                            outcome[m] == SUCCESS)}
+        for key, per_ep in (view or {}).items():
+            v = per_ep[m][np.isfinite(per_ep[m])]
+            extra[key] = round(float(v.mean()), 4) if len(v) else float("nan")
         return {"episodes": int(m.sum()),
                 "success_rate": float((outcome[m] == SUCCESS).sum() / k),
                 "collision_rate": float((outcome[m] == COLLISION).sum() / k),
