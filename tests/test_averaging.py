@@ -36,6 +36,8 @@ def test_average_is_the_elementwise_mean_and_exports(tmp_path, capsys):
     w = "head.0.weight"
     torch.testing.assert_close(ck["actor"][w], (a.state_dict()[w] + b.state_dict()[w]) / 2)
     torch.testing.assert_close(ck["critic"]["w"], torch.full((2, 2), 1.5))
+    m = "proprio_norm.mean"  # the observation statistics are averaged too, not taken from one file
+    torch.testing.assert_close(ck["actor"][m], (a.state_dict()[m] + b.state_dict()[m]) / 2)
     assert "opt" not in ck and ck["global_step"] == 2000  # the rest comes from the last file
 
     out = tmp_path / "avg.pt"
@@ -72,6 +74,19 @@ def test_average_refuses_what_does_not_match(tmp_path, capsys):
         average_checkpoints([tmp_path / "a.pt", tmp_path / "s.pt"])
     assert main(["average", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "o.pt")]) == 2
     assert "no checkpoint" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="twice"):
+        average_checkpoints([tmp_path / "a.pt", tmp_path / "a.pt"])
+    assert main(["average", str(tmp_path / "a.pt"), "--out", str(tmp_path / "run" / "checkpoint.pt")]) == 2
+    assert "no optimizer state" in capsys.readouterr().err
+    assert main(["average", str(tmp_path), "--first", "5", "--last", "2", "--out", str(tmp_path / "o.pt")]) == 2
+    assert "--first" in capsys.readouterr().err
+    # an averaged checkpoint does not resume a run: it says so instead of failing on a missing key
+    from training.ppo import resume_checkpoint
+
+    (tmp_path / "res").mkdir()
+    torch.save(average_checkpoints([tmp_path / "a.pt"]), tmp_path / "res" / "checkpoint.pt")
+    with pytest.raises(ValueError, match="init-from"):
+        resume_checkpoint(tmp_path / "res" / "checkpoint.pt", None, None, None)
     (tmp_path / "empty_run").mkdir()
     assert main(["average", str(tmp_path / "empty_run"), "--out", str(tmp_path / "o.pt")]) == 2
     assert "no snapshots" in capsys.readouterr().err

@@ -39,3 +39,9 @@ def test_growing_refuses_to_shrink_or_change_structure():
         grow_state_dict(big.state_dict(), small)
     with pytest.raises(ValueError, match="structure"):
         grow_state_dict(small.state_dict(), PointPolicy((16, 32), (64, 64, 64)))
+
+
+def test_growing_refuses_a_changed_input():
+    # the critic's first layer takes the state and a geometry one-hot: more geometries is not a wider layer
+    with pytest.raises(ValueError, match="input changes"):
+        grow_state_dict(ValueNet(20, 5, (32, 32)).state_dict(), ValueNet(20, 6, (32, 32)))

@@ -10,8 +10,8 @@ flies better than the snapshots it averages (docs/teacher-experiments.md, sessio
 networks (``actor``/``critic`` of a teacher, ``student`` of a distillation), observation
 statistics included, and keeps the rest (arguments, step counts) from the last file; the
 optimizer state is dropped (a mean of Adam moments is no optimizer state). The result is a
-checkpoint that ``gaprt-train export`` and ``--init-from`` accept, with ``averaged_from``
-naming its sources.
+checkpoint that ``gaprt-train export`` (and, for a teacher, ``teacher --init-from``) accepts,
+with ``averaged_from`` naming its sources; it does not resume a run.
 """
 from __future__ import annotations
 
@@ -19,23 +19,28 @@ from pathlib import Path
 
 import torch
 
-NETWORK_KEYS = ("actor", "critic", "student")
+NETWORK_KEYS = ("actor", "critic", "student", "pixel_rl")
 
 
 def snapshot_files(run_dir: str | Path, first: int = 0, last: int | None = None) -> list[Path]:
-    """``RUN/snapshots/iter_NN.pt`` with ``first <= NN <= last``, in iteration order."""
-    files = sorted(Path(run_dir).glob("snapshots/iter_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
-    return [p for p in files if int(p.stem.split("_")[1]) >= first and (last is None or int(p.stem.split("_")[1]) <= last)]
+    """``RUN/snapshots/iter_NN.pt`` with ``first <= NN <= last`` (``last`` None: no bound), in
+    iteration order; files there not named by an iteration number are left out."""
+    numbered = [(int(p.stem[5:]), p) for p in Path(run_dir).glob("snapshots/iter_*.pt") if p.stem[5:].isdigit()]
+    return [p for n, p in sorted(numbered) if n >= first and (last is None or n <= last)]
 
 
 def average_checkpoints(paths: list[str | Path]) -> dict:
     """The checkpoint whose network weights are the mean of ``paths``' (same architecture).
 
-    Raises ``ValueError`` for fewer than one file, checkpoints of different kinds or networks
-    whose tensors differ in name or shape."""
+    Raises ``ValueError`` for no files, the same file twice, checkpoints of different kinds or
+    networks whose tensors differ in name or shape; ``FileNotFoundError`` for a missing file."""
     paths = [Path(p) for p in paths]
     if not paths:
         raise ValueError("nothing to average: no checkpoint files given")
+    seen = [p.resolve() for p in paths]
+    twice = sorted({str(p) for p in seen if seen.count(p) > 1})
+    if twice:
+        raise ValueError(f"the same checkpoint given twice: {twice}")
     cks = []
     for p in paths:
         if not p.is_file():

@@ -144,16 +144,25 @@ def cmd_trajopt(args) -> int:
 def cmd_average(args) -> int:
     from .averaging import average_to_file, snapshot_files
 
+    if args.last is not None and args.first > args.last:
+        print(f"error: --first {args.first} is after --last {args.last}", file=sys.stderr)
+        return 2
+    out_path = os.path.abspath(args.out)
+    if os.path.basename(out_path) == "checkpoint.pt" or os.path.basename(os.path.dirname(out_path)) == "snapshots":
+        print(f"error: --out {args.out}: an averaged checkpoint has no optimizer state; write it outside a run's "
+              f"checkpoint.pt and snapshots/ (e.g. runs/avg/NAME.pt)", file=sys.stderr)
+        return 2
     files = []
     for src in args.sources:
         if os.path.isdir(src):
             found = snapshot_files(src, args.first, args.last)
             if not found:
-                print(f"error: {src}: no snapshots/iter_NN.pt with {args.first} <= NN <= {args.last}", file=sys.stderr)
+                bound = f"{args.first} <= NN" + (f" <= {args.last}" if args.last is not None else "")
+                print(f"error: {src}: no snapshots/iter_NN.pt with {bound}", file=sys.stderr)
                 return 2
             files += found
         else:
-            files.append(src)
+            files.append(src)  # a file is taken as given (--first / --last select a run's snapshots)
     out = average_to_file(files, args.out)
     if args.json:
         print(json.dumps({"out": str(out), "averaged_from": [str(f) for f in files]}))
@@ -220,8 +229,9 @@ def cmd_evaluate(args) -> int:
                               for k in ("success", "failure"))
             print(f"  {b + ' deg':>14}: success {r['success_rate']:.3f}  collision {r['collision_rate']:.3f}  "
                   f"n={r['episodes']}  approach {pose}")
-        print(f"  on the way in (until 25 cm from the wall): {100 * res['visible_fraction']:.1f}% of the gap points "
-              f"in the camera's view, body x {res['heading_deg']:.1f} deg off the line to the gap (means)")
+        if res.get("visible_fraction") is not None:
+            print(f"  on the way in (until 25 cm from the wall): {100 * res['visible_fraction']:.1f}% of the gap "
+                  f"points in the camera's view, body x {res['heading_deg']:.1f} deg off the line to the gap (means)")
     return 0
 
 
@@ -395,7 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Stochastic weight averaging after the run: the element-wise mean of the "
                                    "network weights (and observation statistics) of SOURCES -- checkpoint files, or "
                                    "run directories standing for their snapshots/iter_NN.pt -- written as one "
-                                   "checkpoint that `export` and `--init-from` accept. The snapshots of one run (or of "
+                                   "checkpoint that `export` (and `teacher --init-from`) accept; it does not resume a "
+                                   "run. The snapshots of one run (or of "
                                    "runs forked from one checkpoint) fly better averaged than alone "
                                    "(docs/teacher-experiments.md, session 6).")
     p.add_argument("sources", nargs="+", metavar="SOURCE", help="checkpoint files or run directories")

@@ -144,7 +144,7 @@ def summarize(outcome, nret, length, gap_index, names, tilt_deg=None, approach=N
                                                                            outcome[m] == SUCCESS)}
         for key, per_ep in (view or {}).items():
             v = per_ep[m][np.isfinite(per_ep[m])]
-            extra[key] = round(float(v.mean()), 4) if len(v) else float("nan")
+            extra[key] = round(float(v.mean()), 4) if len(v) else None
         return {"episodes": int(m.sum()),
                 "success_rate": float((outcome[m] == SUCCESS).sum() / k),
                 "collision_rate": float((outcome[m] == COLLISION).sum() / k),

@@ -118,15 +118,28 @@ class PointPolicy(nn.Module):
         self.proprio_norm.update(proprio)
 
 
+def _previous_linear(key: str, state: dict) -> str | None:
+    """The weight of the layer before ``key`` (``prefix.N.weight``) in the same Sequential, if any."""
+    prefix, idx, _ = key.rsplit(".", 2)
+    if not idx.isdigit():
+        return None
+    before = [int(k.rsplit(".", 2)[1]) for k in state
+              if k.endswith(".weight") and k.rsplit(".", 2)[0] == prefix and k.rsplit(".", 2)[1].isdigit()
+              and int(k.rsplit(".", 2)[1]) < int(idx) and state[k].dim() == 2]
+    return f"{prefix}.{max(before)}.weight" if before else None
+
+
 def grow_state_dict(src: dict[str, torch.Tensor], dst: nn.Module) -> tuple[dict[str, torch.Tensor], list[str]]:
     """Embed a smaller network's weights into ``dst``'s wider ones, preserving the function.
 
-    For MLP chains whose new units are appended after the old ones (wider hidden layers):
-    a weight's old block is copied, its new rows (the new units' inputs) keep ``dst``'s fresh
-    initialisation and its new columns (the new units' outputs) are zero, so the new units
-    contribute nothing until training moves those weights; new bias entries keep their fresh
-    values. Tensors of equal shape are copied. Returns the state dict for ``dst`` and the
-    names of the grown tensors. Raises ``ValueError`` where a tensor would shrink or change rank."""
+    For MLP chains (``nn.Sequential`` of Linear layers) whose new units are appended after the
+    old ones (wider hidden layers): a weight's old block is copied, the new units' input weights
+    (new rows, old inputs) keep ``dst``'s fresh initialisation, and every weight out of a new
+    unit (new columns) is zero, so the new units contribute nothing until training moves those
+    weights; new bias entries keep their fresh values. Tensors of equal shape are copied.
+    Returns the state dict for ``dst`` and the names of the grown tensors. Raises
+    ``ValueError`` where a tensor would shrink or change rank, or where a layer's input grows
+    by other than its predecessor's output (the first layer's input: the observation, fixed)."""
     out, grown = {}, []
     own = dst.state_dict()
     missing = sorted(set(own) ^ set(src))
@@ -134,6 +147,11 @@ def grow_state_dict(src: dict[str, torch.Tensor], dst: nn.Module) -> tuple[dict[
         raise ValueError(f"the networks differ in structure, not only in width: {missing}")
     for k, new in own.items():
         old = src[k]
+        if old.dim() == 2 and new.dim() == 2 and new.shape[1] != old.shape[1]:
+            prev = _previous_linear(k, own)
+            if prev is None or new.shape[1] - old.shape[1] != own[prev].shape[0] - src[prev].shape[0]:
+                raise ValueError(f"{k}: its input changes from {old.shape[1]} to {new.shape[1]}, which is not "
+                                 f"a wider layer before it (the observation or a one-hot changed?)")
         if old.shape == new.shape:
             out[k] = old.clone()
             continue

@@ -286,8 +286,15 @@ def resume_checkpoint(path: Path, actor, critic, opt, actor_key: str = "actor") 
     if not path.exists():
         return None
     ck = torch.load(path, weights_only=False)
-    actor.load_state_dict(ck[actor_key])
-    critic.load_state_dict(ck["critic"])
+    if "opt" not in ck:
+        raise ValueError(f"{path} has no optimizer state (an averaged checkpoint?), so it does not resume; "
+                         f"start a new run from it with --init-from")
+    try:
+        actor.load_state_dict(ck[actor_key])
+        critic.load_state_dict(ck["critic"])
+    except RuntimeError as e:
+        raise ValueError(f"{path} holds networks of other sizes than this run's arguments "
+                         f"(resume with the run's own --hidden / --critic-hidden): {str(e).splitlines()[0]}") from e
     opt.load_state_dict(ck["opt"])
     return ck["iteration"], ck["global_step"], ck["wall_s"], ck.get("curriculum_level", 0)
 
