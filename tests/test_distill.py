@@ -268,6 +268,14 @@ def test_tiny_distill_run_checkpoints_resumes_and_exports(teacher, tmp_path):
     best = max(res["snapshots"], key=lambda r: (r["mean_success_rate"], r["iteration"]))
     assert res["best"] == best
     assert OnnxPolicy(str(tmp_path / "best.onnx"), threads=1).meta["training"]["iterations"] == best["iteration"]
+    # the mean of iterations 2-3 as the only candidate: exported with its sources named
+    res = select_snapshot(out, ["hard"], tmp_path / "mean.onnx", episodes=4, averages=[2], singles=False,
+                          log=lambda m: None)
+    assert [r["snapshot"] for r in res["snapshots"]] == ["mean of iterations 2-3 (2)"]
+    src = OnnxPolicy(str(tmp_path / "mean.onnx"), threads=1).meta["training"]["averaged_from"]
+    assert [p.rsplit("/", 1)[1] for p in src] == ["iter_02.pt", "iter_03.pt"]
+    with pytest.raises(ValueError, match="no snapshot"):
+        select_snapshot(out, ["hard"], tmp_path / "x.onnx", episodes=4, averages=[9], log=lambda m: None)
 
 
 def test_unified_student_splits_envs_between_teachers(teacher, tmp_path):

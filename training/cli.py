@@ -244,7 +244,7 @@ def cmd_select(args) -> int:
               file=sys.stderr)
         return 2
     res = select_snapshot(args.run, args.gaps, args.out, episodes=args.episodes, seed=args.seed,
-                          first=args.first, threads=args.threads,
+                          first=args.first, threads=args.threads, averages=args.averages, singles=args.singles,
                           log=(lambda m: print(m, file=sys.stderr, flush=True)) if args.json else print)
     if args.json:
         print(json.dumps(res))
@@ -436,6 +436,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=1, help="episode seed (default 1)")
     p.add_argument("--first", type=int, default=1, help="skip snapshots before this iteration (default 1)")
     p.add_argument("--threads", type=int, default=1, help="inference threads (default 1)")
+    p.add_argument("--averages", nargs="+", type=int, default=None, metavar="F",
+                   help="also score the mean of the snapshots' weights from iteration F on, for each F "
+                        "(gaprt-train average; it usually beats every single snapshot)")
+    p.add_argument("--no-singles", dest="singles", action="store_false",
+                   help="with --averages: score only the averages, not each snapshot")
     p.add_argument("--out", required=True, help="output .onnx path of the best snapshot")
     p.add_argument("--json", action="store_true", help="print one JSON summary (the table and the choice)")
     p.set_defaults(func=cmd_select)
