@@ -326,11 +326,11 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         if src_widths != tuple(args.point_widths):
             raise ValueError(f"--init-from: the source's point encoder is {src_widths}, this run's "
                              f"{tuple(args.point_widths)}; only the MLP layers (--hidden, --critic-hidden) can grow")
-        for name, net, key in (("actor", actor, "actor"), ("critic", critic, "critic")):
+        for key, net in (("actor", actor), ("critic", critic)):
             sd, grown = grow_state_dict(ck[key], net)  # a wider --hidden grows the source, function kept
             net.load_state_dict(sd)
             if grown:
-                log(f"{name} grown from {src}: " + "; ".join(grown))
+                log(f"{key} grown from {src}: " + "; ".join(grown))
         if args.reset_std:
             with torch.no_grad():
                 actor.log_std.copy_(torch.full_like(actor.log_std, 1.0) * torch.as_tensor(args.init_log_std))

@@ -21,13 +21,18 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from .averaging import average_to_file, snapshot_files
 from .evaluate import OnnxEvalPolicy, evaluate
 from .export import export_run
 
 
 def snapshots(run_dir: str | Path) -> list[Path]:
     """The run's snapshot files, in iteration order (``RUN/snapshots/iter_NN.pt``)."""
-    return sorted((Path(run_dir) / "snapshots").glob("iter_*.pt"))
+    return snapshot_files(run_dir)
+
+
+def _iteration(p: Path) -> int:
+    return int(p.stem.split("_")[1])
 
 
 def select_snapshot(run_dir: str | Path, gaps: list[str], out: str | Path, episodes: int = 300, seed: int = 1,
@@ -38,23 +43,21 @@ def select_snapshot(run_dir: str | Path, gaps: list[str], out: str | Path, episo
     snapshots from iteration F on (:mod:`training.averaging`); export the best candidate (mean
     success over the gap sets; ties go to the later one) to ``out``; returns the table and the
     choice."""
-    from .averaging import average_to_file
-
-    snaps = [p for p in snapshots(run_dir) if int(p.stem.split("_")[1]) >= first]
+    snaps = snapshot_files(run_dir, first)
     if not snaps:
         raise FileNotFoundError(f"{run_dir}: no snapshots/iter_NN.pt (NN >= {first})")
     if not singles and not averages:
         raise ValueError("nothing to select from: no single snapshots and no averages")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        candidates = [(p.name, int(p.stem.split("_")[1]), p) for p in snaps] if singles else []
+        candidates = [(p.name, _iteration(p), p) for p in snaps] if singles else []
         for f in averages or []:
-            members = [p for p in snaps if int(p.stem.split("_")[1]) >= f]
+            members = [p for p in snaps if _iteration(p) >= f]
             if not members:
                 raise ValueError(f"--averages {f}: no snapshot from iteration {f} on")
             ck = average_to_file(members, Path(tmp) / f"mean_from_{f}.pt")
-            candidates.append((f"mean of iterations {f}-{int(members[-1].stem.split('_')[1])} ({len(members)})",
-                               int(members[-1].stem.split("_")[1]), ck))
+            last = _iteration(members[-1])
+            candidates.append((f"mean of iterations {f}-{last} ({len(members)})", last, ck))
         for name, iteration, src in candidates:
             t0 = time.perf_counter()
             model = export_run(src, Path(tmp) / "candidate.onnx")
