@@ -318,6 +318,20 @@ def _finite(*vals) -> bool:
     return all(math.isfinite(v) for v in vals)
 
 
+def warm_up_kernels(gaps) -> float:
+    """Compile (or load from numba's on-disk cache) the physics, observation and rendering
+    kernels on a throw-away one-env simulator; returns the seconds it took. On a fresh install
+    the first compile takes tens of seconds: done lazily inside the first episode, it stalls
+    the autopilot's heartbeats and the runtime gives the link up (measured on a fresh clone:
+    `gaprt demo` aborted with "link lost"). ``gaprt-sim serve`` calls this before it talks."""
+    t0 = time.perf_counter()
+    env = GapVecEnv(1, gaps, autoreset=False)
+    env.reset(seed=0)
+    env.step(HOVER_ACTION[None])
+    env.render()
+    return time.perf_counter() - t0
+
+
 class Autopilot:
     """The simulated autopilot's logic and world, without I/O (see the module docstring).
 

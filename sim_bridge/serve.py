@@ -109,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the autopilot until --episodes/--duration/SIGINT/SIGTERM; 0 on a clean stop."""
     from gaprt.link import LinkError, load_signing_key, parse_link
 
-    from .autopilot import Autopilot, AutopilotConfig, AutopilotServer, result_line
+    from .autopilot import Autopilot, AutopilotConfig, AutopilotServer, result_line, warm_up_kernels
 
     log = None if args.quiet else sys.stderr
     try:
@@ -131,6 +131,10 @@ def run(args: argparse.Namespace) -> int:
             return 2
         if args.results:
             results_file = open(args.results, "w", encoding="utf-8")
+        warm_s = warm_up_kernels(cfg.gaps)  # before the first heartbeat: no JIT stall mid-episode
+        if log is not None and warm_s > 1.0:
+            print(f"gaprt-sim serve: simulator kernels compiled in {warm_s:.1f} s (cached for the next start)",
+                  file=log, flush=True)
 
         def emit(result: dict) -> None:
             out = results_file if results_file is not None else sys.stdout
