@@ -866,3 +866,35 @@ def test_cli_bad_signing_key(tmp_path, capsys):
     key.write_text("nothex")
     assert serve.main(["--signing-key", str(key), "--duration", "0.1", "--quiet"]) == 2
     assert "expected exactly 32 raw bytes or 64 hex digits" in capsys.readouterr().err
+
+
+def test_serve_compiles_the_kernels_before_it_talks(monkeypatch):
+    """On a fresh install numba compiles for tens of seconds; inside the first episode that
+    stalled the heartbeats and the runtime gave the link up. serve warms up first."""
+    from sim_bridge import autopilot, serve
+
+    order = []
+    monkeypatch.setattr(autopilot, "warm_up_kernels", lambda gaps: order.append(("warm", gaps)) or 0.0)
+
+    class FakeServer:
+        def __init__(self, *a, **k):
+            order.append(("server",))
+
+        def run(self):
+            order.append(("run",))
+            return {"episodes": 0, "outcomes": {}, "control_periods": 0, "counters": {"dropped_total": 0}}
+
+        def stop(self):
+            pass
+
+    monkeypatch.setattr(autopilot, "AutopilotServer", FakeServer)
+    assert serve.main(["--mavlink", "udpout:127.0.0.1:14999", "--gaps", "simple", "--quiet"]) == 0
+    assert order == [("warm", "simple"), ("server",), ("run",)]
+
+
+def test_warm_up_kernels_runs_on_a_gap_set_file(tmp_path):
+    from sim_bridge.autopilot import warm_up_kernels
+
+    assert warm_up_kernels("hard") >= 0.0
+    with pytest.raises(Exception):
+        warm_up_kernels(str(tmp_path / "missing.toml"))  # a bad gap set fails before the server starts
