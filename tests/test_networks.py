@@ -45,3 +45,21 @@ def test_growing_refuses_a_changed_input():
     # the critic's first layer takes the state and a geometry one-hot: more geometries is not a wider layer
     with pytest.raises(ValueError, match="input changes"):
         grow_state_dict(ValueNet(20, 5, (32, 32)).state_dict(), ValueNet(20, 6, (32, 32)))
+
+
+def test_a_feature_constant_in_training_is_ignored():
+    """Body-x/y specific force is exactly 0 in the drag-free simulator: its variance is 0 and a
+    0.2 m/s^2 sensor error used to become +/-10 standard deviations (the policy then failed
+    every episode). It now reads 0; the other features are standardised as before."""
+    from training.networks import RunningNorm
+
+    norm = RunningNorm(3)
+    x = torch.randn(1000, 3)
+    x[:, 1] = 0.0
+    norm.update(x)
+    noisy = x[:5].clone()
+    noisy[:, 1] = 0.2
+    out = norm(noisy)
+    assert torch.all(out[:, 1] == 0.0)
+    want = (x[:5, [0, 2]] - norm.mean[[0, 2]]) / norm.var[[0, 2]].sqrt()
+    torch.testing.assert_close(out[:, [0, 2]], want, rtol=1e-4, atol=1e-4)

@@ -19,6 +19,8 @@ class RunningNorm(nn.Module):
     """Running mean / variance of a feature vector (Chan's parallel update), stored as
     buffers. ``forward`` standardises and clips to +/- ``clip``."""
 
+    CONSTANT_VAR = 1e-6  # variance below which a feature counts as constant in training (std < 1e-3)
+
     def __init__(self, dim: int, clip: float = 10.0, eps: float = 1e-4):
         super().__init__()
         self.register_buffer("mean", torch.zeros(dim))
@@ -39,7 +41,11 @@ class RunningNorm(nn.Module):
         self.count.copy_(n)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.clamp((x - self.mean) / torch.sqrt(self.var + 1e-8), -self.clip, self.clip)
+        # a feature that never varied in training (e.g. body-x/y specific force in a simulator
+        # without drag) taught the network nothing: it reads 0, whatever a real sensor says.
+        # Without this, 0.2 m/s^2 of accelerometer noise became +/-10 standard deviations.
+        scale = torch.rsqrt(self.var + 1e-8) * (self.var > self.CONSTANT_VAR).to(self.var.dtype)
+        return torch.clamp((x - self.mean) * scale, -self.clip, self.clip)
 
 
 def mlp(sizes: list[int], act=nn.ELU, out_gain: float | None = None) -> nn.Sequential:
