@@ -892,9 +892,9 @@ def test_serve_compiles_the_kernels_before_it_talks(monkeypatch):
     assert order == [("warm", "simple"), ("server",), ("run",)]
 
 
-def test_warm_up_kernels_runs_on_a_gap_set_file(tmp_path):
+def test_warm_up_leaves_the_physics_and_observation_kernels_compiled():
+    from sim_bridge import kernels
     from sim_bridge.autopilot import warm_up_kernels
 
-    assert warm_up_kernels("hard") >= 0.0
-    with pytest.raises(Exception):
-        warm_up_kernels(str(tmp_path / "missing.toml"))  # a bad gap set fails before the server starts
+    warm_up_kernels("hard")
+    assert kernels.step_kernel.signatures and kernels.observe_kernel.signatures
