@@ -79,6 +79,17 @@ def test_teacher_fine_tunes_from_another_run_with_noise(workdir, capsys):
     counts = [k for k in src["actor"] if k.endswith("count")]
     assert counts and all(ck["actor"][k] > src["actor"][k] for k in counts)
     assert "initialised from" in (ft / "train.log").read_text()
+    ftf = workdir / "ft_frozen"  # the same fine-tune with the source's observation statistics kept
+    rc, o, _ = _run(capsys, "teacher", "--gaps", "simple", "--num-envs", "64", "--num-steps", "8", "--minibatches",
+                    "2", "--epochs", "1", "--lr", "1e-9", "--out", str(ftf), "--steps", str(2 * 64 * 8),
+                    "--init-from", str(workdir / "run"), "--noise", "accel_m_s2=0.2", "--freeze-obs-norm", "--json")
+    assert rc == 0
+    ckf = torch.load(ftf / "checkpoint.pt", weights_only=False)
+    norm_keys = [k for k in src["actor"] if "norm" in k]
+    assert norm_keys and all(torch.equal(ckf["actor"][k], src["actor"][k]) for k in norm_keys)
+    assert not all(torch.equal(ck["actor"][k], src["actor"][k]) for k in norm_keys)  # without the flag they move
+    rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "ft2"), "--steps", "1", "--freeze-obs-norm")
+    assert rc == 2 and "--freeze-obs-norm" in err
     ft3 = workdir / "ft3"
     rc, o, _ = _run(capsys, "teacher", "--gaps", "hard", "--num-envs", "64", "--num-steps", "8", "--minibatches",
                     "2", "--epochs", "1", "--lr", "1e-9", "--out", str(ft3), "--steps", str(64 * 8),

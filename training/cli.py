@@ -72,6 +72,9 @@ def _run_ppo(args, args_cls, train) -> int:
     if len(args.init_log_std) not in (1, 4):
         print(f"error: --init-log-std takes 1 or 4 values, got {len(args.init_log_std)}", file=sys.stderr)
         return 2
+    if args.freeze_obs_norm and not args.init_from:
+        print("error: --freeze-obs-norm keeps the statistics of an --init-from source; there is none", file=sys.stderr)
+        return 2
     if args.lr_warmup_iters < 0:
         print(f"error: --lr-warmup must be >= 0, got {args.lr_warmup_iters}", file=sys.stderr)
         return 2
@@ -327,6 +330,10 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
                    help="ramp the learning rate up over the first ITERS iterations (default 0). With --init-from it "
                         "keeps the training success from dipping while the fresh optimizer settles; measured in "
                         "docs/teacher-experiments.md (session 6), it did not give a better evaluated policy")
+    p.add_argument("--freeze-obs-norm", dest="freeze_obs_norm", action="store_true",
+                   help="with --init-from: keep the source's observation statistics fixed (for a fine-tune with "
+                        "--noise: otherwise the statistics follow the noisy data and inputs the source never saw "
+                        "vary, such as the body-x/y accelerometer, reach weights that never trained)")
     p.add_argument("--reset-std", dest="reset_std", action="store_true",
                    help="with --init-from: set the exploration std back to --init-log-std")
     p.add_argument("--min-log-std", dest="min_log_std", type=float, default=d.min_log_std,

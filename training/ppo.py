@@ -81,6 +81,11 @@ class PPOArgs:
     init_from: str | None = None
     """start from this run's (or checkpoint file's) actor and critic weights, with a fresh optimizer
     and step count: fine-tuning on another gap set, reward or noise"""
+    freeze_obs_norm: bool = False
+    """with init_from: keep the source's actor observation statistics fixed. A noise fine-tune
+    otherwise re-learns them from noisy data: a feature the source never saw vary (body-x/y specific
+    force without drag, read as 0 by RunningNorm) starts to vary with the noise, and the normalised
+    input then feeds weights that never trained (session 6: clean success 61% -> 20%)"""
     reset_std: bool = False
     """with init_from: set the exploration std back to init_log_std (the source's has usually collapsed)"""
     max_episode_steps: int = 250
@@ -452,7 +457,8 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
             if stop:
                 break
         # normalisation statistics follow the data, after the update that used them
-        actor.update_norms(f_pts, f_pro)
+        if not args.freeze_obs_norm:
+            actor.update_norms(f_pts, f_pro)
         critic.norm.update(f_priv)
         global_step += B
         # ---- log ----
