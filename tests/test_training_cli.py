@@ -88,6 +88,19 @@ def test_teacher_fine_tunes_from_another_run_with_noise(workdir, capsys):
     norm_keys = [k for k in src["actor"] if "norm" in k]
     assert norm_keys and all(torch.equal(ckf["actor"][k], src["actor"][k]) for k in norm_keys)
     assert not all(torch.equal(ck["actor"][k], src["actor"][k]) for k in norm_keys)  # without the flag they move
+    stop = workdir / "stop"  # --stop-at ends part-way through the schedule of --steps, resumably
+    cmd = ["teacher", "--gaps", "simple", "--num-envs", "64", "--num-steps", "8", "--minibatches", "2", "--epochs",
+           "1", "--lr", "1e-3", "--out", str(stop), "--steps", str(4 * 64 * 8), "--eval-every", "0"]
+    for _ in range(2):  # the second call finds the run already at its stop and trains nothing
+        rc, o, _ = _run(capsys, *cmd, "--stop-at", str(2 * 64 * 8 - 1), "--json")
+        assert rc == 0 and json.loads(o)["env_steps"] == 2 * 64 * 8
+    assert "stopped at 1,024 env steps" in (stop / "train.log").read_text()
+    rc, o, _ = _run(capsys, *cmd, "--json")
+    assert rc == 0 and json.loads(o)["env_steps"] == 4 * 64 * 8
+    with open(stop / "progress.csv") as f:  # one schedule over the 4 iterations: 1e-3 * (0.1 + 0.9 * (1 - i/4))
+        assert [float(r["lr"]) for r in csv.DictReader(f)] == pytest.approx([1e-3, 7.75e-4, 5.5e-4, 3.25e-4])
+    rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "ft2"), "--steps", "1", "--stop-at", "0")
+    assert rc == 2 and "--stop-at" in err
     rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "ft2"), "--steps", "1", "--freeze-obs-norm")
     assert rc == 2 and "--freeze-obs-norm" in err
     ft3 = workdir / "ft3"

@@ -45,8 +45,8 @@ def cmd_pixel_rl(args) -> int:
         print("error: --init-from is for the point teacher; pixel-rl resumes from OUT/checkpoint.pt", file=sys.stderr)
         return 2
     if (args.tilt_priority or args.min_log_std is not None or args.eval_every != PixelPPOArgs.eval_every
-            or tuple(args.hidden) != PixelPPOArgs.hidden or args.lr_warmup_iters):
-        print("error: --tilt-priority, --min-log-std, --eval-every, --hidden and --lr-warmup are for the point teacher",
+            or tuple(args.hidden) != PixelPPOArgs.hidden or args.lr_warmup_iters or args.stop_at_steps is not None):
+        print("error: --tilt-priority, --min-log-std, --eval-every, --hidden, --lr-warmup and --stop-at are for the point teacher",
               file=sys.stderr)
         return 2
     return _run_ppo(args, PixelPPOArgs, train_pixel_rl)
@@ -71,6 +71,9 @@ def _run_ppo(args, args_cls, train) -> int:
         return 2
     if len(args.init_log_std) not in (1, 4):
         print(f"error: --init-log-std takes 1 or 4 values, got {len(args.init_log_std)}", file=sys.stderr)
+        return 2
+    if args.stop_at_steps is not None and args.stop_at_steps <= 0:
+        print(f"error: --stop-at must be > 0, got {args.stop_at_steps}", file=sys.stderr)
         return 2
     if args.freeze_obs_norm and not args.init_from:
         print("error: --freeze-obs-norm keeps the statistics of an --init-from source; there is none", file=sys.stderr)
@@ -293,6 +296,9 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
     p.add_argument("--ir-focus", dest="ir_focus_s", type=float, default=d.ir_focus_s,
                    help="weight informed-reset states by exp(-time to the gap / FOCUS s); default: uniform (paper)")
     p.add_argument("--steps", type=int, default=d.steps, help=f"total env steps (default {d.steps:,})")
+    p.add_argument("--stop-at", dest="stop_at_steps", type=int, default=None, metavar="STEPS",
+                   help="end at the first iteration at or past STEPS env steps, checkpoint kept: the learning-rate "
+                        "schedule still spans --steps, so a run stopped part-way can be reproduced (default: run to --steps)")
     p.add_argument("--num-envs", dest="num_envs", type=int, default=d.num_envs, help=f"parallel envs (default {d.num_envs})")
     p.add_argument("--num-steps", dest="num_steps", type=int, default=d.num_steps, help="rollout length (default 32)")
     p.add_argument("--epochs", type=int, default=d.epochs, help=f"PPO epochs (default {d.epochs})")

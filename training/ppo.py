@@ -45,7 +45,10 @@ class PPOArgs:
     ir_focus_s: float | None = None
     """weight informed-reset states by exp(-time to the gap / focus); None = uniform (paper)"""
     steps: int = 20_000_000
-    """total environment steps"""
+    """total environment steps (the learning-rate schedule spans them)"""
+    stop_at_steps: int | None = None
+    """end this invocation (checkpoint kept, resumable) at the first iteration at or past this many
+    env steps, the schedule still spanning ``steps``: a run stopped part-way, reproducibly"""
     num_envs: int = 2048
     """parallel environments"""
     num_steps: int = 32
@@ -374,6 +377,9 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
     t_start = time.perf_counter()
     last = {}
     for it in range(start_iter, args.iterations):
+        if args.stop_at_steps is not None and global_step >= args.stop_at_steps:
+            log(f"stopped at {global_step:,} env steps (--stop-at {args.stop_at_steps:,}); the run resumes from {ckpt_path}")
+            break
         t_iter = time.perf_counter()
         frac = 1.0 - it / args.iterations
         lr = args.lr * (0.1 + 0.9 * frac)
@@ -514,7 +520,8 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
                 + " ".join(f"{k} {v['success_rate']:.2f}" for k, v in res["per_tilt_deg"].items()))
         writer.writerow(row)
         csv_f.flush()
-        if (it + 1) % args.checkpoint_every == 0 or it + 1 == args.iterations or evaluate_now:
+        stopping = args.stop_at_steps is not None and global_step >= args.stop_at_steps
+        if (it + 1) % args.checkpoint_every == 0 or it + 1 == args.iterations or evaluate_now or stopping:
             save_checkpoint(ckpt_path, actor, critic, opt, args, it + 1, global_step, wall, curriculum.level)
         if evaluate_now:
             snap = out / "snapshots" / f"iter_{it + 1:04d}.pt"
