@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# The shipped point_hard teacher's training (models/point_hard.md) as one resumable chain:
+# four `gaprt-train teacher` stages, each started from the previous stage's checkpoint and
+# stopped (--stop-at) where the shipped chain was stopped by hand, then the mean of stage 4's
+# snapshots 300-900. Run it again after an interruption: every stage resumes from its checkpoint,
+# and a finished stage only re-reads its checkpoint. ~400M env steps: ~2.5 h alone on 2 cores,
+# ~5 h with a second run on the machine.
+#
+# usage: scripts/point_hard_chain.sh PREFIX [TEACHER_ARGS...]
+#   PREFIX        run directories PREFIX-1 .. PREFIX-4 and the averaged teacher PREFIX.pt
+#   TEACHER_ARGS  added to every stage, e.g. --no-awareness (the paper's w/o-DA ablation);
+#                 not --reward, which the stages set themselves
+#
+# Differences from the shipped chain, which grew by hand over four sessions: stage 1 uses its
+# final settings from the start (the shipped run began with --curriculum-threshold 0.75 and
+# without lambda_roll_align, see models/point_simple.md), and every stage evaluates itself every
+# 150 iterations (stages 1-2 of the shipped chain predate that).
+set -euo pipefail
+if [ $# -lt 1 ] || [[ $1 == -* ]]; then
+    sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'
+    exit 2
+fi
+prefix=$1
+shift
+for a in "$@"; do
+    if [ "$a" = "--reward" ]; then echo "error: the stages set --reward themselves" >&2; exit 2; fi
+done
+export NUMBA_NUM_THREADS=${NUMBA_NUM_THREADS:-1}
+common=(--shaping-lateral-weight 16 --checkpoint-every 10 --threads "${THREADS:-1}" "$@")
+
+# the informed-reset datasets (kept when they exist; the 8000-trajectory set takes ~40 min on one core)
+[ -f runs/ir_simple.npz ] || gaprt-train trajopt --gaps simple --roll-bins 40 --start-bins 8 --out runs/ir_simple.npz
+[ -f runs/ir_hard.npz ] || gaprt-train trajopt --gaps hard --roll-bins 40 --start-bins 8 --out runs/ir_hard.npz
+[ -f runs/ir_hard8k.npz ] || gaprt-train trajopt --gaps hard --roll-bins 80 --start-bins 20 --out runs/ir_hard8k.npz
+
+# 1: simple gaps, curriculum from 3x, speed limit 2.5 m/s (123.2M steps)
+gaprt-train teacher --gaps simple --ir runs/ir_simple.npz --curriculum 3.0 --curriculum-step 0.1 \
+    --curriculum-threshold 0.6 --reward v_max_m_s=2.5 lambda_roll_align=0.05 \
+    --steps 150000000 --stop-at 123207680 --out "$prefix-1" "${common[@]}"
+# 2: hard gaps, the paper's speed limit (4 m/s), curriculum from 1.3x (80.6M steps)
+gaprt-train teacher --gaps hard --ir runs/ir_hard.npz --init-from "$prefix-1" --lr 2.5e-4 --curriculum 1.3 \
+    --curriculum-step 0.1 --curriculum-threshold 0.6 --reward lambda_roll_align=0.05 \
+    --steps 100000000 --stop-at 80609280 --out "$prefix-2" "${common[@]}"
+# 3: real-size gaps only, exploration std reset and floored (137.6M steps)
+gaprt-train teacher --gaps hard --ir runs/ir_hard.npz --init-from "$prefix-2" --reset-std \
+    --init-log-std -3.0 -2.5 -3.0 -3.0 --min-log-std -3.5 --lr 2.5e-4 --reward lambda_roll_align=0.05 \
+    --steps 200000000 --stop-at 137625600 --out "$prefix-3" "${common[@]}"
+# 4: the 8000-trajectory informed-reset set (59.0M steps, snapshots every 150 iterations)
+gaprt-train teacher --gaps hard --ir runs/ir_hard8k.npz --init-from "$prefix-3" --min-log-std -3.5 --lr 2.5e-4 \
+    --reward lambda_roll_align=0.05 --steps 200000000 --stop-at 58982400 --out "$prefix-4" "${common[@]}"
+# the teacher: the mean of snapshots 300-900
+[ -f "$prefix.pt" ] || gaprt-train average "$prefix-4" --first 300 --last 900 --out "$prefix.pt"
+echo "teacher: $prefix.pt (export with: gaprt-train export $prefix.pt --out FILE.onnx)"
