@@ -411,17 +411,22 @@ class GapVecEnv:
         ``align_deg`` the angle between body y and the gap's principal axis (0 = banked as the gap
         needs, a line so 0..90), ``nose_deg`` the angle between body x and the wall normal,
         ``long_m`` / ``short_m`` the centre's offset from the gap centre along the principal axis and
-        across it (m, gap plane), ``xg_m`` the distance along the normal (m, < 0 in front)."""
+        across it (m, gap plane), ``xg_m`` the distance along the normal (m, < 0 in front),
+        ``drift_deg`` the angle of the velocity out of the plane of the normal and the principal axis,
+        i.e. towards the gap's narrow side (0..90; 0 when at rest)."""
         idx = np.arange(self.num_envs) if idx is None else np.asarray(idx)
         R_gb = np.einsum("nji,njk->nik", self.R_wg[idx], self.R_wb[idx])  # body axes in the gap frame
         a = self._axis_g[self.gap_index[idx]]
         across = np.cross(np.array([1.0, 0.0, 0.0]), a)
         d = np.einsum("nji,nj->ni", self.R_wg[idx], self.p[idx] - self.center[idx])
         c = np.abs(np.einsum("ni,ni->n", R_gb[:, :, 1], a))
+        v = np.einsum("nji,nj->ni", self.R_wg[idx], self.v[idx])  # gap frame
+        speed = np.linalg.norm(v, axis=1)
+        drift = np.abs(np.einsum("ni,ni->n", v, across)) / np.maximum(speed, 1e-9)
         return {"align_deg": np.degrees(np.arccos(np.clip(c, 0.0, 1.0))),
                 "nose_deg": np.degrees(np.arccos(np.clip(R_gb[:, 0, 0], -1.0, 1.0))),
                 "long_m": np.einsum("ni,ni->n", d, a), "short_m": np.einsum("ni,ni->n", d, across),
-                "xg_m": d[:, 0]}
+                "xg_m": d[:, 0], "drift_deg": np.degrees(np.arcsin(np.clip(drift, 0.0, 1.0)))}
 
     def gap_tilt_rad(self) -> np.ndarray:
         """[N] angle (rad, 0..pi/2) between each gap's principal axis and the horizontal: the

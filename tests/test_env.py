@@ -689,14 +689,17 @@ def test_tilt_weights_reject_bad_input(bad):
 
 def test_pose_in_gap_measures_bank_error_and_offsets():
     """A level body before a gap rolled 40 deg is 40 deg off its axis; one banked 40 deg is
-    aligned; offsets come back along the gap's axis / across it and the normal."""
+    aligned; offsets come back along the gap's axis / across it and the normal, and the drift is
+    the velocity's angle towards the gap's narrow side."""
     roll = np.radians(40.0)
     pos = [[-0.5, 0.06, -0.02], [-0.3, 0.0, 0.0]]  # gap frame: normal, y^g (the rectangle's long axis), z^g
     # the gap's roll is about the wall normal (north); a body facing north banks by the same angle
     body = [[0.0, 0.0, 0.0], [roll, 0.0, 0.0]]
     env = GapVecEnv(2, "hard", autoreset=False)
-    env.reset(seed=0, options={"tasks": tasks_at(pos, roll=roll, yaw=0.0, body_rpy=body)})
+    vel = [[1.0, 0.0, 1.0], [2.0, 0.5, 0.0]]  # 45 deg towards the narrow side; along the long axis only
+    env.reset(seed=0, options={"tasks": tasks_at(pos, vel_g=vel, roll=roll, yaw=0.0, body_rpy=body)})
     pose = env.pose_in_gap()
+    assert pose["drift_deg"] == pytest.approx([45.0, 0.0], abs=1e-3)  # the axis is an eigenvector (~1e-4 deg)
     assert pose["align_deg"][0] == pytest.approx(40.0, abs=0.5)
     assert pose["align_deg"][1] == pytest.approx(0.0, abs=0.5)
     assert np.allclose(pose["nose_deg"], 0.0, atol=1e-6)

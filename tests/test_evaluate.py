@@ -14,6 +14,11 @@ def test_approach_pose_is_recorded_for_every_episode_that_reaches_the_wall():
     for side in ap.values():
         assert 0.0 <= side["align_deg"] <= 90.0 and 0.0 <= side["nose_deg"] <= 180.0
         assert side["long_cm"] < 40.0 and side["short_cm"] < 40.0  # within the simple gaps' extent
+        assert 0.0 <= side["drift_deg"] <= 90.0
+    cells = res["per_geometry_tilt"]  # per geometry and bin: the success rate of the episodes in the cell
+    assert set(cells) == set(res["per_geometry"]) and all(list(c) == list(res["per_tilt_deg"]) for c in cells.values())
+    filled = [v for c in cells.values() for v in c.values() if v is not None]
+    assert filled and all(0.0 <= v <= 1.0 for v in filled)
     per_bin = sum(r["approach"].get(k, {}).get("episodes", 0) for r in res["per_tilt_deg"].values()
                   for k in ("success", "failure"))
     assert per_bin == sum(s["episodes"] for s in ap.values())

@@ -228,13 +228,17 @@ def cmd_evaluate(args) -> int:
             print(f"  {name:>14}: success {r['success_rate']:.3f}  collision {r['collision_rate']:.3f}  "
                   f"n={r['episodes']}")
         print("  by the bank angle the gap needs (its long axis from the horizontal); at the wall's approach, the "
-              "median misalignment of body y with the gap's axis and offset along it, succeeded / failed:")
+              "medians of body y's misalignment with the gap's axis, the offset across the gap's narrow side and "
+              "the velocity's angle towards it, succeeded / failed:")
         for b, r in res["per_tilt_deg"].items():
             ap = r.get("approach", {})
-            pose = " / ".join(f"{ap[k]['align_deg']:4.1f} deg {ap[k]['long_cm']:3.1f} cm" if k in ap else "-"
-                              for k in ("success", "failure"))
+            pose = " / ".join(f"{ap[k]['align_deg']:4.1f} deg {ap[k]['short_cm']:3.1f} cm {ap[k]['drift_deg']:4.1f} deg"
+                              if k in ap else "-" for k in ("success", "failure"))
             print(f"  {b + ' deg':>14}: success {r['success_rate']:.3f}  collision {r['collision_rate']:.3f}  "
                   f"n={r['episodes']}  approach {pose}")
+        print("  success by geometry and bank angle (deg): " + " ".join(f"{b:>6}" for b in res["per_tilt_deg"]))
+        for name, row in res["per_geometry_tilt"].items():
+            print(f"  {name:>14}" + " " * 29 + " ".join("     -" if v is None else f"{v:6.2f}" for v in row.values()))
         if res.get("visible_fraction") is not None:
             print(f"  on the way in (until 25 cm from the wall): {100 * res['visible_fraction']:.1f}% of the gap "
                   f"points in the camera's view, body x {res['heading_deg']:.1f} deg off the line to the gap (means)")

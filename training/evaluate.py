@@ -112,7 +112,7 @@ def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int
 
 TILT_BINS_DEG = (0, 15, 30, 45, 60, 75, 90)
 APPROACH_XG_M = 0.25  # the approach pose is taken where the centre first comes this close to the wall's centre plane
-APPROACH_KEYS = ("align_deg", "nose_deg", "long_m", "short_m")
+APPROACH_KEYS = ("align_deg", "nose_deg", "long_m", "short_m", "drift_deg")
 
 
 def approach_summary(approach: dict, ok: np.ndarray) -> dict:
@@ -127,7 +127,8 @@ def approach_summary(approach: dict, ok: np.ndarray) -> dict:
                       "align_deg": round(float(np.median(approach["align_deg"][m])), 2),
                       "nose_deg": round(float(np.median(approach["nose_deg"][m])), 2),
                       "long_cm": round(float(np.median(np.abs(approach["long_m"][m]))) * 100, 2),
-                      "short_cm": round(float(np.median(np.abs(approach["short_m"][m]))) * 100, 2)}
+                      "short_cm": round(float(np.median(np.abs(approach["short_m"][m]))) * 100, 2),
+                      "drift_deg": round(float(np.median(approach["drift_deg"][m])), 2)}
     return out
 
 
@@ -137,7 +138,8 @@ def summarize(outcome, nret, length, gap_index, names, tilt_deg=None, approach=N
     wall's approach per episode, NaN where never reached) its medians, succeeded against failed;
     with ``view`` (per episode, over the approach: ``visible_fraction``, the mean fraction of the
     gap points inside the camera's FOV, and ``heading_deg``, the mean angle between body x and
-    the line to the gap's centre -- what the distillation-awareness reward pays for) their means."""
+    the line to the gap's centre -- what the distillation-awareness reward pays for) their means.
+    With ``tilt_deg`` also ``per_geometry_tilt``: the success rate of each geometry in each bin."""
     def block(m):
         k = max(int(m.sum()), 1)
         extra = {} if approach is None else {"approach": approach_summary({a: v[m] for a, v in approach.items()},
@@ -157,6 +159,11 @@ def summarize(outcome, nret, length, gap_index, names, tilt_deg=None, approach=N
     res["per_geometry"] = {name: block(gap_index == i) for i, name in enumerate(names)}
     if tilt_deg is not None:
         b = np.clip(np.digitize(tilt_deg, TILT_BINS_DEG[1:-1]), 0, len(TILT_BINS_DEG) - 2)
-        res["per_tilt_deg"] = {f"{lo}-{hi}": block(b == i)
-                               for i, (lo, hi) in enumerate(zip(TILT_BINS_DEG[:-1], TILT_BINS_DEG[1:]))}
+        bins = [f"{lo}-{hi}" for lo, hi in zip(TILT_BINS_DEG[:-1], TILT_BINS_DEG[1:])]
+        res["per_tilt_deg"] = {label: block(b == i) for i, label in enumerate(bins)}
+        ok = outcome == SUCCESS
+        # success rate per geometry and tilt bin (None where no episode fell in the cell)
+        res["per_geometry_tilt"] = {name: {label: (float(ok[m].mean()) if (m := (gap_index == g) & (b == i)).any()
+                                                   else None) for i, label in enumerate(bins)}
+                                    for g, name in enumerate(names)}
     return res
