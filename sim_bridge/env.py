@@ -275,7 +275,7 @@ class GapVecEnv:
         d = self.p[idx] - self.center[idx]
         self.xg[idx] = np.einsum("ni,ni->n", self.R_wg[idx, :, 0], d)
         self.dist[idx] = np.linalg.norm(d, axis=1)
-        self.shape_dist[idx] = self._shaping_distance(self.xg[idx], self.dist[idx])
+        self.shape_dist[idx] = self._shaping_distance(self.xg[idx], self.dist[idx], d, idx)
         self.start_dist[idx] = self.dist[idx]
         self.region[idx] = 0
         self.R_wb[idx] = quat_to_rotmat(self.q[idx])
@@ -357,7 +357,7 @@ class GapVecEnv:
         xg_prev, dist_prev, shape_prev = self.xg, self.dist, self.shape_dist
         self.xg = np.einsum("ni,ni->n", self.R_wg[:, :, 0], d)
         self.dist = np.linalg.norm(d, axis=1)
-        self.shape_dist = self._shaping_distance(self.xg, self.dist)
+        self.shape_dist = self._shaping_distance(self.xg, self.dist, d)
         pts_b, v_body, n_vis = self._body_quantities()
         self.n_visible = n_vis
         nu_x = self.R_wb[:, :, 0]
@@ -445,11 +445,16 @@ class GapVecEnv:
         deg = np.degrees(self.task_tilt_rad(gap_index, roll_rad))
         return np.minimum((deg / TILT_BIN_DEG).astype(np.int64), N_TILT_BINS - 1)
 
-    def _shaping_distance(self, xg: np.ndarray, dist: np.ndarray) -> np.ndarray:
-        k = self.cfg.reward.shaping_lateral_weight
-        if k == 1.0:
-            return dist
-        return np.sqrt(xg * xg + k * np.maximum(dist * dist - xg * xg, 0.0))
+    def _shaping_distance(self, xg: np.ndarray, dist: np.ndarray, d: np.ndarray, idx=slice(None)) -> np.ndarray:
+        """The shaping reward's distance to the gap centre (m): ``d`` = p - p^g (world) of envs ``idx``."""
+        k, kc = self.cfg.reward.shaping_lateral_weight, self.cfg.reward.shaping_across_weight
+        lat2 = np.maximum(dist * dist - xg * xg, 0.0)
+        if kc is None:
+            return dist if k == 1.0 else np.sqrt(xg * xg + k * lat2)
+        axis_w = np.einsum("nij,nj->ni", self.R_wg[idx], self._axis_g[self.gap_index[idx]])
+        along = np.einsum("ni,ni->n", d, axis_w)
+        across2 = np.maximum(lat2 - along * along, 0.0)
+        return np.sqrt(xg * xg + k * along * along + kc * across2)
 
     def freeze(self, mask: np.ndarray) -> None:
         """Stop simulating the envs in ``mask`` (their state stays as it is) until they reset.

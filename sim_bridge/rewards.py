@@ -8,7 +8,9 @@ n^g the gap normal; g_vis the gap points inside the camera's 120° field of view
 Terms, per control step (all "before weighting" values are in the units shown):
   traverse   I[|x^g| <= l and |p - p^g| <= d and no collision] * (x^g_t - x^g_{t-1})   [m]
   shaping    I[|x^g| > l] * (D_{t-1} - D_t),  D = sqrt(x_g^2 + k (y_g^2 + z_g^2))     [m]
-             (k = 1: the paper's |p - p^g|; k > 1 pays more for closing the lateral offset)
+             (k = 1: the paper's |p - p^g|; k > 1 pays more for closing the lateral offset;
+             with shaping_across_weight k_c, D = sqrt(x_g^2 + k along^2 + k_c across^2), along /
+             across the gap's principal axis in its plane)
   jerk       -(lambda_mag |a_t - a_hover| + lambda_var |a_t - a_{t-1}|)   (a normalised)
   aggressive I[|v| > v_max] * (1 - exp(min(|v| - v_max, cap)))    (<= 0; see note)
   awareness  lambda_vis I[|x^g| > l] |g_vis|/n  - lambda_head I[|x^g| > l] |nu^x - nu^g|
@@ -60,6 +62,8 @@ class RewardConfig:
     zone_half_length_m: float = 0.20  # l: |x^g| <= l is the traversing zone (t/2 + 0.15 m)
     zone_radius_m: float = 0.50  # d: |p - p^g| <= d for the traversing reward
     shaping_lateral_weight: float = 1.0  # k: shaping distance sqrt(x_g^2 + k (y_g^2 + z_g^2)); 1 = paper
+    shaping_across_weight: float | None = None  # k_c: the weight of the offset across the gap's narrow side
+    # instead of k (sqrt(x_g^2 + k along^2 + k_c across^2)); None = k. The steep thin gaps fail by 1-3 cm there
     awareness: bool = True  # False: the distillation-awareness terms are off (ablation)
     lambda_roll_align: float = 0.0  # roll-alignment penalty per step near the gap (0 = paper)
     align_zone_m: float = 1.0  # ... applied from this far in front of the wall's centre plane

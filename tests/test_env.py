@@ -708,3 +708,20 @@ def test_pose_in_gap_measures_bank_error_and_offsets():
     assert pose["xg_m"] == pytest.approx([-0.5, -0.3])
     sub = env.pose_in_gap(np.array([1]))
     assert sub["align_deg"].shape == (1,) and sub["xg_m"][0] == pytest.approx(-0.3)
+
+
+def test_shaping_distance_weights_the_offset_across_the_narrow_side():
+    """With shaping_across_weight the shaping distance counts the offset across the gap's narrow
+    side with its own weight; without it, every lateral offset has the lateral weight."""
+    roll = np.radians(30.0)
+    pos = [[-1.0, 0.05, 0.0], [-1.0, 0.0, 0.05]]  # 5 cm along the rectangle's long axis / across it
+    tasks = tasks_at(pos, roll=roll, yaw=0.0)
+    shaped = {}
+    for kc in (None, 100.0):
+        reward = RewardConfig(shaping_lateral_weight=4.0, shaping_across_weight=kc)
+        env = GapVecEnv(2, "hard", config=EnvConfig(reward=reward), autoreset=False)
+        env.reset(seed=0, options={"tasks": tasks})
+        shaped[kc] = env.shape_dist.copy()
+    assert shaped[None] == pytest.approx(np.sqrt(1.0 + 4.0 * 0.05 ** 2), abs=1e-6)  # both offsets alike
+    assert shaped[100.0][0] == pytest.approx(np.sqrt(1.0 + 4.0 * 0.05 ** 2), abs=1e-6)
+    assert shaped[100.0][1] == pytest.approx(np.sqrt(1.0 + 100.0 * 0.05 ** 2), abs=1e-6)
