@@ -188,6 +188,14 @@ def test_noisy_student_clean_teacher(teacher):
     np.testing.assert_array_equal(first["proprio"], obs_before["proprio_clean"])
     assert np.abs(obs_before["proprio"] - obs_before["proprio_clean"])[:, 5:8].max() > 0.05  # the student's is noisy
     np.testing.assert_array_equal(buf.get(np.array([0]))["proprio"][0, 0].numpy(), obs_before["proprio"][0])
+    # a teacher trained with the noise reads what the student reads
+    seen.clear()
+    col = Collector(groups, args.hidden, np.random.default_rng(0), teacher_sees_noise=True)
+    col.reset(0, beta=1.0)
+    obs_before = col.obs[0]
+    col.collect(make_student(args), ChunkBuffer(64, 4, args.hidden), 4, beta=1.0)
+    np.testing.assert_array_equal(seen[0]["proprio"], obs_before["proprio"])
+    assert not np.array_equal(seen[0]["proprio"], obs_before["proprio_clean"])
 
 
 def test_behaviour_cloning_reduces_the_label_loss(teacher):
@@ -324,6 +332,8 @@ def test_cli_help_json_and_bad_inputs(teacher, tmp_path, capsys):
     _, ns = _cli(["distill", "--teacher", str(tmp_path / "missing.onnx"), "--out", str(out)])
     with pytest.raises(FileNotFoundError, match="no such teacher"):
         run(ns)
+    _, ns = _cli(["distill", "--teacher", teacher, "--teacher-sees-noise", "--out", str(out)])
+    assert run(ns) == 2 and "--teacher-sees-noise needs --noise" in capsys.readouterr().err
     _, ns = _cli(["distill", "--teacher", teacher, "--noise", "colour=1", "--out", str(out)])
     with pytest.raises(ValueError, match="unknown noise"):
         run(ns)

@@ -116,6 +116,11 @@ class DistillArgs:
     max_episode_steps: int = 250
     noise: dict = field(default_factory=dict)
     """sensor noise (sim_bridge.env.NoiseConfig fields), e.g. {"depth_m": 0.02, "latency_steps": [0, 2]}"""
+    teacher_sees_noise: bool = False
+    """with noise: the teacher labels (and drives) from the student's noisy, delayed sensors, not the
+    clean ones. For a teacher trained with that noise (`teacher --noise`): its labels are actions
+    that can be chosen from what the student sees, where a clean-sensor teacher's are not (under
+    20-40 ms of latency they need the present state)"""
     awareness: bool | None = None
     """reward config of the envs (only the logged raw return depends on it; the normalised
     return does not). None: the teacher's own setting, from its metadata"""
@@ -302,8 +307,9 @@ class Collector:
     persist across calls (the envs keep running between iterations)."""
 
     def __init__(self, groups: list[Group], hidden: int, rng: np.random.Generator,
-                 label_weight: Callable[[np.ndarray], np.ndarray] | None = None):
+                 label_weight: Callable[[np.ndarray], np.ndarray] | None = None, teacher_sees_noise: bool = False):
         self.groups = groups
+        self.teacher_suffix = "" if teacher_sees_noise else "_clean"  # which observation the teacher reads
         self.label_weight = label_weight  # x^g [N] (m) -> loss weight [N]; None: 1
         self.N = sum(g.env.num_envs for g in groups)
         self.rng = rng
@@ -369,9 +375,11 @@ class Collector:
             a_s, _, h_next = student.step(torch.from_numpy(image), torch.from_numpy(proprio), self.h)
             a_s = a_s.numpy()
             tt = time.perf_counter()
-            # the teacher labels (and drives) from the clean sensors when the student's are noisy
-            a_t = np.concatenate([g.teacher({"gap_points": o.get("gap_points_clean", o["gap_points"]),
-                                             "proprio": o.get("proprio_clean", o["proprio"])})[0]
+            # the teacher labels (and drives) from the clean sensors when the student's are noisy,
+            # unless it was trained for the noise (teacher_sees_noise)
+            sfx = self.teacher_suffix
+            a_t = np.concatenate([g.teacher({"gap_points": o.get("gap_points" + sfx, o["gap_points"]),
+                                             "proprio": o.get("proprio" + sfx, o["proprio"])})[0]
                                   for g, o in zip(self.groups, self.obs)])
             t_teacher += time.perf_counter() - tt
             t_student += tt - ts
@@ -543,7 +551,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     teachers = _teacher_info(groups)
 
     rng = np.random.default_rng([args.seed, start_iter])
-    collector = Collector(groups, args.hidden, rng, label_weight=args.label_weight)
+    collector = Collector(groups, args.hidden, rng, label_weight=args.label_weight,
+                          teacher_sees_noise=args.teacher_sees_noise)
     collector.reset(args.seed + 1000 * start_iter, args.beta(start_iter))
 
     csv_path = out / "progress.csv"
@@ -700,6 +709,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--noise", nargs="*", metavar="KEY=VALUE",
                    help="sensor noise for robustness runs (NoiseConfig fields), e.g. depth_m=0.02 "
                         "velocity_m_s=0.05 latency_steps=0,2")
+    p.add_argument("--teacher-sees-noise", dest="teacher_sees_noise", action="store_true",
+                   help="with --noise: the teacher labels from the student's noisy, delayed sensors instead of the "
+                        "clean ones (for a teacher trained with the noise, `teacher --noise`)")
     p.add_argument("--hidden", type=int, default=d.hidden, help=f"GRU hidden size (default {d.hidden})")
     p.add_argument("--max-episode-steps", dest="max_episode_steps", type=int, default=d.max_episode_steps,
                    help=f"episode time limit in control steps (default {d.max_episode_steps})")
@@ -720,6 +732,10 @@ def args_from_namespace(ns: argparse.Namespace) -> DistillArgs:
 def run(ns: argparse.Namespace) -> int:
     """``gaprt-train distill``: returns the exit code."""
     args = args_from_namespace(ns)
+    if args.teacher_sees_noise and not args.noise:
+        print("error: --teacher-sees-noise needs --noise (without noise the teacher sees what the student sees)",
+              file=sys.stderr)
+        return 2
     for t in (args.teacher, args.teacher2):
         if t is not None:
             load_teacher(t)  # fail now, with a clear message
