@@ -130,19 +130,31 @@ def write_report(runs: list[str], out: str | Path, evals: dict[str, str] | None 
         posed = {n: e for n, e in tilted.items() if any("approach" in r for r in e["per_tilt_deg"].values())}
         if posed:
             lines += ["", "## How the failures meet the wall", "",
-                      "The median angle between body y and the gap's long axis where the centre first comes "
-                      "within 25 cm of the wall's centre plane, passes / failures (`per_tilt_deg[...]['approach']`): "
-                      "a failure further off than the passes did not bank as the gap needs.", "",
+                      "Where the centre first comes within 25 cm of the wall's centre plane "
+                      "(`per_tilt_deg[...]['approach']`), passes / failures: the median offset across the gap's "
+                      "narrow side (cm) and, where recorded, the velocity's angle towards that side (°). Banked "
+                      "past 56° the thrust floor pushes the vehicle across the narrow side "
+                      "(docs/teacher-experiments.md, session 7).", "",
                       "| name | gaps | " + " | ".join(f"{b}°" for b in bins) + " |",
                       "|---|---|" + "---|" * len(bins)]
 
+            def side(ap):
+                drift = f" {ap['drift_deg']:.0f}°" if "drift_deg" in ap else ""
+                return f"{ap['short_cm']:.1f} cm{drift}"
+
             def cell(r):
                 ap = r.get("approach", {})
-                return " / ".join(f"{ap[k]['align_deg']:.0f}°" if k in ap else "–" for k in ("success", "failure"))
+                return " / ".join(side(ap[k]) if k in ap else "–" for k in ("success", "failure"))
 
             for name, e in posed.items():
                 lines.append(f"| {name} | {e.get('gaps')} | "
                              + " | ".join(cell(e["per_tilt_deg"][b]) for b in bins) + " |")
+        shaped = {n: e for n, e in tilted.items() if "per_geometry_tilt" in e}
+        for name, e in shaped.items():
+            lines += ["", f"## {name}: success by geometry and bank angle", "",
+                      "| geometry | " + " | ".join(f"{b}°" for b in bins) + " |", "|---|" + "---|" * len(bins)]
+            for geo, row in e["per_geometry_tilt"].items():
+                lines.append(f"| {geo} | " + " | ".join("–" if row.get(b) is None else f"{row[b]:.2f}" for b in bins) + " |")
     (out / "README.md").write_text("\n".join(lines) + "\n")
     return out
 
