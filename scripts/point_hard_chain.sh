@@ -1,23 +1,24 @@
 #!/usr/bin/env bash
 # The shipped point_hard teacher's training (models/point_hard.md) as one resumable chain:
-# four `gaprt-train teacher` stages, each started from the previous stage's checkpoint and
-# stopped (--stop-at) where the shipped chain was stopped by hand, then the mean of stage 4's
-# snapshots 300-900. Run it again after an interruption: every stage resumes from its checkpoint,
-# and a finished stage only re-reads its checkpoint. ~400M env steps: ~2.5 h alone on 2 cores,
-# ~5 h with a second run on the machine.
+# five `gaprt-train teacher` stages, each started from the previous stage's checkpoint and
+# stopped (--stop-at) where the shipped chain was stopped by hand; stages 4 and 5 are averaged
+# over their snapshots. Run it again after an interruption: every stage resumes from its
+# checkpoint, and a finished stage only re-reads its checkpoint. ~490M env steps: ~3 h alone on
+# 2 cores, ~6 h with a second run on the machine.
 #
 # usage: scripts/point_hard_chain.sh PREFIX [TEACHER_ARGS...]
-#   PREFIX        run directories PREFIX-1 .. PREFIX-4 and the averaged teacher PREFIX.pt
+#   PREFIX        run directories PREFIX-1 .. PREFIX-5, the stage-4 average PREFIX-4.pt (the
+#                 teacher pixel.onnx was distilled from) and the final teacher PREFIX.pt
 #   TEACHER_ARGS  added to every stage, e.g. --no-awareness (the paper's w/o-DA ablation);
 #                 not --reward, which the stages set themselves
 #
-# Differences from the shipped chain, which grew by hand over four sessions: stage 1 uses its
+# Differences from the shipped chain, which grew by hand over five sessions: stage 1 uses its
 # final settings from the start (the shipped run began with --curriculum-threshold 0.75 and
-# without lambda_roll_align, see models/point_simple.md), and every stage evaluates itself every
+# without lambda_roll_align, see models/point_hard.md), and every stage evaluates itself every
 # 150 iterations (stages 1-2 of the shipped chain predate that).
 set -euo pipefail
 if [ $# -lt 1 ] || [[ $1 == -* ]]; then
-    sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//'
     exit 2
 fi
 prefix=$1
@@ -45,9 +46,13 @@ gaprt-train teacher --gaps hard --ir runs/ir_hard.npz --init-from "$prefix-1" --
 gaprt-train teacher --gaps hard --ir runs/ir_hard.npz --init-from "$prefix-2" --reset-std \
     --init-log-std -3.0 -2.5 -3.0 -3.0 --min-log-std -3.5 --lr 2.5e-4 --reward lambda_roll_align=0.05 \
     --steps 200000000 --stop-at 137625600 --out "$prefix-3" "${common[@]}"
-# 4: the 8000-trajectory informed-reset set (59.0M steps, snapshots every 150 iterations)
+# 4: the 8000-trajectory informed-reset set (59.0M steps), then the mean of its snapshots 300-900
 gaprt-train teacher --gaps hard --ir runs/ir_hard8k.npz --init-from "$prefix-3" --min-log-std -3.5 --lr 2.5e-4 \
     --reward lambda_roll_align=0.05 --steps 200000000 --stop-at 58982400 --out "$prefix-4" "${common[@]}"
-# the teacher: the mean of snapshots 300-900
-[ -f "$prefix.pt" ] || gaprt-train average "$prefix-4" --first 300 --last 900 --out "$prefix.pt"
+[ -f "$prefix-4.pt" ] || gaprt-train average "$prefix-4" --first 300 --last 900 --out "$prefix-4.pt"
+# 5: from the stage-4 average, a 16x stronger pull across the gap's narrow side (88.5M steps)
+gaprt-train teacher --gaps hard --ir runs/ir_hard8k.npz --init-from "$prefix-4.pt" --min-log-std -3.5 --lr 2.5e-4 \
+    --reward lambda_roll_align=0.05 shaping_across_weight=256 --steps 200000000 --stop-at 88473600 \
+    --out "$prefix-5" "${common[@]}"
+[ -f "$prefix.pt" ] || gaprt-train average "$prefix-5" --out "$prefix.pt"
 echo "teacher: $prefix.pt (export with: gaprt-train export $prefix.pt --out FILE.onnx)"
