@@ -54,9 +54,9 @@ def test_report_tables_the_approach_pose(tmp_path):
     row = next(line for line in md.splitlines() if line.startswith("| topid | simple |") and " cm" in line)
     first = res["per_tilt_deg"]["0-15"]["approach"]["success"]
     assert f"{first['short_cm']:.1f} cm {first['drift_deg']:.0f}° / " in row
-    assert "## topid: success by geometry and bank angle" in md
-    rect = next(line for line in md.splitlines() if line.startswith("| rectangle |"))
-    cells = rect.strip("|").split("|")[1:]
+    assert "## Success by geometry and bank angle" in md
+    rect = next(line for line in md.splitlines() if line.startswith("| topid | simple | rectangle |"))
+    cells = rect.strip("|").split("|")[3:]
     assert len(cells) == len(res["per_tilt_deg"])
     assert [c.strip() for c in cells] == ["–" if v is None else f"{v:.2f}"
                                           for v in res["per_geometry_tilt"]["rectangle"].values()]

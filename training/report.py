@@ -150,11 +150,16 @@ def write_report(runs: list[str], out: str | Path, evals: dict[str, str] | None 
                 lines.append(f"| {name} | {e.get('gaps')} | "
                              + " | ".join(cell(e["per_tilt_deg"][b]) for b in bins) + " |")
         shaped = {n: e for n, e in tilted.items() if "per_geometry_tilt" in e}
-        for name, e in shaped.items():
-            lines += ["", f"## {name}: success by geometry and bank angle", "",
-                      "| geometry | " + " | ".join(f"{b}°" for b in bins) + " |", "|---|" + "---|" * len(bins)]
-            for geo, row in e["per_geometry_tilt"].items():
-                lines.append(f"| {geo} | " + " | ".join("–" if row.get(b) is None else f"{row[b]:.2f}" for b in bins) + " |")
+        if shaped:
+            lines += ["", "## Success by geometry and bank angle", "",
+                      "(`per_geometry_tilt`; the thin rhombus, triangle and parallelogram fail first as the bank grows)", "",
+                      "| name | gaps | geometry | " + " | ".join(f"{b}°" for b in bins) + " |",
+                      "|---|---|---|" + "---|" * len(bins)]
+            for name, e in shaped.items():
+                for i, (geo, row) in enumerate(e["per_geometry_tilt"].items()):
+                    head = f"{name} | {e.get('gaps')}" if i == 0 else " | "
+                    lines.append(f"| {head} | {geo} | "
+                                 + " | ".join("–" if row.get(b) is None else f"{row[b]:.2f}" for b in bins) + " |")
     (out / "README.md").write_text("\n".join(lines) + "\n")
     return out
 
