@@ -22,10 +22,16 @@ import torch
 NETWORK_KEYS = ("actor", "critic", "student", "pixel_rl")
 
 
+def snapshot_iteration(path: Path) -> int | None:
+    """NN of a snapshot file ``iter_NN.pt``; None for a file not named by an iteration number."""
+    digits = Path(path).stem[len("iter_"):]
+    return int(digits) if Path(path).stem.startswith("iter_") and digits.isdigit() else None
+
+
 def snapshot_files(run_dir: str | Path, first: int = 0, last: int | None = None) -> list[Path]:
     """``RUN/snapshots/iter_NN.pt`` with ``first <= NN <= last`` (``last`` None: no bound), in
     iteration order; files there not named by an iteration number are left out."""
-    numbered = [(int(p.stem[5:]), p) for p in Path(run_dir).glob("snapshots/iter_*.pt") if p.stem[5:].isdigit()]
+    numbered = [(n, p) for p in Path(run_dir).glob("snapshots/iter_*.pt") if (n := snapshot_iteration(p)) is not None]
     return [p for n, p in sorted(numbered) if n >= first and (last is None or n <= last)]
 
 

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from .averaging import average_to_file, snapshot_files
+from .averaging import average_to_file, snapshot_files, snapshot_iteration
 from .evaluate import OnnxEvalPolicy, evaluate
 from .export import export_run
 
@@ -29,10 +29,6 @@ from .export import export_run
 def snapshots(run_dir: str | Path) -> list[Path]:
     """The run's snapshot files, in iteration order (``RUN/snapshots/iter_NN.pt``)."""
     return snapshot_files(run_dir)
-
-
-def _iteration(p: Path) -> int:
-    return int(p.stem.split("_")[1])
 
 
 def select_snapshot(run_dir: str | Path, gaps: list[str], out: str | Path, episodes: int = 300, seed: int = 1,
@@ -50,13 +46,13 @@ def select_snapshot(run_dir: str | Path, gaps: list[str], out: str | Path, episo
         raise ValueError("nothing to select from: no single snapshots and no averages")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        candidates = [(p.name, _iteration(p), p) for p in snaps] if singles else []
+        candidates = [(p.name, snapshot_iteration(p), p) for p in snaps] if singles else []
         for f in averages or []:
-            members = [p for p in snaps if _iteration(p) >= f]
+            members = [p for p in snaps if snapshot_iteration(p) >= f]
             if not members:
                 raise ValueError(f"--averages {f}: no snapshot from iteration {f} on")
             ck = average_to_file(members, Path(tmp) / f"mean_from_{f}.pt")
-            last = _iteration(members[-1])
+            last = snapshot_iteration(members[-1])
             candidates.append((f"mean of iterations {f}-{last} ({len(members)})", last, ck))
         for name, iteration, src in candidates:
             t0 = time.perf_counter()
