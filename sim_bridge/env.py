@@ -413,7 +413,8 @@ class GapVecEnv:
         ``long_m`` / ``short_m`` the centre's offset from the gap centre along the principal axis and
         across it (m, gap plane), ``xg_m`` the distance along the normal (m, < 0 in front),
         ``drift_deg`` the angle of the velocity out of the plane of the normal and the principal axis,
-        i.e. towards the gap's narrow side (0..90; 0 when at rest)."""
+        i.e. towards the gap's narrow side (0..90; 0 when at rest), ``speed_m_s`` the velocity along
+        the normal (m/s, > 0 towards the wall; the faster, the shorter the time inside the wall)."""
         idx = np.arange(self.num_envs) if idx is None else np.asarray(idx)
         R_gb = np.einsum("nji,njk->nik", self.R_wg[idx], self.R_wb[idx])  # body axes in the gap frame
         a = self._axis_g[self.gap_index[idx]]
@@ -426,7 +427,8 @@ class GapVecEnv:
         return {"align_deg": np.degrees(np.arccos(np.clip(c, 0.0, 1.0))),
                 "nose_deg": np.degrees(np.arccos(np.clip(R_gb[:, 0, 0], -1.0, 1.0))),
                 "long_m": np.einsum("ni,ni->n", d, a), "short_m": np.einsum("ni,ni->n", d, across),
-                "xg_m": d[:, 0], "drift_deg": np.degrees(np.arcsin(np.clip(drift, 0.0, 1.0)))}
+                "xg_m": d[:, 0], "drift_deg": np.degrees(np.arcsin(np.clip(drift, 0.0, 1.0))),
+                "speed_m_s": v[:, 0]}
 
     def gap_tilt_rad(self) -> np.ndarray:
         """[N] angle (rad, 0..pi/2) between each gap's principal axis and the horizontal: the

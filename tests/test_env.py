@@ -706,6 +706,7 @@ def test_pose_in_gap_measures_bank_error_and_offsets():
     assert abs(pose["long_m"][0]) == pytest.approx(0.06, abs=1e-3)
     assert abs(pose["short_m"][0]) == pytest.approx(0.02, abs=1e-3)
     assert pose["xg_m"] == pytest.approx([-0.5, -0.3])
+    assert pose["speed_m_s"] == pytest.approx([1.0, 2.0])  # along the normal only
     sub = env.pose_in_gap(np.array([1]))
     assert sub["align_deg"].shape == (1,) and sub["xg_m"][0] == pytest.approx(-0.3)
 

@@ -15,6 +15,7 @@ def test_approach_pose_is_recorded_for_every_episode_that_reaches_the_wall():
         assert 0.0 <= side["align_deg"] <= 90.0 and 0.0 <= side["nose_deg"] <= 180.0
         assert side["long_cm"] < 40.0 and side["short_cm"] < 40.0  # within the simple gaps' extent
         assert 0.0 <= side["drift_deg"] <= 90.0
+        assert 0.3 < side["speed_m_s"] < 6.0  # towards the wall, below the speeds the planner allows
     cells = res["per_geometry_tilt"]  # per geometry and bin: the success rate of the episodes in the cell
     assert set(cells) == set(res["per_geometry"]) and all(list(c) == list(res["per_tilt_deg"]) for c in cells.values())
     filled = [v for c in cells.values() for v in c.values() if v is not None]
@@ -53,7 +54,7 @@ def test_report_tables_the_approach_pose(tmp_path):
     assert "## How the failures meet the wall" in md
     row = next(line for line in md.splitlines() if line.startswith("| topid | simple |") and " cm" in line)
     first = res["per_tilt_deg"]["0-15"]["approach"]["success"]
-    assert f"{first['short_cm']:.1f} cm {first['drift_deg']:.0f}° / " in row
+    assert f"{first['short_cm']:.1f} cm {first['drift_deg']:.0f}° {first['speed_m_s']:.1f} m/s / " in row
     assert "## Success by geometry and bank angle" in md
     rect = next(line for line in md.splitlines() if line.startswith("| topid | simple | rectangle |"))
     cells = rect.strip("|").split("|")[3:]

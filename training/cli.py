@@ -229,10 +229,11 @@ def cmd_evaluate(args) -> int:
                   f"n={r['episodes']}")
         print("  by the bank angle the gap needs (its long axis from the horizontal); at the wall's approach, the "
               "medians of body y's misalignment with the gap's axis, the offset across the gap's narrow side and "
-              "the velocity's angle towards it, succeeded / failed:")
+              "the velocity's angle towards it and the speed along the wall's normal, succeeded / failed:")
         for b, r in res["per_tilt_deg"].items():
             ap = r.get("approach", {})
-            pose = " / ".join(f"{ap[k]['align_deg']:4.1f} deg {ap[k]['short_cm']:3.1f} cm {ap[k]['drift_deg']:4.1f} deg"
+            pose = " / ".join(f"{ap[k]['align_deg']:4.1f} deg {ap[k]['short_cm']:3.1f} cm {ap[k]['drift_deg']:4.1f} deg "
+                              f"{ap[k]['speed_m_s']:.2f} m/s"
                               if k in ap else "-" for k in ("success", "failure"))
             print(f"  {b + ' deg':>14}: success {r['success_rate']:.3f}  collision {r['collision_rate']:.3f}  "
                   f"n={r['episodes']}  approach {pose}")

@@ -112,7 +112,7 @@ def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int
 
 TILT_BINS_DEG = (0, 15, 30, 45, 60, 75, 90)
 APPROACH_XG_M = 0.25  # the approach pose is taken where the centre first comes this close to the wall's centre plane
-APPROACH_KEYS = ("align_deg", "nose_deg", "long_m", "short_m", "drift_deg")
+APPROACH_KEYS = ("align_deg", "nose_deg", "long_m", "short_m", "drift_deg", "speed_m_s")
 
 
 def approach_summary(approach: dict, ok: np.ndarray) -> dict:
@@ -128,7 +128,8 @@ def approach_summary(approach: dict, ok: np.ndarray) -> dict:
                       "nose_deg": round(float(np.median(approach["nose_deg"][m])), 2),
                       "long_cm": round(float(np.median(np.abs(approach["long_m"][m]))) * 100, 2),
                       "short_cm": round(float(np.median(np.abs(approach["short_m"][m]))) * 100, 2),
-                      "drift_deg": round(float(np.median(approach["drift_deg"][m])), 2)}
+                      "drift_deg": round(float(np.median(approach["drift_deg"][m])), 2),
+                      "speed_m_s": round(float(np.median(approach["speed_m_s"][m])), 2)}
     return out
 
 

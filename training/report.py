@@ -132,7 +132,8 @@ def write_report(runs: list[str], out: str | Path, evals: dict[str, str] | None 
             lines += ["", "## How the failures meet the wall", "",
                       "Where the centre first comes within 25 cm of the wall's centre plane "
                       "(`per_tilt_deg[...]['approach']`), passes / failures: the median offset across the gap's "
-                      "narrow side (cm) and, where recorded, the velocity's angle towards that side (°). Banked "
+                      "narrow side (cm) and, where recorded, the velocity's angle towards that side (°) and its "
+                      "component along the wall's normal (m/s). Banked "
                       "past 56° the thrust floor pushes the vehicle across the narrow side "
                       "(docs/teacher-experiments.md, session 7).", "",
                       "| name | gaps | " + " | ".join(f"{b}°" for b in bins) + " |",
@@ -140,7 +141,8 @@ def write_report(runs: list[str], out: str | Path, evals: dict[str, str] | None 
 
             def side(ap):
                 drift = f" {ap['drift_deg']:.0f}°" if "drift_deg" in ap else ""
-                return f"{ap['short_cm']:.1f} cm{drift}"
+                speed = f" {ap['speed_m_s']:.1f} m/s" if "speed_m_s" in ap else ""
+                return f"{ap['short_cm']:.1f} cm{drift}{speed}"
 
             def cell(r):
                 ap = r.get("approach", {})
