@@ -45,9 +45,10 @@ def cmd_pixel_rl(args) -> int:
         print("error: --init-from is for the point teacher; pixel-rl resumes from OUT/checkpoint.pt", file=sys.stderr)
         return 2
     if (args.tilt_priority or args.min_log_std is not None or args.eval_every != PixelPPOArgs.eval_every
-            or tuple(args.hidden) != PixelPPOArgs.hidden or args.lr_warmup_iters or args.stop_at_steps is not None):
-        print("error: --tilt-priority, --min-log-std, --eval-every, --hidden, --lr-warmup and --stop-at are for the point teacher",
-              file=sys.stderr)
+            or tuple(args.hidden) != PixelPPOArgs.hidden or args.lr_warmup_iters or args.stop_at_steps is not None
+            or args.mirror_coef):
+        print("error: --tilt-priority, --min-log-std, --eval-every, --hidden, --lr-warmup, --stop-at and --mirror-coef "
+              "are for the point teacher", file=sys.stderr)
         return 2
     return _run_ppo(args, PixelPPOArgs, train_pixel_rl)
 
@@ -80,6 +81,9 @@ def _run_ppo(args, args_cls, train) -> int:
         return 2
     if args.lr_warmup_iters < 0:
         print(f"error: --lr-warmup must be >= 0, got {args.lr_warmup_iters}", file=sys.stderr)
+        return 2
+    if not args.mirror_coef >= 0:
+        print(f"error: --mirror-coef must be >= 0, got {args.mirror_coef}", file=sys.stderr)
         return 2
     for name in ("hidden", "critic_hidden"):
         if name in kw:
@@ -353,6 +357,10 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
                    help="draw the gaps the policy fails more often: each 15-degree bin of the bank angle a gap "
                         "needs gets the weight (failure rate + 0.05)**ALPHA, random and informed resets alike "
                         "(default 0: the uniform task distribution)")
+    p.add_argument("--mirror-coef", dest="mirror_coef", type=float, default=d.mirror_coef, metavar="W",
+                   help="teacher: weight of the symmetry loss, which asks the actor to fly a task's mirror image "
+                        "(body y -> -y) as the mirror image of the task (training/symmetry.py; default 0: off, "
+                        "the paper)")
     p.add_argument("--eval-every", dest="eval_every", type=int, default=d.eval_every, metavar="ITERS",
                    help=f"teacher: every ITERS iterations fly --eval-episodes seeded episodes with the deterministic "
                         f"policy, log eval_success_rate and keep the checkpoint in OUT/snapshots/ for "

@@ -32,6 +32,7 @@ from sim_bridge.rewards import RewardConfig
 from .evaluate import evaluate
 from .networks import DeterministicPointPolicy, PointPolicy, ValueNet, grow_state_dict, squashed_gaussian_logp
 from .runlog import checkpoint_file
+from .symmetry import mirror_loss
 
 
 @dataclass
@@ -104,6 +105,10 @@ class PPOArgs:
     """prioritise the gaps the policy fails: episodes are drawn with the weight of their
     bank-angle bin set to (failure rate of the bin + 0.05) ** tilt_priority (0 = off, the paper's
     uniform task distribution); see TiltPriority"""
+    mirror_coef: float = 0.0
+    """weight of the symmetry loss (training.symmetry.mirror_loss): the actor's mean for the
+    mirror image of an observation (body y -> -y) should be the mirror image of its mean; 0 = off
+    (the paper). The task is symmetric, and a policy trained without it is not (session 8)"""
     min_log_std: float | None = None
     """floor of the exploration log std (None: none; without one PPO lets it collapse)"""
     eval_every: int = 150
@@ -364,7 +369,8 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
     csv_path = out / "progress.csv"
     fields = ["iteration", "global_step", "wall_s", "env_steps_per_s", "episodes", "success_rate",
               "success_rate_full", "normalized_return_full", "gap_scale", "collision_rate", "timeout_rate", "normalized_return", "return", "ep_length", "from_bank_frac", "success_rate_bank", "success_rate_random", "success_rate_steep", "steep_frac",
-              "lr", "approx_kl", "clip_frac", "value_loss", "explained_variance", "policy_loss", "std", "rollout_s", "update_s", "eval_success_rate"]
+              "lr", "approx_kl", "clip_frac", "value_loss", "explained_variance", "policy_loss", "std", "rollout_s", "update_s", "eval_success_rate",
+              "mirror_loss"]
     new_file = not csv_path.exists()
     if not new_file:  # a run resumed by a newer version keeps the columns its file started with
         with open(csv_path, newline="") as f:
@@ -431,7 +437,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         f_gi, f_u, f_logp = b_gi.reshape(B), b_u.reshape(B, 4), b_logp.reshape(B)
         f_adv, f_ret = adv.reshape(B), ret.reshape(B)
         mb = B // args.minibatches
-        kls, clips, vls, pls = [], [], [], []
+        kls, clips, vls, pls, syms = [], [], [], [], []
         stop = False
         for epoch in range(args.epochs):
             perm = torch.randperm(B)
@@ -443,6 +449,10 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
                 v = critic(f_priv[idx], f_gi[idx])
                 v_loss = 0.5 * ((v - f_ret[idx]) ** 2).mean()
                 loss = pg_loss + args.vf_coef * v_loss
+                if args.mirror_coef > 0:
+                    sym = mirror_loss(actor, f_pts[idx], f_pro[idx], mean)
+                    loss = loss + args.mirror_coef * sym
+                    syms.append(sym.item())
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 # clip separately: the critic's gradient must not scale the actor's away
@@ -500,6 +510,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
             "steep_frac": float(np.mean(tilt >= 3)) if n_ep else float("nan"),
             "lr": lr, "approx_kl": float(np.mean(kls)), "clip_frac": float(np.mean(clips)),
             "value_loss": float(np.mean(vls)), "policy_loss": float(np.mean(pls)),
+            "mirror_loss": float(np.mean(syms)) if syms else float("nan"),
             "explained_variance": float(1.0 - torch.var(f_ret - b_val.reshape(B)) / (torch.var(f_ret) + 1e-8)),
             "std": float(torch.exp(actor.log_std.detach()).mean()),
             "rollout_s": round(t_update - t_iter, 2), "update_s": round(time.perf_counter() - t_update, 2),
@@ -509,6 +520,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
             log(f"it {it + 1}/{args.iterations} steps {global_step:,} | {row['env_steps_per_s']:,} steps/s | "
                 f"SR {row['success_rate']:.3f} (1x {row['success_rate_full']:.3f}, gaps {scale_now:.2f}x; IR {row['success_rate_bank']:.3f}; >45deg {row['success_rate_steep']:.3f}) coll {row['collision_rate']:.3f} ret {row['normalized_return']:.3f} "
                 f"len {row['ep_length']:.0f} | kl {row['approx_kl']:.4f} std {row['std']:.3f} vloss {row['value_loss']:.3f} ev {row['explained_variance']:.2f} "
+                + (f"mirror {row['mirror_loss']:.2e} " if syms else "") +
                 f"| rollout {row['rollout_s']}s update {row['update_s']}s")
         evaluate_now = args.eval_every > 0 and (it + 1) % args.eval_every == 0
         if evaluate_now:
