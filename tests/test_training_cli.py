@@ -170,6 +170,22 @@ def test_teacher_with_tilt_priority_and_std_floor(workdir, capsys):
     assert rc == 2 and "point teacher" in err
 
 
+def test_teacher_with_the_symmetry_loss(workdir, capsys):
+    """--mirror-coef adds the symmetry loss: logged per iteration, and it falls as it trains."""
+    run = workdir / "mirror"
+    rc, _, _ = _run(capsys, "teacher", "--gaps", "simple", "--num-envs", "64", "--num-steps", "8", "--minibatches",
+                    "2", "--out", str(run), "--steps", str(64 * 8 * 4), "--mirror-coef", "50", "--lr", "0.003",
+                    "--eval-every", "0", "--json")
+    assert rc == 0
+    loss = [float(r["mirror_loss"]) for r in csv.DictReader(open(run / "progress.csv"))]
+    assert len(loss) == 4 and all(np.isfinite(loss)) and loss[-1] < 0.5 * loss[0]
+    assert "mirror" in (run / "train.log").read_text()
+    rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "m2"), "--steps", "1", "--mirror-coef", "-1")
+    assert rc == 2 and "--mirror-coef" in err
+    rc, _, err = _run(capsys, "pixel-rl", "--out", str(workdir / "prl"), "--steps", "1", "--mirror-coef", "1")
+    assert rc == 2 and "point teacher" in err
+
+
 def test_evaluate_model_and_report(workdir, capsys):
     rc, o, _ = _run(capsys, "evaluate", "--model", str(workdir / "p.onnx"), "--gaps", "hard", "--episodes", "20",
                     "--seed", "4", "--json")
