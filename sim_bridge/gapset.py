@@ -70,6 +70,14 @@ class Gap:
         """``n`` points uniformly spaced by arc length along the edge, [n, 2] (y^g, z^g), m."""
         return sample_perimeter(self.polygon_m, n)
 
+    @property
+    def mirror_symmetric(self) -> bool:
+        """Whether the gap is its own mirror image under y^g -> -y^g (the world's left-right
+        reflection at zero roll): a task with this gap and roll r then mirrors to one with roll -r."""
+        mirrored = self.polygon_m * np.array([-1.0, 1.0])
+        dist = np.linalg.norm(mirrored[:, None, :] - self.polygon_m[None, :, :], axis=2)
+        return bool(np.all(dist.min(axis=1) < 1e-9))
+
     def principal_axis(self) -> np.ndarray:
         """Unit vector [2] (y^g, z^g) of the edge's principal (longest) axis: the direction
         the body's y axis should take through the gap. Sign arbitrary (the axis is a line)."""

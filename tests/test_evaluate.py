@@ -20,6 +20,10 @@ def test_approach_pose_is_recorded_for_every_episode_that_reaches_the_wall():
     assert set(cells) == set(res["per_geometry"]) and all(list(c) == list(res["per_tilt_deg"]) for c in cells.values())
     filled = [v for c in cells.values() for v in c.values() if v is not None]
     assert filled and all(0.0 <= v <= 1.0 for v in filled)
+    # the mirror-symmetric geometries (all but the parallelogram) split by the sign of the gap roll
+    signs = res["per_roll_sign"]
+    n_sym = sum(r["episodes"] for name, r in res["per_geometry"].items() if name != "parallelogram")
+    assert signs["positive"]["episodes"] + signs["negative"]["episodes"] == n_sym
     per_bin = sum(r["approach"].get(k, {}).get("episodes", 0) for r in res["per_tilt_deg"].values()
                   for k in ("success", "failure"))
     assert per_bin == sum(s["episodes"] for s in ap.values())

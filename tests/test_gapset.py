@@ -11,6 +11,7 @@ import pytest
 from gaprt.contract import N_GAP_POINTS, WALL_THICKNESS_M
 from sim_bridge.gapset import (
     ELLIPSE_SAMPLES,
+    Gap,
     GapSetError,
     load_gapset,
     parse_gapset,
@@ -439,3 +440,13 @@ def test_edge_points_of_hard_rectangle_explicit():
     on_left = np.isclose(pts[:, 0], -0.22)
     assert on_right.sum() == 5 and on_left.sum() == 5
     assert np.all(np.isclose(np.abs(pts[:, 0]), 0.22) | np.isclose(np.abs(pts[:, 1]), 0.08))
+
+
+@pytest.mark.parametrize("name", ["simple", "hard"])
+def test_mirror_symmetry_of_the_shipped_geometries(name):
+    """All shipped shapes but the parallelogram are their own left-right mirror image."""
+    gs = load_gapset(name)
+    assert {g.name: g.mirror_symmetric for g in gs.gaps} == {
+        "rectangle": True, "rhombus": True, "triangle": True, "ellipse": True, "parallelogram": False}
+    shifted = Gap("off-centre", gs.gaps[0].polygon_m + [0.05, 0.0], 0.1, "polygon")
+    assert not shifted.mirror_symmetric  # a rectangle moved sideways is not

@@ -244,6 +244,10 @@ def cmd_evaluate(args) -> int:
         print("  success by geometry and bank angle (deg): " + " ".join(f"{b:>6}" for b in res["per_tilt_deg"]))
         for name, row in res["per_geometry_tilt"].items():
             print(f"  {name:>14}" + " " * 29 + " ".join("     -" if v is None else f"{v:6.2f}" for v in row.values()))
+        if "per_roll_sign" in res:
+            pos, neg = res["per_roll_sign"]["positive"], res["per_roll_sign"]["negative"]
+            print(f"  the mirror-symmetric gaps rolled + / -: success {pos['success_rate']:.3f} / "
+                  f"{neg['success_rate']:.3f} (n={pos['episodes']} / {neg['episodes']}; the task is symmetric)")
         if res.get("visible_fraction") is not None:
             print(f"  on the way in (until 25 cm from the wall): {100 * res['visible_fraction']:.1f}% of the gap "
                   f"points in the camera's view, body x {res['heading_deg']:.1f} deg off the line to the gap (means)")

@@ -107,7 +107,9 @@ def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int
                 break
     with np.errstate(invalid="ignore", divide="ignore"):
         view = {"visible_fraction": vis_sum / vis_n, "heading_deg": head_sum / vis_n}
-    return summarize(outcome, nret, length, tasks.gap_index, gapset.names, np.degrees(tilt), approach, view)
+    symmetric = np.array([g.mirror_symmetric for g in gapset.gaps])[tasks.gap_index]
+    roll_sign = np.where(symmetric, np.sign(tasks.roll_rad), 0.0)
+    return summarize(outcome, nret, length, tasks.gap_index, gapset.names, np.degrees(tilt), approach, view, roll_sign)
 
 
 TILT_BINS_DEG = (0, 15, 30, 45, 60, 75, 90)
@@ -133,14 +135,19 @@ def approach_summary(approach: dict, ok: np.ndarray) -> dict:
     return out
 
 
-def summarize(outcome, nret, length, gap_index, names, tilt_deg=None, approach=None, view=None) -> dict:
+def summarize(outcome, nret, length, gap_index, names, tilt_deg=None, approach=None, view=None,
+              roll_sign=None) -> dict:
     """Rates overall, per geometry and (with ``tilt_deg``, the bank angle each gap needs,
     :meth:`GapVecEnv.gap_tilt_rad`) per 15-degree tilt bin; with ``approach`` (the pose at the
     wall's approach per episode, NaN where never reached) its medians, succeeded against failed;
     with ``view`` (per episode, over the approach: ``visible_fraction``, the mean fraction of the
     gap points inside the camera's FOV, and ``heading_deg``, the mean angle between body x and
     the line to the gap's centre -- what the distillation-awareness reward pays for) their means.
-    With ``tilt_deg`` also ``per_geometry_tilt``: the success rate of each geometry in each bin."""
+    With ``tilt_deg`` also ``per_geometry_tilt``: the success rate of each geometry in each bin.
+    With ``roll_sign`` (per episode: the sign of the gap roll where the geometry is its own mirror
+    image, :attr:`Gap.mirror_symmetric`, else 0) ``per_roll_sign``: those episodes split by the
+    sign. The task is left-right symmetric, so a policy that has learned it scores the same on both
+    (training/symmetry.py)."""
     def block(m):
         k = max(int(m.sum()), 1)
         extra = {} if approach is None else {"approach": approach_summary({a: v[m] for a, v in approach.items()},
@@ -158,6 +165,8 @@ def summarize(outcome, nret, length, gap_index, names, tilt_deg=None, approach=N
 
     res = block(np.ones(len(outcome), dtype=bool))
     res["per_geometry"] = {name: block(gap_index == i) for i, name in enumerate(names)}
+    if roll_sign is not None:
+        res["per_roll_sign"] = {"positive": block(roll_sign > 0), "negative": block(roll_sign < 0)}
     if tilt_deg is not None:
         b = np.clip(np.digitize(tilt_deg, TILT_BINS_DEG[1:-1]), 0, len(TILT_BINS_DEG) - 2)
         bins = [f"{lo}-{hi}" for lo, hi in zip(TILT_BINS_DEG[:-1], TILT_BINS_DEG[1:])]
