@@ -60,6 +60,9 @@ def test_report_tables_the_approach_pose(tmp_path):
     first = res["per_tilt_deg"]["0-15"]["approach"]["success"]
     assert f"{first['short_cm']:.1f} cm {first['drift_deg']:.0f}° {first['speed_m_s']:.1f} m/s / " in row
     assert "## Success by geometry and bank angle" in md
+    sym = next(line for line in md.splitlines() if line.startswith("| topid | simple |") and "/" in line
+               and line.count("|") == 6)
+    assert f"| {res['per_roll_sign']['positive']['success_rate']:.3f} |" in sym
     rect = next(line for line in md.splitlines() if line.startswith("| topid | simple | rectangle |"))
     cells = rect.strip("|").split("|")[3:]
     assert len(cells) == len(res["per_tilt_deg"])

@@ -162,6 +162,17 @@ def write_report(runs: list[str], out: str | Path, evals: dict[str, str] | None 
                     head = f"{name} | {e.get('gaps')}" if i == 0 else " | "
                     lines.append(f"| {head} | {geo} | "
                                  + " | ".join("–" if row.get(b) is None else f"{row[b]:.2f}" for b in bins) + " |")
+    mirrored = {n: e for n, e in ev.items() if "per_roll_sign" in e}
+    if mirrored:
+        lines += ["", "## Left-right symmetry", "",
+                  "(`per_roll_sign`) The gaps that are their own mirror image (all but the parallelogram), by the "
+                  "sign of their roll. The task is symmetric, so a policy that has learned it scores the same on "
+                  "both (training/symmetry.py).", "",
+                  "| name | gaps | roll > 0 | roll < 0 | episodes |", "|---|---|---|---|---|"]
+        for name, e in mirrored.items():
+            pos, neg = e["per_roll_sign"]["positive"], e["per_roll_sign"]["negative"]
+            lines.append(f"| {name} | {e.get('gaps')} | {pos['success_rate']:.3f} | {neg['success_rate']:.3f} | "
+                         f"{pos['episodes']} / {neg['episodes']} |")
     (out / "README.md").write_text("\n".join(lines) + "\n")
     return out
 
