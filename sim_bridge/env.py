@@ -32,6 +32,7 @@ from gaprt.contract import (
     IMAGE_SHAPE,
     N_GAP_POINTS,
     PROPRIO_DIM,
+    TWR_MIN,
     action_to_command,
     assemble_proprio,
     command_to_action,
@@ -365,7 +366,7 @@ class GapVecEnv:
         speed = np.linalg.norm(self.v, axis=1)
         terms = compute_terms(self.cfg.reward, self.xg, xg_prev, self.dist, dist_prev, action, self.last_action,
                               HOVER_ACTION, speed, n_vis, N_GAP_POINTS, nu_x, nu_g, self.R_wg[:, :, 0], collided,
-                              self.shape_dist, shape_prev, *self._roll_align_axes())
+                              self.shape_dist, shape_prev, *self._roll_align_axes(), self._thrust_side_speed())
         reward = terms.sum(axis=1)
         self.ep_terms += terms
         self.ep_task += task_progress(self.cfg.reward, self.xg, xg_prev, self.dist, dist_prev, collided)
@@ -401,6 +402,18 @@ class GapVecEnv:
         if self.cfg.reward.lambda_roll_align <= 0:
             return None, None
         return self.R_wb[:, :, 1], self._gap_axis_world()
+
+    def _thrust_side_speed(self) -> np.ndarray | None:
+        """[N] m/s: the velocity across each gap's narrow side towards the side the thrust (body -z)
+        points to, on gaps that need more bank than arccos(TWR_MIN) (0 elsewhere); None when the
+        thrust-drift term is off, so the default reward pays nothing for it on the step path."""
+        if self.cfg.reward.lambda_thrust_drift <= 0:
+            return None
+        axis_g = self._axis_g[self.gap_index]
+        across_w = np.einsum("nij,nj->ni", self.R_wg, np.cross(np.array([1.0, 0.0, 0.0]), axis_g))
+        side = np.sign(np.einsum("ni,ni->n", -self.R_wb[:, :, 2], across_w))
+        v_t = side * np.einsum("ni,ni->n", self.v, across_w)
+        return np.where(np.cos(self.gap_tilt_rad()) < TWR_MIN, v_t, 0.0)
 
     def _gap_axis_world(self) -> np.ndarray:
         """[N, 3] each gap's principal (long) axis in the world frame (a line: sign arbitrary)."""

@@ -19,6 +19,10 @@ Terms, per control step (all "before weighting" values are in the units shown):
   roll_align -lambda_roll_align I[-align_zone <= x^g <= l] (1 - (nu^y . a^g)^2): the body y axis
              nu^y against the gap's principal axis a^g (a line: 180° apart is aligned); 0 by
              default (the paper has no such term; see docs/teacher-experiments.md)
+  thrust_drift -lambda_thrust_drift I[-drift_zone <= x^g < -l] max(0, v_T): v_T the velocity
+             across the gap's narrow side towards the side the thrust points to (m/s), on gaps
+             that need more bank than arccos(TWR_MIN) = 56°, where the thrust floor pushes that way
+             and nothing can slow that motion without leaving the alignment; 0 by default
 
 Notes where we read the paper:
 * The paper prints the aggressiveness indicator as |v| <= v_max, which would pay a
@@ -43,7 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-TERMS = ("traverse", "shaping", "jerk", "aggressive", "awareness", "collision", "roll_align")
+TERMS = ("traverse", "shaping", "jerk", "aggressive", "awareness", "collision", "roll_align", "thrust_drift")
 
 
 @dataclass(frozen=True)
@@ -67,11 +71,13 @@ class RewardConfig:
     awareness: bool = True  # False: the distillation-awareness terms are off (ablation)
     lambda_roll_align: float = 0.0  # roll-alignment penalty per step near the gap (0 = paper)
     align_zone_m: float = 1.0  # ... applied from this far in front of the wall's centre plane
+    lambda_thrust_drift: float = 0.0  # penalty per m/s of steep-gap drift towards the thrust side (0 = paper)
+    drift_zone_m: float = 0.6  # ... applied from this far in front of the wall's centre plane to the zone
 
 
 def compute_terms(cfg: RewardConfig, xg, xg_prev, dist, dist_prev, action, action_prev, hover_action,
                   speed, n_visible, n_points, nu_x, nu_g, n_g, collided, shape_dist=None,
-                  shape_dist_prev=None, nu_y=None, gap_axis=None) -> np.ndarray:
+                  shape_dist_prev=None, nu_y=None, gap_axis=None, v_thrust_side=None) -> np.ndarray:
     """Weighted reward terms [N, len(TERMS)] for one control step (see module docstring).
 
     xg, dist: [N] at t; *_prev at t-1. action, action_prev: [N, 4] normalised.
@@ -79,6 +85,8 @@ def compute_terms(cfg: RewardConfig, xg, xg_prev, dist, dist_prev, action, actio
     shaping distance (``shaping_lateral_weight``); defaults to ``dist`` (the paper's).
     nu_y, gap_axis: [N, 3] unit vectors (world), the body y axis and the gap's principal
     axis, for the roll-alignment term (ignored when ``lambda_roll_align`` is 0).
+    v_thrust_side: [N] m/s, the thrust-drift term's v_T (0 where it does not apply; ignored when
+    ``lambda_thrust_drift`` is 0).
     """
     l = cfg.zone_half_length_m
     in_zone = np.abs(xg) <= l
@@ -106,6 +114,11 @@ def compute_terms(cfg: RewardConfig, xg, xg_prev, dist, dist_prev, action, actio
         out[:, 6] = -cfg.lambda_roll_align * np.where(near, 1.0 - c * c, 0.0)
     else:
         out[:, 6] = 0.0
+    if cfg.lambda_thrust_drift > 0 and v_thrust_side is not None:
+        approach = (xg >= -cfg.drift_zone_m) & (xg < -l)
+        out[:, 7] = -cfg.lambda_thrust_drift * np.where(approach, np.maximum(v_thrust_side, 0.0), 0.0)
+    else:
+        out[:, 7] = 0.0
     return out
 
 

@@ -637,6 +637,36 @@ def test_roll_align_term_near_the_gap_only():
     assert _terms(xg=-0.5, nu_y=np.array([[0.0, 0, 1]]), gap_axis=axis)[T["roll_align"]] == 0.0  # paper default
 
 
+def test_thrust_drift_term_on_the_approach_only():
+    """Drift towards the thrust side costs lambda per m/s between drift_zone_m in front of the
+    wall's centre plane and the traversing zone; drift away from it, and the paper default, nothing."""
+    cfg = RewardConfig(lambda_thrust_drift=0.2)
+    for v_t, xg, want in ((0.5, -0.4, -0.1), (-0.5, -0.4, 0.0), (0.5, -0.8, 0.0), (0.5, -0.1, 0.0)):
+        t = _terms(cfg=cfg, xg=xg, xg_prev=xg, v_thrust_side=np.array([v_t]))
+        assert t[T["thrust_drift"]] == pytest.approx(want)
+    assert _terms(xg=-0.4, v_thrust_side=np.array([0.5]))[T["thrust_drift"]] == 0.0
+
+
+def test_thrust_side_speed_on_steep_gaps():
+    """A body banked 80 deg with a rectangle rolled 80 deg, moving across the narrow side: the
+    speed is signed by the side the thrust points to, and gaps needing < 56 deg of bank give 0."""
+    env = GapVecEnv(3, "hard", config=EnvConfig(reward=RewardConfig(lambda_thrust_drift=0.2)), autoreset=False)
+    assert GapVecEnv(1, "hard")._thrust_side_speed() is None  # off by default
+    r = np.radians(80.0)
+    # gap frame (normal, y^g, z^g): the rectangle's narrow side is along z^g
+    tasks = [tasks_at([[-0.4, 0.0, 0.0]], vel_g=[2.0, 0.0, vz], roll=roll, yaw=0.0, body_rpy=[[roll, 0.0, 0.0]])
+             for vz, roll in ((0.3, r), (-0.3, r), (0.3, np.radians(30.0)))]
+    both = tasks[0].take(np.array([0, 0, 0]))
+    for i in (1, 2):
+        for k in ("roll_rad", "p0_m", "v0_m_s", "q0_wxyz"):
+            getattr(both, k)[i] = getattr(tasks[i], k)[0]
+    env.reset(seed=0, options={"tasks": both})
+    v = env._thrust_side_speed()
+    assert abs(v[0]) == pytest.approx(0.3, abs=1e-6) and v[1] == pytest.approx(-v[0]) and v[2] == 0.0
+    # z^g is "down" in the rolled gap plane and the thrust points body-up, so +z^g is away from it
+    assert v[0] < 0
+
+
 def test_principal_axis_is_the_long_side():
     rect = HARD.gaps[RECT]
     assert abs(rect.principal_axis()[0]) == pytest.approx(1.0, abs=1e-4)  # 44 cm wide, 16 cm tall
