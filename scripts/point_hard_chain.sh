@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # The shipped point_hard teacher's training (models/point_hard.md) as one resumable chain:
-# five `gaprt-train teacher` stages, each started from the previous stage's checkpoint and
-# stopped (--stop-at) where the shipped chain was stopped by hand; stages 4 and 5 are averaged
+# six `gaprt-train teacher` stages, each started from the previous stage's checkpoint and
+# stopped (--stop-at) where the shipped chain was stopped by hand; stages 4, 5 and 6 are averaged
 # over their snapshots. Run it again after an interruption: every stage resumes from its
-# checkpoint, and a finished stage only re-reads its checkpoint. ~490M env steps: ~3 h alone on
-# 2 cores, ~6 h with a second run on the machine.
+# checkpoint, and a finished stage only re-reads its checkpoint. ~560M env steps: ~3.5 h alone on
+# 2 cores, ~7 h with a second run on the machine.
 #
 # usage: scripts/point_hard_chain.sh PREFIX [TEACHER_ARGS...]
-#   PREFIX        run directories PREFIX-1 .. PREFIX-5, the stage-4 average PREFIX-4.pt (the
-#                 teacher pixel.onnx was distilled from) and the final teacher PREFIX.pt
+#   PREFIX        run directories PREFIX-1 .. PREFIX-6, the stage-4 average PREFIX-4.pt (the
+#                 teacher pixel.onnx was distilled from), PREFIX-5.pt and the final teacher PREFIX.pt
 #   TEACHER_ARGS  added to every stage, e.g. --no-awareness (the paper's w/o-DA ablation);
 #                 not --reward, which the stages set themselves
 #
@@ -54,5 +54,11 @@ gaprt-train teacher --gaps hard --ir runs/ir_hard8k.npz --init-from "$prefix-3" 
 gaprt-train teacher --gaps hard --ir runs/ir_hard8k.npz --init-from "$prefix-4.pt" --min-log-std -3.5 --lr 2.5e-4 \
     --reward lambda_roll_align=0.05 shaping_across_weight=256 --steps 200000000 --stop-at 88473600 \
     --out "$prefix-5" "${common[@]}"
-[ -f "$prefix.pt" ] || gaprt-train average "$prefix-5" --out "$prefix.pt"
+[ -f "$prefix-5.pt" ] || gaprt-train average "$prefix-5" --out "$prefix-5.pt"
+# 6: from the stage-5 average, a penalty on steep-gap drift towards the thrust side (78.6M steps), then
+# the mean of its snapshots 600-1050
+gaprt-train teacher --gaps hard --ir runs/ir_hard8k.npz --init-from "$prefix-5.pt" --min-log-std -3.5 --lr 2.5e-4 \
+    --reward lambda_roll_align=0.05 shaping_across_weight=256 lambda_thrust_drift=0.2 --steps 200000000 \
+    --stop-at 78643200 --out "$prefix-6" "${common[@]}"
+[ -f "$prefix.pt" ] || gaprt-train average "$prefix-6" --first 600 --last 1050 --out "$prefix.pt"
 echo "teacher: $prefix.pt (export with: gaprt-train export $prefix.pt --out FILE.onnx)"
