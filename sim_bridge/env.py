@@ -163,6 +163,7 @@ class GapVecEnv:
         self._thickness = np.repeat(np.array([g.thickness_m for g in self.gapset.gaps]), L)
         self._edge_pts = np.stack([g.edge_points(N_GAP_POINTS) for g in self.gapset.gaps])  # [G, 32, 2]
         self._axis_g = np.stack([np.r_[0.0, g.principal_axis()] for g in self.gapset.gaps])  # [G, 3] gap frame
+        self._across_g = np.cross(np.array([1.0, 0.0, 0.0]), self._axis_g)  # [G, 3] across the narrow side
         self.bank = StateBank.load(informed_reset) if isinstance(informed_reset, str) else informed_reset
         if self.bank is not None:
             if self.bank.gap_names != self.gapset.names:
@@ -409,8 +410,7 @@ class GapVecEnv:
         thrust-drift term is off, so the default reward pays nothing for it on the step path."""
         if self.cfg.reward.lambda_thrust_drift <= 0:
             return None
-        axis_g = self._axis_g[self.gap_index]
-        across_w = np.einsum("nij,nj->ni", self.R_wg, np.cross(np.array([1.0, 0.0, 0.0]), axis_g))
+        across_w = np.einsum("nij,nj->ni", self.R_wg, self._across_g[self.gap_index])
         side = np.sign(np.einsum("ni,ni->n", -self.R_wb[:, :, 2], across_w))
         v_t = side * np.einsum("ni,ni->n", self.v, across_w)
         return np.where(np.cos(self.gap_tilt_rad()) < TWR_MIN, v_t, 0.0)
@@ -431,7 +431,7 @@ class GapVecEnv:
         idx = np.arange(self.num_envs) if idx is None else np.asarray(idx)
         R_gb = np.einsum("nji,njk->nik", self.R_wg[idx], self.R_wb[idx])  # body axes in the gap frame
         a = self._axis_g[self.gap_index[idx]]
-        across = np.cross(np.array([1.0, 0.0, 0.0]), a)
+        across = self._across_g[self.gap_index[idx]]
         d = np.einsum("nji,nj->ni", self.R_wg[idx], self.p[idx] - self.center[idx])
         c = np.abs(np.einsum("ni,ni->n", R_gb[:, :, 1], a))
         v = np.einsum("nji,nj->ni", self.R_wg[idx], self.v[idx])  # gap frame

@@ -14,7 +14,7 @@ and r (rotations about x and z are pseudo-vectors, reflected in y), the thrust a
 
 Measured on the shipped point_hard teacher (docs/teacher-experiments.md, session 8): it passes
 72.9% of `hard` tasks with roll < 0 and 53.6% with roll > 0 on seed 1, and flying each
-symmetric-shape task with roll > 0 as its mirror image raises its 45-90 deg bins by 4 points:
+symmetric-shape task with roll > 0 as its mirror image raises its 45-75 deg bins by 4 points:
 nothing in training made it learn one side from the other.
 """
 from __future__ import annotations
