@@ -193,20 +193,53 @@ def cmd_export(args) -> int:
     return 0
 
 
+def _eval_policy(spec: str, gaps: str, threads: int, kind: str = "either"):
+    """An ONNX file, or the name of a built-in baseline (to-pid, hover), as an evaluation policy;
+    ``kind`` "model" or "baseline" accepts only that."""
+    from .baselines import BASELINES, make_baseline
+    from .evaluate import OnnxEvalPolicy
+
+    if spec in BASELINES and kind != "model":
+        return make_baseline(spec, gaps)
+    if kind == "baseline":
+        return make_baseline(spec, gaps)  # ValueError: unknown baseline
+    if kind == "either" and not os.path.isfile(spec):
+        raise FileNotFoundError(f"{spec!r} is neither a model file nor a baseline ({', '.join(sorted(BASELINES))})")
+    return OnnxEvalPolicy(spec, threads=threads)
+
+
+def cmd_compare(args) -> int:
+    from sim_bridge.env import EnvConfig, NoiseConfig
+
+    from .compare import compare, format_comparison
+    from .evaluate import run_episodes
+
+    if len(args.policies) < 2:
+        raise ValueError("compare: give at least two policies (the first is the reference)")
+    if len(set(args.policies)) != len(args.policies):
+        raise ValueError("compare: a policy is listed twice")
+    policies = {spec: _eval_policy(spec, args.gaps, args.threads) for spec in args.policies}
+    cfg = EnvConfig(noise=NoiseConfig.from_dict(NoiseConfig.parse_items(args.noise)))
+    t0 = time.perf_counter()
+    records = {}
+    for spec, pol in policies.items():
+        records[spec] = run_episodes(pol, args.gaps, episodes=args.episodes, seed=args.seed, batch=args.batch,
+                                     config=cfg)
+        if not args.json:
+            print(f"  flew {spec} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+    res = {"gaps": args.gaps, "seed": args.seed, "noise": NoiseConfig.parse_items(args.noise), **compare(records),
+           "wall_s": round(time.perf_counter() - t0, 2)}
+    print(json.dumps(res) if args.json else format_comparison(res, args.gaps, args.seed))
+    return 0
+
+
 def cmd_evaluate(args) -> int:
-    from .evaluate import OnnxEvalPolicy, evaluate
+    from .evaluate import evaluate
 
     if (args.model is None) == (args.policy is None):
         raise SystemExit("gaprt-train evaluate: give exactly one of --model FILE.onnx or --policy NAME")
-    if args.model:
-        policy = OnnxEvalPolicy(args.model, threads=args.threads)
-        label = args.model
-    else:
-        from .baselines import make_baseline
-
-        policy = make_baseline(args.policy, args.gaps)
-        label = args.policy
-
+    label = args.model or args.policy
+    policy = _eval_policy(label, args.gaps, args.threads, kind="model" if args.model else "baseline")
     t0 = time.perf_counter()
 
     shown = [0]
@@ -226,7 +259,10 @@ def cmd_evaluate(args) -> int:
     if args.json:
         print(json.dumps(res))
     else:
-        print(f"{label} on {args.gaps}: success {res['success_rate']:.3f}  collision {res['collision_rate']:.3f}  "
+        lo, hi = res["success_ci95"]
+        print(f"{label} on {args.gaps}: success {res['success_rate']:.3f} (95% interval {lo:.3f}-{hi:.3f}; "
+              f"gaprt-train compare tests a difference between models)")
+        print(f"  collision {res['collision_rate']:.3f}  "
               f"timeout {res['timeout_rate']:.3f}  normalized return {res['normalized_return']:.3f}")
         for name, r in res["per_geometry"].items():
             print(f"  {name:>14}: success {r['success_rate']:.3f}  collision {r['collision_rate']:.3f}  "
@@ -491,6 +527,22 @@ def build_parser() -> argparse.ArgumentParser:
                         "attitude_rad=0.01 velocity_m_s=0.05 accel_m_s2=0.2 latency_steps=1,2 (20 ms steps)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("compare", help="fly several policies on the same episodes and test the difference",
+                       description="Fly every POLICY on the same seeded episodes and print each one's success rate "
+                                   "with its 95%% interval and by bank angle, and for each policy after the first "
+                                   "the paired difference to the first, with McNemar's exact test on the "
+                                   "episodes only one of the two passed. Use it before calling a model better.")
+    p.add_argument("policies", nargs="+", metavar="POLICY",
+                   help="ONNX model files or built-in baselines (to-pid, hover); the first is the reference")
+    p.add_argument("--gaps", default="hard", help="gap set: shipped name or TOML file (default hard)")
+    p.add_argument("--episodes", type=int, default=1000, help="episodes (default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes (default 0)")
+    p.add_argument("--batch", type=int, default=1000, help="episodes simulated at once (default 1000)")
+    p.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
+    p.add_argument("--noise", nargs="*", metavar="KEY=VALUE", help="sensor noise and latency, as for evaluate")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("report", help="learning curves and tables",
                        description="Plot success rate and normalized return vs env steps for training runs "

@@ -15,6 +15,8 @@ from sim_bridge.env import COLLISION, OUT_OF_BOX, SUCCESS, TIMEOUT, EnvConfig, G
 from sim_bridge.gapset import GapSet, load_gapset
 from sim_bridge.tasks import TaskBatch, TaskDistribution
 
+from .stats import wilson_interval
+
 
 class Policy(Protocol):
     """What evaluation drives: ``reset(n, mask)`` and ``__call__(obs, env) -> actions [n, 4]``."""
@@ -51,10 +53,36 @@ def sample_episodes(gapset: GapSet, episodes: int, seed: int) -> TaskBatch:
     return TaskDistribution(gapset).sample(np.random.default_rng(seed), episodes)
 
 
+@dataclass
+class EpisodeRecord:
+    """Per-episode results of :func:`run_episodes`, index i = the i-th seeded episode."""
+
+    outcome: np.ndarray  # SUCCESS / COLLISION / TIMEOUT / OUT_OF_BOX (sim_bridge.env)
+    normalized_return: np.ndarray
+    length: np.ndarray  # control steps
+    gap_index: np.ndarray  # into names
+    names: list
+    tilt_deg: np.ndarray  # the bank angle each gap needs
+    approach: dict  # APPROACH_KEYS -> pose at the wall's approach, NaN where never reached
+    view: dict  # visible_fraction, heading_deg: means over the approach
+    roll_sign: np.ndarray  # sign of the gap roll for mirror-symmetric geometries, else 0
+
+    def summary(self) -> dict:
+        return summarize(self.outcome, self.normalized_return, self.length, self.gap_index, self.names,
+                         self.tilt_deg, self.approach, self.view, self.roll_sign)
+
+
 def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int = 0, batch: int = 1000,
              config: EnvConfig | None = None, progress: Callable[[int, int], None] | None = None) -> dict:
     """Fly ``episodes`` seeded episodes; return success / collision / timeout rates and the
     normalised return, overall and per geometry."""
+    return run_episodes(policy, gaps, episodes, seed, batch, config, progress).summary()
+
+
+def run_episodes(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int = 0, batch: int = 1000,
+                 config: EnvConfig | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> EpisodeRecord:
+    """Fly ``episodes`` seeded episodes (``batch`` at a time) and return what each one did."""
     gapset = load_gapset(gaps) if isinstance(gaps, str) else gaps
     cfg = config or EnvConfig()
     cfg = EnvConfig(**{**cfg.__dict__, "informed_reset_prob": 0.0})
@@ -109,7 +137,8 @@ def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int
         view = {"visible_fraction": vis_sum / vis_n, "heading_deg": head_sum / vis_n}
     symmetric = np.array([g.mirror_symmetric for g in gapset.gaps])[tasks.gap_index]
     roll_sign = np.where(symmetric, np.sign(tasks.roll_rad), 0.0)
-    return summarize(outcome, nret, length, tasks.gap_index, gapset.names, np.degrees(tilt), approach, view, roll_sign)
+    return EpisodeRecord(outcome, nret, length, tasks.gap_index, list(gapset.names), np.degrees(tilt), approach,
+                         view, roll_sign)
 
 
 TILT_BINS_DEG = (0, 15, 30, 45, 60, 75, 90)
@@ -133,6 +162,12 @@ def approach_summary(approach: dict, ok: np.ndarray) -> dict:
                       "drift_deg": round(float(np.median(approach["drift_deg"][m])), 2),
                       "speed_m_s": round(float(np.median(approach["speed_m_s"][m])), 2)}
     return out
+
+
+def tilt_bins(tilt_deg: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """Each episode's 15-degree bank-angle bin (index into the labels) and the labels ("0-15", ...)."""
+    b = np.clip(np.digitize(tilt_deg, TILT_BINS_DEG[1:-1]), 0, len(TILT_BINS_DEG) - 2)
+    return b, [f"{lo}-{hi}" for lo, hi in zip(TILT_BINS_DEG[:-1], TILT_BINS_DEG[1:])]
 
 
 def summarize(outcome, nret, length, gap_index, names, tilt_deg=None, approach=None, view=None,
@@ -164,12 +199,12 @@ def summarize(outcome, nret, length, gap_index, names, tilt_deg=None, approach=N
                 "mean_steps": float(length[m].mean()) if m.any() else float("nan"), **extra}
 
     res = block(np.ones(len(outcome), dtype=bool))
+    res["success_ci95"] = [round(v, 4) for v in wilson_interval(int((outcome == SUCCESS).sum()), len(outcome))]
     res["per_geometry"] = {name: block(gap_index == i) for i, name in enumerate(names)}
     if roll_sign is not None:
         res["per_roll_sign"] = {"positive": block(roll_sign > 0), "negative": block(roll_sign < 0)}
     if tilt_deg is not None:
-        b = np.clip(np.digitize(tilt_deg, TILT_BINS_DEG[1:-1]), 0, len(TILT_BINS_DEG) - 2)
-        bins = [f"{lo}-{hi}" for lo, hi in zip(TILT_BINS_DEG[:-1], TILT_BINS_DEG[1:])]
+        b, bins = tilt_bins(tilt_deg)
         res["per_tilt_deg"] = {label: block(b == i) for i, label in enumerate(bins)}
         ok = outcome == SUCCESS
         # success rate per geometry and tilt bin (None where no episode fell in the cell)

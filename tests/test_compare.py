@@ -1,0 +1,82 @@
+"""training.compare and training.stats: paired comparison of policies on the same seeded episodes."""
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sim_bridge.env import COLLISION, SUCCESS
+from training.compare import compare
+from training.evaluate import EpisodeRecord
+from training.stats import mcnemar_p, paired_delta_interval, wilson_interval
+
+
+def test_wilson_interval_matches_the_textbook_values():
+    lo, hi = wilson_interval(670, 1000)  # 67% of 1000: about +-2.9 points
+    assert lo == pytest.approx(0.6403, abs=2e-4) and hi == pytest.approx(0.6985, abs=2e-4)
+    assert wilson_interval(0, 10)[0] == 0.0 and 0.25 < wilson_interval(0, 10)[1] < 0.32
+    assert wilson_interval(10, 10)[1] == pytest.approx(1.0) and wilson_interval(10, 10)[0] == pytest.approx(1 - 0.27753, abs=1e-4)
+    assert all(math.isnan(v) for v in wilson_interval(0, 0))
+
+
+def test_mcnemar_exact_p_values():
+    assert mcnemar_p(0, 6) == pytest.approx(2 / 64)  # all six discordant episodes one way
+    assert mcnemar_p(6, 0) == mcnemar_p(0, 6)  # two-sided
+    assert mcnemar_p(5, 5) == 1.0 and mcnemar_p(0, 0) == 1.0
+    assert mcnemar_p(13, 45) < 1e-4 < mcnemar_p(20, 30) < 1.0  # more lopsided, smaller p
+    # the binomial tail by hand: P(X <= 2 | n = 10, 1/2) = (1 + 10 + 45) / 1024
+    assert mcnemar_p(2, 8) == pytest.approx(2 * 56 / 1024)
+
+
+def test_paired_interval_is_centred_on_the_difference_and_narrows_with_fewer_disagreements():
+    lo, hi = paired_delta_interval(10, 40, 1000)
+    assert lo < 0.03 < hi and (lo + hi) / 2 == pytest.approx(0.03)
+    lo2, hi2 = paired_delta_interval(110, 140, 1000)  # same difference, many more disagreements
+    assert hi2 - lo2 > hi - lo
+
+
+def _record(ok, tilt, gap_index):
+    n = len(ok)
+    return EpisodeRecord(outcome=np.where(ok, SUCCESS, COLLISION), normalized_return=np.asarray(ok, float),
+                         length=np.full(n, 40), gap_index=np.asarray(gap_index), names=["a", "b"],
+                         tilt_deg=np.asarray(tilt, float), approach={}, view={}, roll_sign=np.zeros(n))
+
+
+def test_compare_counts_the_discordant_episodes_per_policy_and_bin():
+    tilt = [5, 5, 20, 20, 80, 80]
+    gi = [0, 1, 0, 1, 0, 1]
+    ref = _record([1, 1, 1, 0, 0, 0], tilt, gi)
+    new = _record([1, 1, 0, 1, 1, 1], tilt, gi)
+    res = compare({"ref": ref, "new": new})
+    d = res["vs_reference"]["new"]
+    assert (d["both"], d["only_reference"], d["only_this"], d["neither"]) == (2, 1, 3, 0)
+    assert d["delta"] == pytest.approx(2 / 6) and d["mcnemar_p"] == pytest.approx(mcnemar_p(1, 3))
+    assert d["per_tilt_deg_delta"]["75-90"] == pytest.approx(1.0) and d["per_tilt_deg_delta"]["0-15"] == 0.0
+    assert d["per_tilt_deg_delta"]["30-45"] is None  # no episode in the bin
+    assert res["policies"]["ref"]["success_rate"] == pytest.approx(0.5)
+    assert res["policies"]["new"]["per_geometry"] == {"a": pytest.approx(2 / 3), "b": 1.0}
+    with pytest.raises(ValueError, match="did not fly"):
+        compare({"ref": ref, "other": _record([1] * 6, [5, 5, 20, 20, 80, 10], gi)})
+    with pytest.raises(ValueError, match="at least two"):
+        compare({"ref": ref})
+
+
+def test_compare_cli_flies_the_same_episodes(point_model, tmp_path):
+    # the same model twice under two names: identical episodes, so no discordant episode at all
+    copy = tmp_path / "copy.onnx"
+    copy.write_bytes(open(point_model, "rb").read())
+    out = subprocess.run([sys.executable, "-m", "training.cli", "compare", point_model, str(copy), "hover",
+                          "--gaps", "simple", "--episodes", "12", "--seed", "3", "--threads", "1", "--json"],
+                         capture_output=True, text=True, timeout=300, env={**__import__("os").environ,
+                                                                            "GAPRT_NO_REEXEC": "1"})
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout)
+    assert res["episodes"] == 12 and res["reference"] == point_model and set(res["policies"]) == {
+        point_model, str(copy), "hover"}
+    same = res["vs_reference"][str(copy)]
+    assert same["only_this"] == same["only_reference"] == 0 and same["mcnemar_p"] == 1.0
+    bad = subprocess.run([sys.executable, "-m", "training.cli", "compare", point_model, "no-such.onnx"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "neither a model file nor a baseline" in bad.stderr
