@@ -233,6 +233,39 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_perturb_search(args) -> int:
+    from .perturb_search import SearchConfig, perturb_search
+
+    probe = _eval_policy(args.model, args.gaps, 1, kind="model")
+    if probe.pixels:
+        raise ValueError("perturb-search flies thousands of rollouts per task: point policies only")
+    cfg = SearchConfig(tasks=args.tasks, samples=args.samples, iterations=args.iterations, sigma=args.sigma)
+
+    def progress(h, wall):
+        if not args.json:
+            print(f"  iteration {h['iteration']}: {h['tasks_with_a_pass']} tasks with a pass found, "
+                  f"{100 * h['sample_pass_rate']:.1f}% of this iteration's rollouts pass ({wall:.0f} s)",
+                  file=sys.stderr, flush=True)
+
+    res = perturb_search(lambda: _eval_policy(args.model, args.gaps, args.threads, kind="model"), args.gaps,
+                         seed=args.seed, min_bank_deg=args.min_bank, geometries=args.geometries, cfg=cfg,
+                         passes=args.passes, progress=progress)
+    res = {"model": args.model, "gaps": args.gaps, **res}
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    what = "passes that still pass when perturbed" if args.passes else "failures a perturbation turns into a pass"
+    print(f"{args.model} on {args.gaps} (seed {args.seed}, bank >= {args.min_bank:g} deg): {what}: "
+          f"{res['tasks_with_a_pass']}/{res['tasks']} tasks, {res['rollouts']} rollouts")
+    if args.passes:
+        print(f"  {100 * res['perturbed_pass_rate']:.1f}% of the perturbed rollouts pass (sigma {args.sigma:g})")
+    for key in ("per_tilt_deg", "per_geometry"):
+        print("  " + "  ".join(f"{k}: {v['with_a_pass']}/{v['tasks']}" + (f" ({100 * v['sample_pass_rate']:.0f}%)"
+                                                                          if args.passes else "")
+                               for k, v in res[key].items()))
+    return 0
+
+
 def cmd_evaluate(args) -> int:
     from .evaluate import evaluate
 
@@ -543,6 +576,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", nargs="*", metavar="KEY=VALUE", help="sensor noise and latency, as for evaluate")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("perturb-search", help="how far a point policy's failures are from a pass",
+                       description="Take the failed episodes (with --passes: the passed ones) of a point policy "
+                                   "among the 1000 seeded evaluation episodes that need at least --min-bank degrees "
+                                   "of bank, and search, with the cross-entropy method through the simulator, for "
+                                   "additive action offsets on top of the policy that make them pass. A pass found "
+                                   "is a near miss of the policy; none in thousands of rollouts is not. With "
+                                   "--passes: the fraction of perturbed rollouts of the passes that still pass.")
+    p.add_argument("--model", required=True, help="point policy (ONNX)")
+    p.add_argument("--gaps", default="hard", help="gap set (default hard)")
+    p.add_argument("--seed", type=int, default=1, help="seed of the evaluation episodes (default 1)")
+    p.add_argument("--min-bank", type=float, default=60.0, help="least bank angle the gap needs, deg (default 60)")
+    p.add_argument("--geometries", nargs="*", help="only these geometries (default all)")
+    p.add_argument("--tasks", type=int, default=60, help="episodes searched (default 60)")
+    p.add_argument("--samples", type=int, default=256, help="rollouts per task and iteration (default 256)")
+    p.add_argument("--iterations", type=int, default=8, help="cross-entropy iterations (default 8)")
+    p.add_argument("--sigma", type=float, default=0.1, help="initial offset std, normalised units (default 0.1)")
+    p.add_argument("--passes", action="store_true", help="perturb the passes once instead (robustness)")
+    p.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_perturb_search)
 
     p = sub.add_parser("report", help="learning curves and tables",
                        description="Plot success rate and normalized return vs env steps for training runs "

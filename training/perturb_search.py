@@ -1,0 +1,123 @@
+"""How far are a policy's failures from a pass? A search through the true simulator.
+
+For each chosen failed episode of a point policy (the same seeded tasks as ``evaluate``), the
+cross-entropy method searches for a sequence of additive action offsets, applied on top of the
+policy in closed loop, that turns the episode into a pass: K samples of the offsets per task and
+iteration (temporally smoothed Gaussian noise of std ``sigma`` in normalised action units,
+about the running mean), scored by the episode's return plus a bonus for a pass; the best tenth
+sets the next mean and std. The simulator is deterministic, so a pass found is a pass that
+exists, a few centimetres and milliseconds from what the policy does. Finding none after many
+thousand rollouts says the failure is not a near miss.
+
+The same sampling about zero offsets, on the policy's *passes*, measures how robust they are:
+the fraction of perturbed rollouts that still pass.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_bridge.env import SUCCESS, EnvConfig, GapVecEnv
+from sim_bridge.gapset import GapSet, load_gapset
+
+from .evaluate import Policy, run_episodes, sample_episodes, tilt_bins
+
+
+@dataclass
+class SearchConfig:
+    tasks: int = 60  # failed episodes searched (the first ones of the chosen bins and geometries)
+    samples: int = 256  # K rollouts per task and iteration
+    iterations: int = 8
+    sigma: float = 0.1  # initial std of the offsets, normalised action units (1 = half the range)
+    horizon: int = 80  # control steps per rollout (the policy's episodes take 40-60)
+    elite_fraction: float = 0.1
+    pass_bonus: float = 10.0  # added to the return of a pass, so any pass outranks any failure
+    seed: int = 0
+
+
+def _smooth_noise(rng: np.random.Generator, shape: tuple) -> np.ndarray:
+    """Standard normal noise averaged over 3 consecutive steps (axis -2), rescaled to unit std."""
+    e = rng.standard_normal(shape)
+    return (e + np.roll(e, 1, -2) + np.roll(e, 2, -2)) / np.sqrt(3.0)
+
+
+def rollout_with_offsets(make_policy, gapset: GapSet, tasks, offsets: np.ndarray, pass_bonus: float):
+    """Fly ``tasks`` (one per row of ``offsets`` [N, T, 4]) with the policy's action plus the
+    offsets, clipped to [-1, 1]; return (return + bonus on a pass, passed) per rollout."""
+    n, horizon = offsets.shape[:2]
+    env = GapVecEnv(n, gapset, config=EnvConfig(max_episode_steps=horizon, informed_reset_prob=0.0), autoreset=False)
+    obs, _ = env.reset(seed=0, options={"tasks": tasks})
+    policy = make_policy()
+    policy.reset(n)
+    ret, done, ok = np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+    for t in range(horizon):
+        obs, r, term, trunc, info = env.step(np.clip(policy(obs, env) + offsets[:, t], -1.0, 1.0))
+        ret += np.where(done, 0.0, r)
+        new = (term | trunc) & ~done
+        if new.any():
+            ok[new] = info["episode"]["outcome"][new] == SUCCESS
+            done |= new
+            env.freeze(new)
+        if done.all():
+            break
+    return ret + pass_bonus * ok, ok
+
+
+def perturb_search(make_policy, gaps: str | GapSet = "hard", seed: int = 1, min_bank_deg: float = 60.0,
+                   geometries: list[str] | None = None, cfg: SearchConfig = SearchConfig(),
+                   passes: bool = False, progress=None) -> dict:
+    """Evaluate the policy on 1000 seeded episodes, take the failed ones (``passes``: the passed
+    ones) needing at least ``min_bank_deg`` of bank (of ``geometries``, default all) and search
+    (``passes``: sample once about zero) for offsets that make them pass. ``make_policy()``
+    returns a fresh evaluation policy (training.evaluate.Policy) each time."""
+    gapset = load_gapset(gaps) if isinstance(gaps, str) else gaps
+    t0 = time.perf_counter()
+    rec = run_episodes(make_policy(), gapset, 1000, seed=seed)
+    names = list(gapset.names)
+    if geometries:
+        unknown = sorted(set(geometries) - set(names))
+        if unknown:
+            raise ValueError(f"unknown geometries {unknown}; the set has {names}")
+    want = np.isin(rec.gap_index, [names.index(g) for g in (geometries or names)])
+    passed = rec.outcome == SUCCESS
+    pick = np.flatnonzero(want & (rec.tilt_deg >= min_bank_deg) & (passed if passes else ~passed))[:cfg.tasks]
+    if len(pick) == 0:
+        raise ValueError("no episode matches (bank, geometry, outcome)")
+    tasks = sample_episodes(gapset, 1000, seed).take(pick)
+    m, k = len(pick), cfg.samples
+    rep = tasks.take(np.repeat(np.arange(m), k))
+    rng = np.random.default_rng(cfg.seed)
+    mu = np.zeros((m, cfg.horizon, 4))
+    sig = np.full_like(mu, cfg.sigma)
+    found = np.zeros(m, dtype=bool)
+    n_elite = max(int(round(k * cfg.elite_fraction)), 2)
+    history = []
+    for it in range(1 if passes else cfg.iterations):
+        a = mu[:, None] + sig[:, None] * _smooth_noise(rng, (m, k, cfg.horizon, 4))
+        score, ok = rollout_with_offsets(make_policy, gapset, rep, a.reshape(m * k, cfg.horizon, 4), cfg.pass_bonus)
+        score, ok = score.reshape(m, k), ok.reshape(m, k)
+        found |= ok.any(axis=1)
+        history.append({"iteration": it, "tasks_with_a_pass": int(found.sum()), "sample_pass_rate": float(ok.mean())})
+        if progress:
+            progress(history[-1], time.perf_counter() - t0)
+        elite = np.take_along_axis(a, np.argsort(-score, axis=1)[:, :n_elite, None, None], axis=1)
+        mu, sig = elite.mean(axis=1), np.maximum(elite.std(axis=1), 0.02)
+    bins, labels = tilt_bins(rec.tilt_deg[pick])
+    gi = rec.gap_index[pick]
+
+    def split(mask_of):  # per group: tasks, those with a pass found, the last iteration's pass rate
+        return {key: {"tasks": int(m_.sum()), "with_a_pass": int(found[m_].sum()),
+                      "sample_pass_rate": round(float(ok[m_].mean()), 4)}
+                for key, m_ in mask_of if m_.any()}
+
+    res = {"mode": "robustness of passes" if passes else "search on failures", "seed": seed,
+           "min_bank_deg": min_bank_deg, "tasks": m, "samples_per_iteration": k, "sigma": cfg.sigma,
+           "rollouts": int(m * k * len(history)), "tasks_with_a_pass": int(found.sum()),
+           "per_tilt_deg": split((lab, bins == i) for i, lab in enumerate(labels)),
+           "per_geometry": split((name, gi == g) for g, name in enumerate(names)),
+           "history": history, "wall_s": round(time.perf_counter() - t0, 1)}
+    if passes:
+        res["perturbed_pass_rate"] = history[0]["sample_pass_rate"]
+    return res
