@@ -23,6 +23,10 @@ Terms, per control step (all "before weighting" values are in the units shown):
              across the gap's narrow side towards the side the thrust points to (m/s), on gaps
              that need more bank than arccos(TWR_MIN) = 56°, where the thrust floor pushes that way
              and nothing can slow that motion without leaving the alignment; 0 by default
+  pass_speed w_pass_speed I[traversing, x^g_{t-1} < 0 <= x^g_t] min(|v|, pass_speed_cap): paid once,
+             on the step the centre crosses the wall's centre plane inside the gap [m/s]. The set of
+             entry states from which a ballistic steep pass clears a thin gap grows 4-5x from 4 to
+             6 m/s (docs/teacher-experiments.md, session 9); nothing else pays for speed. 0 by default
 
 Notes where we read the paper:
 * The paper prints the aggressiveness indicator as |v| <= v_max, which would pay a
@@ -47,7 +51,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-TERMS = ("traverse", "shaping", "jerk", "aggressive", "awareness", "collision", "roll_align", "thrust_drift")
+TERMS = ("traverse", "shaping", "jerk", "aggressive", "awareness", "collision", "roll_align", "thrust_drift",
+         "pass_speed")
 
 
 @dataclass(frozen=True)
@@ -73,6 +78,8 @@ class RewardConfig:
     align_zone_m: float = 1.0  # ... applied from this far in front of the wall's centre plane
     lambda_thrust_drift: float = 0.0  # penalty per m/s of steep-gap drift towards the thrust side (0 = paper)
     drift_zone_m: float = 0.6  # ... applied from this far in front of the wall's centre plane to the zone
+    w_pass_speed: float = 0.0  # bonus per m/s of speed when crossing the wall's centre plane in the gap (0 = paper)
+    pass_speed_cap_m_s: float = 8.0  # ... counted up to this speed
 
 
 def compute_terms(cfg: RewardConfig, xg, xg_prev, dist, dist_prev, action, action_prev, hover_action,
@@ -119,6 +126,8 @@ def compute_terms(cfg: RewardConfig, xg, xg_prev, dist, dist_prev, action, actio
         out[:, 7] = -cfg.lambda_thrust_drift * np.where(approach, np.maximum(v_thrust_side, 0.0), 0.0)
     else:
         out[:, 7] = 0.0
+    crossed = traversing & (xg_prev < 0.0) & (xg >= 0.0)
+    out[:, 8] = cfg.w_pass_speed * np.where(crossed, np.minimum(speed, cfg.pass_speed_cap_m_s), 0.0)
     return out
 
 

@@ -647,6 +647,20 @@ def test_thrust_drift_term_on_the_approach_only():
     assert _terms(xg=-0.4, v_thrust_side=np.array([0.5]))[T["thrust_drift"]] == 0.0
 
 
+def test_pass_speed_bonus_once_at_the_centre_plane():
+    """w_pass_speed pays per m/s of speed (capped) on the step the centre crosses the wall's centre
+    plane inside the gap; not before or after, not through the wall, not by default."""
+    cfg = RewardConfig(w_pass_speed=0.25, pass_speed_cap_m_s=6.0)
+    crossing = dict(xg=0.03, xg_prev=-0.05, dist=0.03, dist_prev=0.05)
+    assert _terms(cfg=cfg, speed=4.0, **crossing)[T["pass_speed"]] == pytest.approx(1.0)
+    assert _terms(cfg=cfg, speed=9.0, **crossing)[T["pass_speed"]] == pytest.approx(1.5)  # the cap
+    assert _terms(cfg=cfg, speed=4.0, xg=-0.02, xg_prev=-0.1, dist=0.02, dist_prev=0.1)[T["pass_speed"]] == 0.0
+    assert _terms(cfg=cfg, speed=4.0, xg=0.1, xg_prev=0.02, dist=0.1, dist_prev=0.02)[T["pass_speed"]] == 0.0
+    assert _terms(cfg=cfg, speed=4.0, collided=True, **crossing)[T["pass_speed"]] == 0.0
+    assert _terms(cfg=cfg, speed=4.0, xg=0.03, xg_prev=-0.05, dist=0.8, dist_prev=0.8)[T["pass_speed"]] == 0.0
+    assert _terms(speed=4.0, **crossing)[T["pass_speed"]] == 0.0  # the paper's reward: off
+
+
 def test_thrust_side_speed_on_steep_gaps():
     """A body banked 80 deg with a rectangle rolled 80 deg, moving across the narrow side: the
     speed is signed by the side the thrust points to, and gaps needing < 56 deg of bank give 0."""
