@@ -71,6 +71,26 @@ class StateBank:
         return bank
 
     @classmethod
+    def merge(cls, banks: list["StateBank"], repeats: list[int] | None = None) -> "StateBank":
+        """One bank holding every trajectory of ``banks`` (the same gap set), bank i's ``repeats[i]``
+        times: reset draws a trajectory uniformly, so repeating a small bank weights it up."""
+        repeats = repeats or [1] * len(banks)
+        if len(repeats) != len(banks) or min(repeats) < 1:
+            raise ValueError("merge needs one repeat count >= 1 per bank")
+        if len({(b.gapset, tuple(b.gap_names)) for b in banks}) != 1:
+            raise ValueError("merge: the banks are for different gap sets")
+        tasks, states = [], []
+        for b, r in zip(banks, repeats):
+            for _ in range(r):
+                for t in range(b.n_trajectories):
+                    rows = slice(b.traj_offset[t], b.traj_offset[t + 1])
+                    tasks.append({"gap_index": b.traj_gap_index[t], "roll_rad": b.traj_roll_rad[t],
+                                  "yaw_rad": b.traj_yaw_rad[t], "center_m": b.traj_center_m[t],
+                                  "subspace": b.traj_subspace[t]})
+                    states.append({k: getattr(b, k)[rows] for k in _STATE_KEYS})
+        return cls.from_trajectories(banks[0].gapset, banks[0].gap_names, tasks, states)
+
+    @classmethod
     def from_trajectories(cls, gapset: str, gap_names: list[str], tasks: list[dict], states: list[dict]) -> "StateBank":
         """Build from per-trajectory task dicts (gap_index, roll_rad, yaw_rad, center_m, subspace)
         and state dicts with the arrays named in ``_STATE_KEYS``."""

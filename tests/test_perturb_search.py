@@ -55,3 +55,28 @@ def test_robustness_mode_and_bad_inputs():
         perturb_search(_make, "hard", geometries=["hexagon"], cfg=SearchConfig(tasks=1, samples=2, iterations=1))
     with pytest.raises(ValueError, match="no episode matches"):
         perturb_search(_make, "hard", min_bank_deg=95.0, cfg=SearchConfig(tasks=1, samples=2, iterations=1))
+
+
+def test_found_passes_are_saved_as_an_informed_reset_dataset_that_resets_onto_them(tmp_path):
+    from sim_bridge.env import EnvConfig, GapVecEnv
+    from sim_bridge.informed_reset import StateBank
+
+    path = tmp_path / "found.npz"
+    res = perturb_search(_make, "hard", seed=1, min_bank_deg=0.0, geometries=["rectangle"],
+                         cfg=SearchConfig(tasks=4, samples=64, iterations=3, sigma=0.1), save_bank=str(path))
+    bank = StateBank.load(path)
+    assert bank.n_trajectories == res["tasks_with_a_pass"] == res["saved_bank"]["trajectories"] >= 2
+    assert set(bank.traj_gap_index) == {load_gapset("hard").names.index("rectangle")}
+    assert np.all(np.abs(bank.twr - 1.0) < 2.0) and np.allclose(np.linalg.norm(bank.q_wxyz, axis=1), 1.0, atol=1e-5)
+    # each trajectory starts at its task's start state and moves towards the wall
+    tasks = sample_episodes(load_gapset("hard"), 1000, 1)
+    starts = bank.p_m[bank.traj_offset[:-1]]
+    assert all(np.min(np.linalg.norm(tasks.p0_m - s, axis=1)) < 1e-5 for s in starts)
+    env = GapVecEnv(8, "hard", config=EnvConfig(informed_reset_prob=1.0), informed_reset=str(path))
+    env.reset(seed=0)
+    assert env.from_bank.all() and np.all(np.isin(env.gap_index, bank.traj_gap_index))
+    # merged with a copy of itself three times over: four times the trajectories
+    merged = StateBank.merge([bank, bank], [1, 3])
+    assert merged.n_trajectories == 4 * bank.n_trajectories and merged.n_states == 4 * bank.n_states
+    with pytest.raises(ValueError, match="repeat"):
+        StateBank.merge([bank], [0])

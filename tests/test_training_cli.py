@@ -240,3 +240,23 @@ def test_model_card_from_metadata_and_eval(workdir, capsys):
     assert saved["card"] == "p.md" and saved["evaluations"]["hard"] == ev
     t = ev["per_tilt_deg"]
     assert "| hard | " + " | ".join(f"{t[b]['success_rate']:.2f}" for b in t) + " |" in md
+
+
+def test_ir_merge_weights_a_dataset_up(workdir, capsys):
+    import numpy as np
+
+    from sim_bridge.informed_reset import StateBank
+
+    src = workdir / "ir.npz"  # from test_trajopt_builds_a_resumable_dataset: 3 trajectories
+    if not src.exists():
+        rc, _, _ = _run(capsys, "trajopt", "--gaps", "hard", "--roll-bins", "2", "--start-bins", "1",
+                        "--out", str(src), "--limit", "2", "--workers", "2", "--json")
+        assert rc == 0
+    n = StateBank.load(src).n_trajectories
+    out = workdir / "merged.npz"
+    rc, o, _ = _run(capsys, "ir-merge", str(src), str(src), "--repeat", "1", "2", "--out", str(out))
+    assert rc == 0 and f"{3 * n} trajectories" in o
+    m = StateBank.load(out)
+    assert m.n_trajectories == 3 * n and np.array_equal(m.traj_gap_index[:n], m.traj_gap_index[n:2 * n])
+    rc, _, err = _run(capsys, "ir-merge", str(src), "--repeat", "1", "2", "--out", str(out))
+    assert rc == 2 and "one count per dataset" in err

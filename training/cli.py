@@ -249,7 +249,7 @@ def cmd_perturb_search(args) -> int:
 
     res = perturb_search(lambda: _eval_policy(args.model, args.gaps, args.threads, kind="model"), args.gaps,
                          seed=args.seed, min_bank_deg=args.min_bank, geometries=args.geometries, cfg=cfg,
-                         passes=args.passes, progress=progress)
+                         passes=args.passes, progress=progress, save_bank=args.save_bank)
     res = {"model": args.model, "gaps": args.gaps, **res}
     if args.json:
         print(json.dumps(res))
@@ -259,10 +259,27 @@ def cmd_perturb_search(args) -> int:
           f"{res['tasks_with_a_pass']}/{res['tasks']} tasks, {res['rollouts']} rollouts")
     if args.passes:
         print(f"  {100 * res['perturbed_pass_rate']:.1f}% of the perturbed rollouts pass (sigma {args.sigma:g})")
+    if "saved_bank" in res:
+        b = res["saved_bank"]
+        print(f"  wrote {b['trajectories']} passing trajectories ({b['states']} states) to {b['path']}")
     for key in ("per_tilt_deg", "per_geometry"):
         print("  " + "  ".join(f"{k}: {v['with_a_pass']}/{v['tasks']}" + (f" ({100 * v['sample_pass_rate']:.0f}%)"
                                                                           if args.passes else "")
                                for k, v in res[key].items()))
+    return 0
+
+
+def cmd_ir_merge(args) -> int:
+    from sim_bridge.informed_reset import StateBank
+
+    repeats = args.repeat or [1] * len(args.banks)
+    if len(repeats) != len(args.banks):
+        raise ValueError(f"--repeat needs one count per dataset ({len(args.banks)}), got {len(repeats)}")
+    banks = [StateBank.load(b) for b in args.banks]
+    merged = StateBank.merge(banks, repeats)
+    merged.save(args.out)
+    print(f"{args.out}: {merged.n_trajectories} trajectories ({merged.n_states} states) from "
+          + ", ".join(f"{b} ({x.n_trajectories} x {r})" for b, x, r in zip(args.banks, banks, repeats)))
     return 0
 
 
@@ -594,9 +611,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=8, help="cross-entropy iterations (default 8)")
     p.add_argument("--sigma", type=float, default=0.1, help="initial offset std, normalised units (default 0.1)")
     p.add_argument("--passes", action="store_true", help="perturb the passes once instead (robustness)")
+    p.add_argument("--save-bank", default=None, metavar="FILE.npz",
+                   help="write the best pass found per task as an informed-reset dataset (see ir-merge)")
     p.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_perturb_search)
+
+    p = sub.add_parser("ir-merge", help="merge informed-reset datasets, weighting some up",
+                       description="Write one informed-reset dataset holding the trajectories of every BANK "
+                                   "(the same gap set). A reset draws a trajectory uniformly, so --repeat N "
+                                   "(one count per BANK) makes a small dataset's trajectories N times as likely.")
+    p.add_argument("banks", nargs="+", metavar="BANK", help="informed-reset datasets (.npz)")
+    p.add_argument("--repeat", type=int, nargs="*", help="how many times each BANK is included (default 1 each)")
+    p.add_argument("--out", required=True, help="the merged dataset (.npz)")
+    p.set_defaults(func=cmd_ir_merge)
 
     p = sub.add_parser("report", help="learning curves and tables",
                        description="Plot success rate and normalized return vs env steps for training runs "

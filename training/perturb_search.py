@@ -21,6 +21,7 @@ import numpy as np
 
 from sim_bridge.env import SUCCESS, EnvConfig, GapVecEnv
 from sim_bridge.gapset import GapSet, load_gapset
+from sim_bridge.informed_reset import StateBank
 
 from .evaluate import Policy, run_episodes, sample_episodes, tilt_bins
 
@@ -65,13 +66,58 @@ def rollout_with_offsets(make_policy, gapset: GapSet, tasks, offsets: np.ndarray
     return ret + pass_bonus * ok, ok
 
 
+def record_states(make_policy, gapset: GapSet, tasks, offsets: np.ndarray) -> tuple[list[dict], np.ndarray]:
+    """Fly ``tasks`` with the policy plus ``offsets`` [N, T, 4] as :func:`rollout_with_offsets`
+    does and record each rollout's states, from the start to its last step, in the informed-reset
+    dataset's fields (sim_bridge.informed_reset: world NED, the thrust as thrust-to-weight, the
+    acceleration by finite differences). Returns (per-rollout state dicts, passed [N])."""
+    n, horizon = offsets.shape[:2]
+    env = GapVecEnv(n, gapset, config=EnvConfig(max_episode_steps=horizon, informed_reset_prob=0.0), autoreset=False)
+    obs, _ = env.reset(seed=0, options={"tasks": tasks})
+    policy = make_policy()
+    policy.reset(n)
+    weight = env.params.weight_n
+    log = {k: [] for k in ("p_m", "v_m_s", "q_wxyz", "omega_rad_s", "twr")}
+
+    def snap():
+        for k, v in (("p_m", env.p), ("v_m_s", env.v), ("q_wxyz", env.q), ("omega_rad_s", env.w),
+                     ("twr", env.f.sum(axis=1) / weight)):
+            log[k].append(np.array(v, dtype=np.float32))
+
+    snap()
+    length = np.full(n, horizon)
+    done, ok = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+    for t in range(horizon):
+        obs, _, term, trunc, info = env.step(np.clip(policy(obs, env) + offsets[:, t], -1.0, 1.0))
+        new = (term | trunc) & ~done
+        if new.any():
+            ok[new] = info["episode"]["outcome"][new] == SUCCESS
+            length[new] = t + 1  # states 0..t: the last one is the terminal state, not kept
+            done |= new
+            env.freeze(new)
+        snap()
+        if done.all():
+            break
+    arr = {k: np.stack(v, axis=1) for k, v in log.items()}  # [N, steps + 1, ...]
+    from gaprt.contract import CONTROL_DT_S
+
+    out = []
+    for i in range(n):
+        m = int(length[i])
+        st = {k: v[i, :m] for k, v in arr.items()}
+        st["a_m_s2"] = np.diff(arr["v_m_s"][i, :m + 1], axis=0) / CONTROL_DT_S
+        out.append(st)
+    return out, ok
+
+
 def perturb_search(make_policy, gaps: str | GapSet = "hard", seed: int = 1, min_bank_deg: float = 60.0,
                    geometries: list[str] | None = None, cfg: SearchConfig = SearchConfig(),
-                   passes: bool = False, progress=None) -> dict:
+                   passes: bool = False, progress=None, save_bank: str | None = None) -> dict:
     """Evaluate the policy on 1000 seeded episodes, take the failed ones (``passes``: the passed
     ones) needing at least ``min_bank_deg`` of bank (of ``geometries``, default all) and search
     (``passes``: sample once about zero) for offsets that make them pass. ``make_policy()``
-    returns a fresh evaluation policy (training.evaluate.Policy) each time."""
+    returns a fresh evaluation policy (training.evaluate.Policy) each time. ``save_bank``: write the
+    best pass found for each task, flown again and recorded, as an informed-reset dataset (.npz)."""
     gapset = load_gapset(gaps) if isinstance(gaps, str) else gaps
     t0 = time.perf_counter()
     rec = run_episodes(make_policy(), gapset, 1000, seed=seed)
@@ -92,6 +138,7 @@ def perturb_search(make_policy, gaps: str | GapSet = "hard", seed: int = 1, min_
     mu = np.zeros((m, cfg.horizon, 4))
     sig = np.full_like(mu, cfg.sigma)
     found = np.zeros(m, dtype=bool)
+    best_score, best_offsets = np.full(m, -np.inf), np.zeros_like(mu)  # the best pass found per task
     n_elite = max(int(round(k * cfg.elite_fraction)), 2)
     history = []
     for it in range(1 if passes else cfg.iterations):
@@ -99,6 +146,11 @@ def perturb_search(make_policy, gaps: str | GapSet = "hard", seed: int = 1, min_
         score, ok = rollout_with_offsets(make_policy, gapset, rep, a.reshape(m * k, cfg.horizon, 4), cfg.pass_bonus)
         score, ok = score.reshape(m, k), ok.reshape(m, k)
         found |= ok.any(axis=1)
+        best_pass = np.where(ok, score, -np.inf)
+        j = np.argmax(best_pass, axis=1)
+        better = ok.any(axis=1) & (best_pass[np.arange(m), j] > best_score)
+        best_score[better] = best_pass[better, j[better]]
+        best_offsets[better] = a[better, j[better]]
         history.append({"iteration": it, "tasks_with_a_pass": int(found.sum()), "sample_pass_rate": float(ok.mean())})
         if progress:
             progress(history[-1], time.perf_counter() - t0)
@@ -120,4 +172,18 @@ def perturb_search(make_policy, gaps: str | GapSet = "hard", seed: int = 1, min_
            "history": history, "wall_s": round(time.perf_counter() - t0, 1)}
     if passes:
         res["perturbed_pass_rate"] = history[0]["sample_pass_rate"]
+    if save_bank:
+        keep = np.flatnonzero(found)
+        if len(keep) == 0:
+            raise ValueError("no pass found: nothing to save")
+        states, ok_again = record_states(make_policy, gapset, tasks.take(keep), best_offsets[keep])
+        if not ok_again.all():  # the simulator is deterministic: a found pass flies again
+            raise RuntimeError(f"{int((~ok_again).sum())} of the found passes did not fly again")
+        tk = tasks.take(keep)
+        bank = StateBank.from_trajectories(
+            gapset.name, names,
+            [{"gap_index": tk.gap_index[i], "roll_rad": tk.roll_rad[i], "yaw_rad": tk.yaw_rad[i],
+              "center_m": tk.center_m[i], "subspace": tk.subspace[i]} for i in range(len(keep))], states)
+        bank.save(save_bank)
+        res["saved_bank"] = {"path": str(save_bank), "trajectories": bank.n_trajectories, "states": bank.n_states}
     return res
