@@ -199,10 +199,8 @@ def _eval_policy(spec: str, gaps: str, threads: int, kind: str = "either"):
     from .baselines import BASELINES, make_baseline
     from .evaluate import OnnxEvalPolicy
 
-    if spec in BASELINES and kind != "model":
-        return make_baseline(spec, gaps)
-    if kind == "baseline":
-        return make_baseline(spec, gaps)  # ValueError: unknown baseline
+    if kind == "baseline" or (kind == "either" and spec in BASELINES):
+        return make_baseline(spec, gaps)  # ValueError for an unknown name
     if kind == "either" and not os.path.isfile(spec):
         raise FileNotFoundError(f"{spec!r} is neither a model file nor a baseline ({', '.join(sorted(BASELINES))})")
     return OnnxEvalPolicy(spec, threads=threads)
