@@ -24,10 +24,11 @@ import sys
 import numpy as np
 
 from gaprt.contract import TWR_MIN
-from sim_bridge.env import SUCCESS, EnvConfig, GapVecEnv
+from sim_bridge.env import EnvConfig, GapVecEnv
 from sim_bridge.gapset import load_gapset
 from sim_bridge.rotations import rotmat_to_quat
 from training.evaluate import sample_episodes
+from training.perturb_search import fly
 
 START_XG_M = -0.45  # the centre's start along the normal: the body's nose 30 cm before the wall's face
 GRID = {"across_m": np.linspace(-0.05, 0.05, 21), "across_m_s": np.linspace(-1.0, 1.0, 21),
@@ -66,16 +67,7 @@ def ballistic_passes(gaps: str, geometry: str, bank_deg: float, speed_m_s: float
     env.xg = np.einsum("ni,ni->n", env.R_wg[:, :, 0], d)
     env.dist = np.linalg.norm(d, axis=1)
     floor = np.tile(np.array([-1.0, 0.0, 0.0, 0.0]), (n, 1))  # normalised: thrust floor, zero rates
-    done, ok = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
-    for _ in range(40):
-        _, _, term, trunc, info = env.step(floor)
-        new = (term | trunc) & ~done
-        if new.any():
-            ok[new] = info["episode"]["outcome"][new] == SUCCESS
-            done |= new
-            env.freeze(new)
-        if done.all():
-            break
+    _, ok, _ = fly(env, None, lambda obs, t: floor, 40)
     return grid, ok
 
 

@@ -465,6 +465,19 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON summary (env_steps_per_s end to end)")
 
 
+def _add_episode_args(p: argparse.ArgumentParser) -> None:
+    """The seeded-episode options that evaluate and compare share."""
+    p.add_argument("--gaps", default="hard", help="gap set: shipped name or TOML file (default hard)")
+    p.add_argument("--episodes", type=int, default=1000, help="episodes (default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes (default 0)")
+    p.add_argument("--batch", type=int, default=1000, help="episodes simulated at once (default 1000)")
+    p.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
+    p.add_argument("--noise", nargs="*", metavar="KEY=VALUE",
+                   help="sensor noise and latency (sim_bridge.env.NoiseConfig fields), e.g. depth_m=0.02 "
+                        "attitude_rad=0.01 velocity_m_s=0.05 accel_m_s2=0.2 latency_steps=1,2 (20 ms steps)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gaprt-train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -565,15 +578,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "the normalized return, overall and per geometry.")
     p.add_argument("--model", default=None, help="ONNX policy to evaluate")
     p.add_argument("--policy", default=None, help="built-in baseline instead of a model: to-pid, hover")
-    p.add_argument("--gaps", default="hard", help="gap set: shipped name or TOML file (default hard)")
-    p.add_argument("--episodes", type=int, default=1000, help="episodes (default 1000)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the episodes (default 0)")
-    p.add_argument("--batch", type=int, default=1000, help="episodes simulated at once (default 1000)")
-    p.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
-    p.add_argument("--noise", nargs="*", metavar="KEY=VALUE",
-                   help="sensor noise and latency (sim_bridge.env.NoiseConfig fields), e.g. depth_m=0.02 "
-                        "attitude_rad=0.01 velocity_m_s=0.05 accel_m_s2=0.2 latency_steps=1,2 (20 ms steps)")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_episode_args(p)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("compare", help="fly several policies on the same episodes and test the difference",
@@ -583,13 +588,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "episodes only one of the two passed. Use it before calling a model better.")
     p.add_argument("policies", nargs="+", metavar="POLICY",
                    help="ONNX model files or built-in baselines (to-pid, hover); the first is the reference")
-    p.add_argument("--gaps", default="hard", help="gap set: shipped name or TOML file (default hard)")
-    p.add_argument("--episodes", type=int, default=1000, help="episodes (default 1000)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the episodes (default 0)")
-    p.add_argument("--batch", type=int, default=1000, help="episodes simulated at once (default 1000)")
-    p.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
-    p.add_argument("--noise", nargs="*", metavar="KEY=VALUE", help="sensor noise and latency, as for evaluate")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_episode_args(p)
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("perturb-search", help="how far a point policy's failures are from a pass",

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gaprt.contract import CONTROL_DT_S
 from sim_bridge.env import SUCCESS, EnvConfig, GapVecEnv
 from sim_bridge.gapset import GapSet, load_gapset
 from sim_bridge.informed_reset import StateBank
@@ -44,25 +45,44 @@ def _smooth_noise(rng: np.random.Generator, shape: tuple) -> np.ndarray:
     return (e + np.roll(e, 1, -2) + np.roll(e, 2, -2)) / np.sqrt(3.0)
 
 
-def rollout_with_offsets(make_policy, gapset: GapSet, tasks, offsets: np.ndarray, pass_bonus: float):
-    """Fly ``tasks`` (one per row of ``offsets`` [N, T, 4]) with the policy's action plus the
-    offsets, clipped to [-1, 1]; return (return + bonus on a pass, passed) per rollout."""
+def fly(env: GapVecEnv, obs: dict, act, horizon: int, after_step=None):
+    """Step ``env`` (without autoreset) with ``act(obs, t)`` until every episode has ended (each is
+    frozen when it ends) or for ``horizon`` steps; ``after_step()`` runs after each step. Returns
+    (the return, passed, length in steps) per env."""
+    n = env.num_envs
+    ret, done, ok = np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+    length = np.full(n, horizon)
+    for t in range(horizon):
+        obs, r, term, trunc, info = env.step(act(obs, t))
+        ret += np.where(done, 0.0, r)
+        new = (term | trunc) & ~done
+        if new.any():
+            ok[new] = info["episode"]["outcome"][new] == SUCCESS
+            length[new] = t + 1
+            done |= new
+            env.freeze(new)
+        if after_step:
+            after_step()
+        if done.all():
+            break
+    return ret, ok, length
+
+
+def _offset_env(make_policy, gapset, tasks, offsets):
+    """The env reset onto ``tasks``, its first observation, and the policy-plus-offsets action."""
     n, horizon = offsets.shape[:2]
     env = GapVecEnv(n, gapset, config=EnvConfig(max_episode_steps=horizon, informed_reset_prob=0.0), autoreset=False)
     obs, _ = env.reset(seed=0, options={"tasks": tasks})
     policy = make_policy()
     policy.reset(n)
-    ret, done, ok = np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
-    for t in range(horizon):
-        obs, r, term, trunc, info = env.step(np.clip(policy(obs, env) + offsets[:, t], -1.0, 1.0))
-        ret += np.where(done, 0.0, r)
-        new = (term | trunc) & ~done
-        if new.any():
-            ok[new] = info["episode"]["outcome"][new] == SUCCESS
-            done |= new
-            env.freeze(new)
-        if done.all():
-            break
+    return env, obs, lambda o, t: np.clip(policy(o, env) + offsets[:, t], -1.0, 1.0)
+
+
+def rollout_with_offsets(make_policy, gapset: GapSet, tasks, offsets: np.ndarray, pass_bonus: float):
+    """Fly ``tasks`` (one per row of ``offsets`` [N, T, 4]) with the policy's action plus the
+    offsets, clipped to [-1, 1]; return (return + bonus on a pass, passed) per rollout."""
+    env, obs, act = _offset_env(make_policy, gapset, tasks, offsets)
+    ret, ok, _ = fly(env, obs, act, offsets.shape[1])
     return ret + pass_bonus * ok, ok
 
 
@@ -71,11 +91,8 @@ def record_states(make_policy, gapset: GapSet, tasks, offsets: np.ndarray) -> tu
     does and record each rollout's states, from the start to its last step, in the informed-reset
     dataset's fields (sim_bridge.informed_reset: world NED, the thrust as thrust-to-weight, the
     acceleration by finite differences). Returns (per-rollout state dicts, passed [N])."""
-    n, horizon = offsets.shape[:2]
-    env = GapVecEnv(n, gapset, config=EnvConfig(max_episode_steps=horizon, informed_reset_prob=0.0), autoreset=False)
-    obs, _ = env.reset(seed=0, options={"tasks": tasks})
-    policy = make_policy()
-    policy.reset(n)
+    n = len(offsets)
+    env, obs, act = _offset_env(make_policy, gapset, tasks, offsets)
     weight = env.params.weight_n
     log = {k: [] for k in ("p_m", "v_m_s", "q_wxyz", "omega_rad_s", "twr")}
 
@@ -85,22 +102,8 @@ def record_states(make_policy, gapset: GapSet, tasks, offsets: np.ndarray) -> tu
             log[k].append(np.array(v, dtype=np.float32))
 
     snap()
-    length = np.full(n, horizon)
-    done, ok = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
-    for t in range(horizon):
-        obs, _, term, trunc, info = env.step(np.clip(policy(obs, env) + offsets[:, t], -1.0, 1.0))
-        new = (term | trunc) & ~done
-        if new.any():
-            ok[new] = info["episode"]["outcome"][new] == SUCCESS
-            length[new] = t + 1  # states 0..t: the last one is the terminal state, not kept
-            done |= new
-            env.freeze(new)
-        snap()
-        if done.all():
-            break
+    _, ok, length = fly(env, obs, act, offsets.shape[1], after_step=snap)  # states 0..length: the last is terminal
     arr = {k: np.stack(v, axis=1) for k, v in log.items()}  # [N, steps + 1, ...]
-    from gaprt.contract import CONTROL_DT_S
-
     out = []
     for i in range(n):
         m = int(length[i])
