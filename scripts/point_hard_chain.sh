@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # The shipped point_hard teacher's training (models/point_hard.md) as one resumable chain:
-# six `gaprt-train teacher` stages, each started from the previous stage's checkpoint and
-# stopped (--stop-at) where the shipped chain was stopped by hand; stages 4, 5 and 6 are averaged
+# eight `gaprt-train teacher` stages, each started from the previous stage's checkpoint and
+# stopped (--stop-at) where the shipped chain was stopped by hand; stages 4 to 8 are averaged
 # over their snapshots. Run it again after an interruption: every stage resumes from its
-# checkpoint, and a finished stage only re-reads its checkpoint. ~560M env steps: ~3.5 h alone on
-# 2 cores, ~7 h with a second run on the machine.
+# checkpoint, and a finished stage only re-reads its checkpoint. ~660M env steps: ~4 h alone on
+# 2 cores, ~8 h with a second run on the machine.
 #
 # usage: scripts/point_hard_chain.sh PREFIX [TEACHER_ARGS...]
-#   PREFIX        run directories PREFIX-1 .. PREFIX-6, the stage-4 average PREFIX-4.pt (the
-#                 teacher pixel.onnx was distilled from), PREFIX-5.pt and the final teacher PREFIX.pt
+#   PREFIX        run directories PREFIX-1 .. PREFIX-8, the stage averages PREFIX-4.pt .. PREFIX-7.pt
+#                 (PREFIX-6.pt: the teacher pixel.onnx was distilled from) and the final teacher PREFIX.pt
 #   TEACHER_ARGS  added to every stage, e.g. --no-awareness (the paper's w/o-DA ablation);
 #                 not --reward, which the stages set themselves
 #
@@ -60,5 +60,16 @@ gaprt-train teacher --gaps hard --ir runs/ir_hard8k.npz --init-from "$prefix-4.p
 gaprt-train teacher --gaps hard --ir runs/ir_hard8k.npz --init-from "$prefix-5.pt" --min-log-std -3.5 --lr 2.5e-4 \
     --reward lambda_roll_align=0.05 shaping_across_weight=256 lambda_thrust_drift=0.2 --steps 200000000 \
     --stop-at 78643200 --out "$prefix-6" "${common[@]}"
-[ -f "$prefix.pt" ] || gaprt-train average "$prefix-6" --first 600 --last 1050 --out "$prefix.pt"
+[ -f "$prefix-6.pt" ] || gaprt-train average "$prefix-6" --first 600 --last 1050 --out "$prefix-6.pt"
+# 7: from the stage-6 average, a bonus per m/s of speed at the wall's centre plane, the speed limit at 7 m/s
+# (59.0M steps), then the mean of its snapshots 450-900
+gaprt-train teacher --gaps hard --ir runs/ir_hard8k.npz --init-from "$prefix-6.pt" --min-log-std -3.5 --lr 2.5e-4 \
+    --reward lambda_roll_align=0.05 shaping_across_weight=256 lambda_thrust_drift=0.2 v_max_m_s=7 w_pass_speed=0.3 \
+    --steps 200000000 --stop-at 58982400 --out "$prefix-7" "${common[@]}"
+[ -f "$prefix-7.pt" ] || gaprt-train average "$prefix-7" --first 450 --last 900 --out "$prefix-7.pt"
+# 8: from the stage-7 average, a stronger speed bonus, the limit at 8 m/s (39.3M steps), then the mean of snapshots 300-600
+gaprt-train teacher --gaps hard --ir runs/ir_hard8k.npz --init-from "$prefix-7.pt" --min-log-std -3.5 --lr 2.5e-4 \
+    --reward lambda_roll_align=0.05 shaping_across_weight=256 lambda_thrust_drift=0.2 v_max_m_s=8 w_pass_speed=1.0 \
+    --steps 200000000 --stop-at 39321600 --out "$prefix-8" "${common[@]}"
+[ -f "$prefix.pt" ] || gaprt-train average "$prefix-8" --first 300 --last 600 --out "$prefix.pt"
 echo "teacher: $prefix.pt (export with: gaprt-train export $prefix.pt --out FILE.onnx)"
