@@ -1,7 +1,8 @@
 """Evaluate a policy on seeded episodes of the built-in simulator (vectorised over episodes).
 
-The same ``--seed`` gives the same episodes (geometry, roll, start state) whatever the
-policy and the batch size, so two models can be compared on identical tasks.
+The same ``--seed`` and number of episodes give the same episodes (geometry, roll, start state)
+whatever the policy and the batch size, so two models can be compared on identical tasks
+(``gaprt-train compare`` does, with a paired test).
 """
 from __future__ import annotations
 
