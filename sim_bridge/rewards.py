@@ -25,7 +25,7 @@ Terms, per control step (all "before weighting" values are in the units shown):
              and nothing can slow that motion without leaving the alignment; 0 by default
   pass_speed w_pass_speed I[traversing, x^g_{t-1} < 0 <= x^g_t] min(|v|, pass_speed_cap): paid once,
              on the step the centre crosses the wall's centre plane inside the gap [m/s]. The set of
-             entry states from which a ballistic steep pass clears a thin gap grows 4-5x from 4 to
+             entry states from which a ballistic steep pass clears a thin gap grows 3-6x from 4 to
              6 m/s (docs/teacher-experiments.md, session 9); nothing else pays for speed. 0 by default
 
 Notes where we read the paper:

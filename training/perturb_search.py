@@ -40,7 +40,7 @@ class SearchConfig:
 
 
 def _smooth_noise(rng: np.random.Generator, shape: tuple) -> np.ndarray:
-    """Standard normal noise averaged over 3 consecutive steps (axis -2), rescaled to unit std."""
+    """Standard normal noise averaged over 3 consecutive steps (axis -2, circularly), rescaled to unit std."""
     e = rng.standard_normal(shape)
     return (e + np.roll(e, 1, -2) + np.roll(e, 2, -2)) / np.sqrt(3.0)
 
