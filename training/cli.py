@@ -217,7 +217,8 @@ def cmd_compare(args) -> int:
     if len(set(args.policies)) != len(args.policies):
         raise ValueError("compare: a policy is listed twice")
     policies = {spec: _eval_policy(spec, args.gaps, args.threads) for spec in args.policies}
-    cfg = EnvConfig(noise=NoiseConfig.from_dict(NoiseConfig.parse_items(args.noise)))
+    noise = NoiseConfig.parse_items(args.noise)
+    cfg = EnvConfig(noise=NoiseConfig.from_dict(noise))
     t0 = time.perf_counter()
     records = {}
     for spec, pol in policies.items():
@@ -225,7 +226,7 @@ def cmd_compare(args) -> int:
                                      config=cfg)
         if not args.json:
             print(f"  flew {spec} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
-    res = {"gaps": args.gaps, "seed": args.seed, "noise": NoiseConfig.parse_items(args.noise), **compare(records),
+    res = {"gaps": args.gaps, "seed": args.seed, "noise": noise, **compare(records),
            "wall_s": round(time.perf_counter() - t0, 2)}
     print(json.dumps(res) if args.json else format_comparison(res, args.gaps, args.seed))
     return 0
