@@ -46,8 +46,9 @@ def cmd_pixel_rl(args) -> int:
         return 2
     if (args.tilt_priority or args.min_log_std is not None or args.eval_every != PixelPPOArgs.eval_every
             or tuple(args.hidden) != PixelPPOArgs.hidden or args.lr_warmup_iters or args.stop_at_steps is not None
-            or args.mirror_coef):
-        print("error: --tilt-priority, --min-log-std, --eval-every, --hidden, --lr-warmup, --stop-at and --mirror-coef "
+            or args.mirror_coef or args.critic_warmup_iters is not None):
+        print("error: --tilt-priority, --min-log-std, --eval-every, --hidden, --lr-warmup, --stop-at, --mirror-coef "
+              "and --critic-warmup "
               "are for the point teacher", file=sys.stderr)
         return 2
     return _run_ppo(args, PixelPPOArgs, train_pixel_rl)
@@ -78,6 +79,9 @@ def _run_ppo(args, args_cls, train) -> int:
         return 2
     if args.freeze_obs_norm and not args.init_from:
         print("error: --freeze-obs-norm keeps the statistics of an --init-from source; there is none", file=sys.stderr)
+        return 2
+    if args.critic_warmup_iters is not None and args.critic_warmup_iters < 0:
+        print(f"error: --critic-warmup must be >= 0, got {args.critic_warmup_iters}", file=sys.stderr)
         return 2
     if args.lr_warmup_iters < 0:
         print(f"error: --lr-warmup must be >= 0, got {args.lr_warmup_iters}", file=sys.stderr)
@@ -424,7 +428,13 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
                    help="sensor noise during training (sim_bridge.env.NoiseConfig), e.g. accel_m_s2=0.2 "
                         "latency_steps=1,2")
     p.add_argument("--init-from", dest="init_from", default=None, metavar="RUN",
-                   help="start from RUN/checkpoint.pt's weights (fresh optimizer and step count): fine-tuning")
+                   help="start from RUN/checkpoint.pt's weights (fresh optimizer and step count): fine-tuning. RUN may "
+                        "also be an exported point policy (.onnx, e.g. models/point_hard.onnx): its actor, with a "
+                        "fresh critic that --critic-warmup trains first and the std of --init-log-std (the graph "
+                        "holds neither; the teachers shipped here train at --init-log-std -3.5)")
+    p.add_argument("--critic-warmup", dest="critic_warmup_iters", type=int, default=None, metavar="ITERS",
+                   help="train only the critic for the first ITERS iterations, the actor held as it is "
+                        "(default: 20 with an .onnx --init-from, else 0)")
     p.add_argument("--hidden", type=int, nargs="+", default=list(d.hidden), metavar="N",
                    help=f"actor MLP hidden widths (default {' '.join(map(str, d.hidden))}); with --init-from, wider "
                         f"layers than the source's grow it with the function kept (new units' outputs start at 0)")

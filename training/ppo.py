@@ -31,6 +31,7 @@ from sim_bridge.rewards import RewardConfig
 
 from .evaluate import evaluate
 from .networks import DeterministicPointPolicy, PointPolicy, ValueNet, grow_state_dict, squashed_gaussian_logp
+from .onnx_import import is_onnx, point_actor_from_onnx
 from .runlog import checkpoint_file
 from .symmetry import mirror_loss
 
@@ -84,7 +85,12 @@ class PPOArgs:
     avoids the dip (the evaluated policy was not better for it, session 6)"""
     init_from: str | None = None
     """start from this run's (or checkpoint file's) actor and critic weights, with a fresh optimizer
-    and step count: fine-tuning on another gap set, reward or noise"""
+    and step count: fine-tuning on another gap set, reward or noise. An exported ``.onnx`` point
+    policy works too: its actor, with a fresh critic and the std of init_log_std"""
+    critic_warmup_iters: int | None = None
+    """iterations at the start of a run in which only the critic learns (the actor, its std and
+    its observation statistics stay as they are); None = 20 when init_from is an ONNX file (a
+    fresh critic's advantages are noise, and PPO would follow them), else 0"""
     freeze_obs_norm: bool = False
     """with init_from: keep the source's actor observation statistics fixed. A noise fine-tune
     otherwise re-learns them from noisy data: a feature the source never saw vary (body-x/y specific
@@ -330,6 +336,15 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
     if state is not None:
         start_iter, global_step, wall_prev, level = state
         log(f"resumed from {ckpt_path} at iteration {start_iter}, {global_step:,} env steps")
+    elif args.init_from and is_onnx(args.init_from):
+        src_actor, src_training = point_actor_from_onnx(args.init_from, args.init_log_std)
+        try:
+            actor.load_state_dict(src_actor.state_dict())
+        except RuntimeError as e:
+            raise ValueError(f"--init-from {args.init_from}: its networks have other sizes than this run's "
+                             f"--hidden / point widths ({str(e).splitlines()[-1].strip()})") from e
+        log(f"initialised the actor from {args.init_from} ({src_training.get('env_steps', 0):,} env steps there, "
+            f"checked against the graph); critic, optimizer and step count fresh; exploration std exp({args.init_log_std})")
     elif args.init_from:
         src = checkpoint_file(args.init_from)
         if not src.exists():
@@ -350,6 +365,11 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         log(f"initialised from {src} ({ck['global_step']:,} env steps there); optimizer and step count fresh"
             + (f"; exploration std reset to exp({args.init_log_std})" if args.reset_std else ""))
     (out / "args.json").write_text(json.dumps(asdict(args), indent=2))
+    warmup = args.critic_warmup_iters
+    if warmup is None:
+        warmup = 20 if args.init_from and is_onnx(args.init_from) else 0
+    if warmup > start_iter:
+        log(f"critic warm-up: iterations {start_iter + 1}-{warmup} train the critic alone")
 
     curriculum = GapCurriculum(env, args.curriculum_threshold, args.curriculum_full_prob, level)
     priority = TiltPriority(env, args.tilt_priority) if args.tilt_priority > 0 else None
@@ -439,6 +459,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         mb = B // args.minibatches
         kls, clips, vls, pls, syms = [], [], [], [], []
         stop = False
+        actor_learns = it >= warmup
         for epoch in range(args.epochs):
             perm = torch.randperm(B)
             for k in range(args.minibatches):
@@ -448,8 +469,8 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
                 pg_loss, log_ratio, ratio = clipped_surrogate(logp, f_logp[idx], f_adv[idx], args.clip_coef)
                 v = critic(f_priv[idx], f_gi[idx])
                 v_loss = 0.5 * ((v - f_ret[idx]) ** 2).mean()
-                loss = pg_loss + args.vf_coef * v_loss
-                if args.mirror_coef > 0:
+                loss = pg_loss + args.vf_coef * v_loss if actor_learns else args.vf_coef * v_loss
+                if args.mirror_coef > 0 and actor_learns:
                     sym = mirror_loss(actor, f_pts[idx], f_pro[idx], mean)
                     loss = loss + args.mirror_coef * sym
                     syms.append(sym.item())
@@ -473,7 +494,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
             if stop:
                 break
         # normalisation statistics follow the data, after the update that used them
-        if not args.freeze_obs_norm:
+        if not args.freeze_obs_norm and actor_learns:
             actor.update_norms(f_pts, f_pro)
         critic.norm.update(f_priv)
         global_step += B
