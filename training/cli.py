@@ -594,7 +594,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compare", help="fly several policies on the same episodes and test the difference",
                        description="Fly every POLICY on the same seeded episodes and print each one's success rate "
-                                   "with its 95%% interval and by bank angle, and for each policy after the first "
+                                   "with its 95% interval and by bank angle, and for each policy after the first "
                                    "the paired difference to the first, with McNemar's exact test on the "
                                    "episodes only one of the two passed. Use it before calling a model better.")
     p.add_argument("policies", nargs="+", metavar="POLICY",
