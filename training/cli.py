@@ -1,15 +1,8 @@
 """`gaprt-train`: offline training and evaluation.
 
-Subcommands:
-  trajopt   solve one whole-body trajectory per task subspace: the informed-reset dataset
-  teacher   train the PPO teacher on gap points (optionally with informed reset)
-  pixel-rl  the pixel-RL baseline: PPO from pixels with the student's network
-  distill   distil a teacher into the pixel student (behaviour cloning, then DAgger)
-  export    export a run's policy to ONNX with the contract's metadata
-  select    export the best of a run's snapshots (evaluates each)
-  evaluate  fly a policy (an ONNX model, or a built-in baseline) on seeded episodes
-  report    learning curves (PNG) and a Markdown table from runs and evaluations
-  card      write a shipped model's card (models/NAME.md) from its metadata and evaluations
+The pipeline (each command's --help says more; README.md has the exact commands):
+  trajopt -> teacher (PPO + informed reset) -> average / select -> export -> evaluate / compare
+  -> distill (the pixel student from a teacher .onnx) -> select -> card; report draws the curves.
 """
 from __future__ import annotations
 
