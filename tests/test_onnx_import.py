@@ -92,6 +92,13 @@ def test_teacher_starts_from_an_onnx_file_with_a_critic_warmup(tmp_path, capsys)
     # the critic's second iteration saw the same data in both runs (the actor had not moved before
     # that rollout), and the policy loss does not reach it: it is the warm run's critic exactly
     assert all(torch.equal(ck["critic"][k], ck2["critic"][k]) for k in ck["critic"])
+    ramp = tmp_path / "ramp"  # an --lr-warmup ramp starts when the actor starts to learn
+    assert main([*base, "--out", str(ramp), "--steps", str(3 * 64 * 8), "--critic-warmup", "1", "--lr-warmup", "2"]) == 0
+    capsys.readouterr()
+    import csv
+
+    with open(ramp / "progress.csv") as f:  # 1e-3 * (0.1 + 0.9 * (1 - i/3)) * ramp: 1, 1/2, 2/2
+        assert [float(r["lr"]) for r in csv.DictReader(f)] == pytest.approx([1e-3, 0.5 * 7e-4, 4e-4])
     with pytest.raises(ValueError, match="other sizes"):
         train(PPOArgs(gaps="hard", num_envs=8, num_steps=4, steps=32, out=str(tmp_path / "x"),
                       init_from=str(onnx_path), hidden=(64, 64)), log=lambda *a, **k: None)

@@ -79,10 +79,12 @@ class PPOArgs:
     noise: dict = field(default_factory=dict)
     """sensor noise during training (sim_bridge.env.NoiseConfig fields), e.g. {"accel_m_s2": 0.2}"""
     lr_warmup_iters: int = 0
-    """ramp the learning rate up linearly over the first N iterations: a fresh Adam's first steps
-    move every weight by ~lr whatever its gradient; on a fine-tune (--init-from) of a policy with
-    a small std the training success dips by ~20 points and recovers over ~10M steps. The ramp
-    avoids the dip (the evaluated policy was not better for it, session 6)"""
+    """ramp the learning rate up linearly over the first N iterations in which the actor learns
+    (after any critic warm-up): a fresh Adam's first steps move every weight by ~lr whatever its
+    gradient; on a fine-tune (--init-from) of a policy with a small std the training success dips
+    by ~20 points and recovers over ~10M steps. The ramp avoids the dip (the evaluated policy was
+    not better for it, session 6). From an ONNX source, with a fresh critic, the success does not
+    recover: it fell from 65% to 1% in 45 iterations (session 10), so there the ramp is needed"""
     init_from: str | None = None
     """start from this run's (or checkpoint file's) actor and critic weights, with a fresh optimizer
     and step count: fine-tuning on another gap set, reward or noise. An exported ``.onnx`` point
@@ -409,8 +411,8 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         t_iter = time.perf_counter()
         frac = 1.0 - it / args.iterations
         lr = args.lr * (0.1 + 0.9 * frac)
-        if it < args.lr_warmup_iters:
-            lr *= (it + 1) / args.lr_warmup_iters
+        if warmup <= it < warmup + args.lr_warmup_iters:  # the ramp starts when the actor starts to learn
+            lr *= (it - warmup + 1) / args.lr_warmup_iters
         for g in opt.param_groups:
             g["lr"] = lr
         ep_out, ep_ret, ep_nret, ep_len, ep_bank, ep_scale, ep_tilt = [], [], [], [], [], [], []
