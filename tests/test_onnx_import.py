@@ -69,12 +69,13 @@ def test_teacher_starts_from_an_onnx_file_with_a_critic_warmup(tmp_path, capsys)
     onnx_path = export_point_policy(src, tmp_path / "p.onnx", training={"env_steps": 5})
     imported, _ = point_actor_from_onnx(onnx_path, log_std=-3.5)
     base = ["teacher", "--gaps", "hard", "--num-envs", "64", "--num-steps", "8", "--minibatches", "2", "--epochs", "1",
-            "--lr", "1e-3", "--init-from", str(onnx_path), "--init-log-std", "-3.5", "--eval-every", "0", "--json"]
+            "--lr", "1e-3", "--init-from", str(onnx_path), "--init-log-std", "-3.5", "--eval-every", "0", "--gae-lambda", "1", "--json"]
     warm = tmp_path / "warm"  # two iterations, both inside the warm-up: only the critic moves
     assert main([*base, "--out", str(warm), "--steps", str(2 * 64 * 8), "--critic-warmup", "2"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["env_steps"] == 2 * 64 * 8
     ck = torch.load(warm / "checkpoint.pt", weights_only=False)
+    assert ck["args"]["gae_lambda"] == 1.0
     for k, v in imported.state_dict().items():
         assert torch.equal(ck["actor"][k], v), k  # weights, std and observation statistics untouched
     log = (warm / "train.log").read_text()
@@ -89,6 +90,8 @@ def test_teacher_starts_from_an_onnx_file_with_a_critic_warmup(tmp_path, capsys)
     capsys.readouterr()
     ck2 = torch.load(learn / "checkpoint.pt", weights_only=False)
     assert not torch.equal(ck2["actor"]["head.0.weight"], imported.state_dict()["head.0.weight"])
+    for k in ("point_norm.mean", "point_norm.var", "proprio_norm.mean", "proprio_norm.var"):
+        assert torch.equal(ck2["actor"][k], imported.state_dict()[k]), k  # the graph's statistics, kept
     # the critic's second iteration saw the same data in both runs (the actor had not moved before
     # that rollout), and the policy loss does not reach it: it is the warm run's critic exactly
     assert all(torch.equal(ck["critic"][k], ck2["critic"][k]) for k in ck["critic"])

@@ -460,6 +460,9 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
     p.add_argument("--eval-episodes", dest="eval_episodes", type=int, default=d.eval_episodes,
                    help=f"episodes per evaluation (default {d.eval_episodes}, seed {d.eval_seed})")
     p.add_argument("--gamma", type=float, default=d.gamma, help=f"discount (default {d.gamma})")
+    p.add_argument("--gae-lambda", dest="gae_lambda", type=float, default=d.gae_lambda,
+                   help=f"GAE lambda (default {d.gae_lambda}); 1 = Monte-Carlo advantages, which a biased critic "
+                        "cannot bias (the critic is then only a baseline)")
     p.add_argument("--threads", dest="torch_threads", type=int, default=d.torch_threads,
                    help=f"torch threads (default {d.torch_threads}; 1 when two runs share the machine)")
     p.add_argument("--seed", type=int, default=d.seed, help="seed (default 0)")

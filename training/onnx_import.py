@@ -25,8 +25,9 @@ from .networks import PointPolicy
 
 OBS_COUNT = 1e8
 """Sample count given to the imported observation statistics: the source's count is not in the
-graph; a large one keeps the statistics the policy was trained with from being overwritten by
-the first batch (a shipped teacher saw >= 1e8 samples)."""
+graph. Only a guess; a teacher run from an ONNX source keeps the statistics frozen instead
+(``training.ppo``): at 1e8 the 2M gap points of an iteration still moved them 2% per iteration,
+enough to take the training success from 65% to 10% in 20 iterations (session 10)."""
 
 
 def _var_from_scale(scale: np.ndarray) -> np.ndarray:

@@ -88,7 +88,8 @@ class PPOArgs:
     init_from: str | None = None
     """start from this run's (or checkpoint file's) actor and critic weights, with a fresh optimizer
     and step count: fine-tuning on another gap set, reward or noise. An exported ``.onnx`` point
-    policy works too: its actor, with a fresh critic and the std of init_log_std"""
+    policy works too: its actor, with a fresh critic, the std of init_log_std and its observation
+    statistics frozen (as with freeze_obs_norm)"""
     critic_warmup_iters: int | None = None
     """iterations at the start of a run in which only the critic learns (the actor, its std and
     its observation statistics stay as they are); None = 20 when init_from is an ONNX file (a
@@ -372,6 +373,13 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         warmup = 20 if args.init_from and is_onnx(args.init_from) else 0
     if warmup > start_iter:
         log(f"critic warm-up: iterations {start_iter + 1}-{warmup} train the critic alone")
+    # an ONNX source's statistics come without their sample count, so updating them would move
+    # them towards the latest batches, and the inputs of the trained layers with them (session 10:
+    # with the 32 points of a step counted against a guessed 1e8 samples, the training success
+    # fell from 65% to 10% in 20 iterations, whatever the actor's learning rate). Keep them.
+    freeze_norm = args.freeze_obs_norm or bool(args.init_from and is_onnx(args.init_from))
+    if freeze_norm and not args.freeze_obs_norm and start_iter == 0:
+        log("the actor's observation statistics stay as the ONNX source has them (the graph has no sample count)")
 
     curriculum = GapCurriculum(env, args.curriculum_threshold, args.curriculum_full_prob, level)
     priority = TiltPriority(env, args.tilt_priority) if args.tilt_priority > 0 else None
@@ -496,7 +504,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
             if stop:
                 break
         # normalisation statistics follow the data, after the update that used them
-        if not args.freeze_obs_norm and actor_learns:
+        if not freeze_norm and actor_learns:
             actor.update_norms(f_pts, f_pro)
         critic.norm.update(f_priv)
         global_step += B
