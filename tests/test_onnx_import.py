@@ -85,7 +85,7 @@ def test_teacher_starts_from_an_onnx_file_with_a_critic_warmup(tmp_path, capsys)
     torch.manual_seed(0)  # the run's seed: its critic as initialised
     _, critic0 = make_networks(PPOArgs(), 5)  # the hard set's five geometries
     assert any(not torch.equal(critic0.state_dict()[k], ck["critic"][k]) for k in ck["critic"] if "norm" not in k)
-    learn = tmp_path / "learn"  # the default warm-up for an ONNX source is 20 iterations; 1 here
+    learn = tmp_path / "learn"  # the default warm-up for an ONNX source is 100 iterations; 1 here
     assert main([*base, "--out", str(learn), "--steps", str(2 * 64 * 8), "--critic-warmup", "1"]) == 0
     capsys.readouterr()
     ck2 = torch.load(learn / "checkpoint.pt", weights_only=False)

@@ -427,7 +427,7 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
                         "holds neither; the teachers shipped here train at --init-log-std -3.5)")
     p.add_argument("--critic-warmup", dest="critic_warmup_iters", type=int, default=None, metavar="ITERS",
                    help="train only the critic for the first ITERS iterations, the actor held as it is "
-                        "(default: 20 with an .onnx --init-from, else 0)")
+                        "(default: 100 with an .onnx --init-from, else 0)")
     p.add_argument("--hidden", type=int, nargs="+", default=list(d.hidden), metavar="N",
                    help=f"actor MLP hidden widths (default {' '.join(map(str, d.hidden))}); with --init-from, wider "
                         f"layers than the source's grow it with the function kept (new units' outputs start at 0)")

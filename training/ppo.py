@@ -92,7 +92,7 @@ class PPOArgs:
     statistics frozen (as with freeze_obs_norm)"""
     critic_warmup_iters: int | None = None
     """iterations at the start of a run in which only the critic learns (the actor, its std and
-    its observation statistics stay as they are); None = 20 when init_from is an ONNX file (a
+    its observation statistics stay as they are); None = 100 when init_from is an ONNX file (a
     fresh critic's advantages are noise, and PPO would follow them), else 0"""
     freeze_obs_norm: bool = False
     """with init_from: keep the source's actor observation statistics fixed. A noise fine-tune
@@ -370,7 +370,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
     (out / "args.json").write_text(json.dumps(asdict(args), indent=2))
     warmup = args.critic_warmup_iters
     if warmup is None:
-        warmup = 20 if args.init_from and is_onnx(args.init_from) else 0
+        warmup = 100 if args.init_from and is_onnx(args.init_from) else 0
     if warmup > start_iter:
         log(f"critic warm-up: iterations {start_iter + 1}-{warmup} train the critic alone")
     # an ONNX source's statistics come without their sample count, so updating them would move
