@@ -83,8 +83,8 @@ class PPOArgs:
     (after any critic warm-up): a fresh Adam's first steps move every weight by ~lr whatever its
     gradient; on a fine-tune (--init-from) of a policy with a small std the training success dips
     by ~20 points and recovers over ~10M steps. The ramp avoids the dip (the evaluated policy was
-    not better for it, session 6). From an ONNX source, with a fresh critic, the success does not
-    recover: it fell from 65% to 1% in 45 iterations (session 10), so there the ramp is needed"""
+    not better for it, session 6). From an ONNX source without it, the first minibatch step moved
+    the policy by a KL of 0.39 at std 0.030 (session 10)"""
     init_from: str | None = None
     """start from this run's (or checkpoint file's) actor and critic weights, with a fresh optimizer
     and step count: fine-tuning on another gap set, reward or noise. An exported ``.onnx`` point
