@@ -20,6 +20,7 @@ class RunningNorm(nn.Module):
     buffers. ``forward`` standardises and clips to +/- ``clip``."""
 
     CONSTANT_VAR = 1e-6  # variance below which a feature counts as constant in training (std < 1e-3)
+    VAR_EPS = 1e-8  # added to the variance before the square root (training.onnx_import inverts it)
 
     def __init__(self, dim: int, clip: float = 10.0, eps: float = 1e-4):
         super().__init__()
@@ -44,7 +45,7 @@ class RunningNorm(nn.Module):
         # a feature that never varied in training (e.g. body-x/y specific force in a simulator
         # without drag) taught the network nothing: it reads 0, whatever a real sensor says.
         # Without this, 0.2 m/s^2 of accelerometer noise became +/-10 standard deviations.
-        scale = torch.rsqrt(self.var + 1e-8) * (self.var > self.CONSTANT_VAR).to(self.var.dtype)
+        scale = torch.rsqrt(self.var + self.VAR_EPS) * (self.var > self.CONSTANT_VAR).to(self.var.dtype)
         return torch.clamp((x - self.mean) * scale, -self.clip, self.clip)
 
 

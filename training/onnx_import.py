@@ -21,7 +21,7 @@ import torch
 
 from gaprt.contract import N_GAP_POINTS, ONNX_METADATA_KEY, PROPRIO_DIM, validate_metadata
 
-from .networks import PointPolicy
+from .networks import PointPolicy, RunningNorm
 
 OBS_COUNT = 1e8
 """Sample count given to the imported observation statistics: the source's count is not in the
@@ -31,11 +31,11 @@ enough to take the training success from 65% to 10% in 20 iterations (session 10
 
 
 def _var_from_scale(scale: np.ndarray) -> np.ndarray:
-    """Invert RunningNorm's folded scale rsqrt(var + 1e-8) * (var > CONSTANT_VAR): a zero scale
+    """Invert RunningNorm's folded scale rsqrt(var + VAR_EPS) * (var > CONSTANT_VAR): a zero scale
     is a feature that never varied (var 0)."""
     var = np.zeros_like(scale, dtype=np.float64)
     nz = scale > 0
-    var[nz] = 1.0 / np.square(scale[nz].astype(np.float64)) - 1e-8
+    var[nz] = 1.0 / np.square(scale[nz].astype(np.float64)) - RunningNorm.VAR_EPS
     return var.astype(np.float32)
 
 

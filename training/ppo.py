@@ -369,16 +369,17 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         log(f"initialised from {src} ({ck['global_step']:,} env steps there); optimizer and step count fresh"
             + (f"; exploration std reset to exp({args.init_log_std})" if args.reset_std else ""))
     (out / "args.json").write_text(json.dumps(asdict(args), indent=2))
+    onnx_source = bool(args.init_from and is_onnx(args.init_from))
     warmup = args.critic_warmup_iters
     if warmup is None:
-        warmup = 100 if args.init_from and is_onnx(args.init_from) else 0
+        warmup = 100 if onnx_source else 0
     if warmup > start_iter:
         log(f"critic warm-up: iterations {start_iter + 1}-{warmup} train the critic alone")
     # an ONNX source's statistics come without their sample count, so updating them would move
     # them towards the latest batches, and the inputs of the trained layers with them (session 10:
     # with the 32 points of a step counted against a guessed 1e8 samples, the training success
     # fell from 65% to 10% in 20 iterations, whatever the actor's learning rate). Keep them.
-    freeze_norm = args.freeze_obs_norm or bool(args.init_from and is_onnx(args.init_from))
+    freeze_norm = args.freeze_obs_norm or onnx_source
     if freeze_norm and not args.freeze_obs_norm and start_iter == 0:
         log("the actor's observation statistics stay as the ONNX source has them (the graph has no sample count)")
 
