@@ -240,6 +240,22 @@ def test_model_card_from_metadata_and_eval(workdir, capsys):
     assert saved["card"] == "p.md" and saved["evaluations"]["hard"] == ev
     t = ev["per_tilt_deg"]
     assert "| hard | " + " | ".join(f"{t[b]['success_rate']:.2f}" for b in t) + " |" in md
+    # a repeated --eval / --command adds to the earlier ones (session 10's card lost two of three)
+    rc, _, _ = _run(capsys, "card", str(workdir / "p.onnx"), "--eval", f"hard={workdir / 'ev.json'}",
+                    "--eval", f"again={workdir / 'ev.json'}", "--command", "first", "--command", "second")
+    assert rc == 0
+    md = (workdir / "p.md").read_text()
+    assert f"| hard | 20 | 4 | {ev['success_rate']:.3f} |" in md and f"| again | 20 | 4 |" in md
+    assert "first" in md and "second" in md
+    assert set(json.loads((workdir / "p.json").read_text())["evaluations"]) == {"hard", "again"}
+
+
+def test_repeated_list_options_accumulate():
+    from training.cli import build_parser
+    a = build_parser().parse_args(["teacher", "--reward", "w_pass_speed=1", "--reward", "v_max_m_s=8",
+                                   "--noise", "depth_m=0.02", "--noise", "latency_steps=1,2"])
+    assert a.reward_kv == ["w_pass_speed=1", "v_max_m_s=8"]
+    assert a.noise_kv == ["depth_m=0.02", "latency_steps=1,2"]
 
 
 def test_ir_merge_weights_a_dataset_up(workdir, capsys):

@@ -405,7 +405,7 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
     p.add_argument("--shaping-lateral-weight", dest="shaping_lateral_weight", type=float,
                    default=d.shaping_lateral_weight,
                    help="k in the shaping distance sqrt(x^2 + k r_lat^2); 1 = the paper's (default 1)")
-    p.add_argument("--reward", dest="reward_kv", nargs="*", metavar="KEY=VALUE",
+    p.add_argument("--reward", dest="reward_kv", nargs="*", action="extend", metavar="KEY=VALUE",
                    help="override reward weights (sim_bridge.rewards.RewardConfig), e.g. w_traverse=50")
     p.add_argument("--no-awareness", dest="awareness", action="store_false",
                    help="train without the distillation-awareness reward terms (ablation)")
@@ -417,7 +417,7 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
                    help=f"scale decrement per curriculum level (default {d.curriculum_step})")
     p.add_argument("--curriculum-threshold", dest="curriculum_threshold", type=float,
                    default=d.curriculum_threshold, help=f"success rate that advances the curriculum (default {d.curriculum_threshold})")
-    p.add_argument("--noise", dest="noise_kv", nargs="*", metavar="KEY=VALUE",
+    p.add_argument("--noise", dest="noise_kv", nargs="*", action="extend", metavar="KEY=VALUE",
                    help="sensor noise during training (sim_bridge.env.NoiseConfig), e.g. accel_m_s2=0.2 "
                         "latency_steps=1,2")
     p.add_argument("--init-from", dest="init_from", default=None, metavar="RUN",
@@ -479,7 +479,7 @@ def _add_episode_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the episodes (default 0)")
     p.add_argument("--batch", type=int, default=1000, help="episodes simulated at once (default 1000)")
     p.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
-    p.add_argument("--noise", nargs="*", metavar="KEY=VALUE",
+    p.add_argument("--noise", nargs="*", action="extend", metavar="KEY=VALUE",
                    help="sensor noise and latency (sim_bridge.env.NoiseConfig fields), e.g. depth_m=0.02 "
                         "attitude_rad=0.01 velocity_m_s=0.05 accel_m_s2=0.2 latency_steps=1,2 (20 ms steps)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -609,7 +609,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gaps", default="hard", help="gap set (default hard)")
     p.add_argument("--seed", type=int, default=1, help="seed of the evaluation episodes (default 1)")
     p.add_argument("--min-bank", type=float, default=60.0, help="least bank angle the gap needs, deg (default 60)")
-    p.add_argument("--geometries", nargs="*", help="only these geometries (default all)")
+    p.add_argument("--geometries", nargs="*", action="extend", help="only these geometries (default all)")
     p.add_argument("--tasks", type=int, default=60, help="episodes searched (default 60)")
     p.add_argument("--samples", type=int, default=256, help="rollouts per task and iteration (default 256)")
     p.add_argument("--iterations", type=int, default=8, help="cross-entropy iterations (default 8)")
@@ -635,7 +635,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "(their progress.csv), with evaluation results (TO+PID as a level line) "
                                    "and write a Markdown table.")
     p.add_argument("--runs", nargs="+", required=True, help="run directories")
-    p.add_argument("--eval", nargs="*", help="NAME=FILE.json evaluation results (gaprt-train evaluate --json)")
+    p.add_argument("--eval", nargs="*", action="extend", help="NAME=FILE.json evaluation results (gaprt-train evaluate --json)")
     p.add_argument("--out", default="report", help="output directory (default report/)")
     p.set_defaults(func=cmd_report)
 
@@ -643,8 +643,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Write MODEL.md next to an ONNX model from its training metadata and "
                                    "evaluation results.")
     p.add_argument("model", help="the .onnx model")
-    p.add_argument("--eval", nargs="*", help="NAME=FILE.json evaluations (gaprt-train evaluate --json)")
-    p.add_argument("--command", nargs="*", help="the exact commands that made the model")
+    p.add_argument("--eval", nargs="*", action="extend", help="NAME=FILE.json evaluations (gaprt-train evaluate --json)")
+    p.add_argument("--command", nargs="*", action="extend", help="the exact commands that made the model")
     p.add_argument("--notes", default="", help="free text for the card")
     p.set_defaults(func=cmd_card)
     return parser
