@@ -227,6 +227,47 @@ def test_bad_inputs_fail_clearly(workdir, capsys):
     assert rc == 2 and "unknown noise setting" in err
 
 
+def test_anchor_keeps_a_fine_tune_near_its_source_and_resumes(workdir, capsys):
+    import torch
+
+    src = torch.load(workdir / "run" / "checkpoint.pt", weights_only=False)["actor"]
+
+    def fine_tune(name, coef, iters):
+        rc, o, _ = _run(capsys, "teacher", "--gaps", "hard", "--num-envs", "64", "--num-steps", "8",
+                        "--minibatches", "2", "--lr", "3e-3", "--out", str(workdir / name), "--steps",
+                        str(4 * 64 * 8), "--stop-at", str(iters * 64 * 8), "--init-from", str(workdir / "run"),
+                        "--anchor-coef", str(coef), "--eval-every", "0", "--json")
+        assert rc == 0
+        return torch.load(workdir / name / "checkpoint.pt", weights_only=False)
+
+    from sim_bridge.env import GapVecEnv
+    from training.ppo import load_actor
+
+    env = GapVecEnv(256, "hard")
+    obs, _ = env.reset(seed=3)
+    pts, pro = torch.from_numpy(obs["gap_points"]), torch.from_numpy(obs["proprio"])
+    with torch.no_grad():
+        mean0 = load_actor(workdir / "run")[0](pts, pro)
+
+    def distance(run):  # how far the actor's mean action moved from the source's, on 256 start states
+        with torch.no_grad():
+            return float(((load_actor(workdir / run)[0](pts, pro) - mean0) ** 2).sum(-1).mean())
+
+    free, held = fine_tune("anc0", 0, 3), fine_tune("anc", 1e4, 2)
+    assert "anchor" not in free and "anchor" in held
+    assert all(torch.equal(held["anchor"][k], v) for k, v in src.items())  # the anchor is the source
+    rows = list(csv.DictReader(open(workdir / "anc" / "progress.csv")))
+    assert all(float(r["anchor_kl"]) >= 0 for r in rows)
+    resumed = fine_tune("anc", 1e4, 3)  # resumed: the anchor is still the source, not the resumed actor
+    assert all(torch.equal(resumed["anchor"][k], v) for k, v in src.items())
+    assert distance("anc") < 0.5 * distance("anc0")  # the PPO updates alone move it further
+    rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "anc2"), "--steps", "1", "--anchor-coef", "1")
+    assert rc == 2 and "--init-from" in err
+    rc, _, err = _run(capsys, "teacher", "--out", str(workdir / "anc2"), "--steps", "1", "--anchor-coef", "-1",
+                      "--init-from", str(workdir / "run"))
+    assert rc == 2 and "--anchor-coef" in err
+
+
 def test_model_card_from_metadata_and_eval(workdir, capsys):
     rc, o, _ = _run(capsys, "card", str(workdir / "p.onnx"), "--eval", f"hard={workdir / 'ev.json'}",
                     "--command", "gaprt-train teacher --gaps hard")

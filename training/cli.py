@@ -39,9 +39,9 @@ def cmd_pixel_rl(args) -> int:
         return 2
     if (args.tilt_priority or args.min_log_std is not None or args.eval_every != PixelPPOArgs.eval_every
             or tuple(args.hidden) != PixelPPOArgs.hidden or args.lr_warmup_iters or args.stop_at_steps is not None
-            or args.mirror_coef or args.critic_warmup_iters is not None):
-        print("error: --tilt-priority, --min-log-std, --eval-every, --hidden, --lr-warmup, --stop-at, --mirror-coef "
-              "and --critic-warmup "
+            or args.mirror_coef or args.critic_warmup_iters is not None or args.anchor_coef):
+        print("error: --tilt-priority, --min-log-std, --eval-every, --hidden, --lr-warmup, --stop-at, --mirror-coef, "
+              "--critic-warmup and --anchor-coef "
               "are for the point teacher", file=sys.stderr)
         return 2
     return _run_ppo(args, PixelPPOArgs, train_pixel_rl)
@@ -81,6 +81,12 @@ def _run_ppo(args, args_cls, train) -> int:
         return 2
     if not args.mirror_coef >= 0:
         print(f"error: --mirror-coef must be >= 0, got {args.mirror_coef}", file=sys.stderr)
+        return 2
+    if not args.anchor_coef >= 0:
+        print(f"error: --anchor-coef must be >= 0, got {args.anchor_coef}", file=sys.stderr)
+        return 2
+    if args.anchor_coef and not args.init_from:
+        print("error: --anchor-coef keeps the actor near an --init-from source; there is none", file=sys.stderr)
         return 2
     for name in ("hidden", "critic_hidden"):
         if name in kw:
@@ -453,6 +459,11 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
                    help="teacher: weight of the symmetry loss, which asks the actor to fly a task's mirror image "
                         "(body y -> -y) as the mirror image of the task (training/symmetry.py; default 0: off, "
                         "the paper)")
+    p.add_argument("--anchor-coef", dest="anchor_coef", type=float, default=d.anchor_coef, metavar="W",
+                   help="teacher, with --init-from: add W x the KL between the actor's Gaussian and the source "
+                        "actor's (same std) to the loss, a trust region around the source; every fine-tune of "
+                        "the shipped teacher without one lost 5-20 points in its first 10-20M steps "
+                        "(default 0: off)")
     p.add_argument("--eval-every", dest="eval_every", type=int, default=d.eval_every, metavar="ITERS",
                    help=f"teacher: every ITERS iterations fly --eval-episodes seeded episodes with the deterministic "
                         f"policy, log eval_success_rate and keep the checkpoint in OUT/snapshots/ for "

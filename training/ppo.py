@@ -13,6 +13,7 @@ arguments -> env -> networks -> rollout -> GAE -> update -> log / checkpoint.
 """
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import os
@@ -119,6 +120,12 @@ class PPOArgs:
     """weight of the symmetry loss (training.symmetry.mirror_loss): the actor's mean for the
     mirror image of an observation (body y -> -y) should be the mirror image of its mean; 0 = off
     (the paper). The task is symmetric, and a policy trained without it is not (session 8)"""
+    anchor_coef: float = 0.0
+    """with init_from: weight of a penalty on the KL between the actor's Gaussian and the source
+    actor's, at the same std: sum over actions of (mu - mu_source)^2 / (2 std^2), averaged over the
+    minibatch (a trust region around the source, as RLHF's KL penalty). 0 = off. Every fine-tune
+    of the shipped teacher without it lost 5-20 points of deterministic success in its first
+    10-20M steps (sessions 6-11)"""
     min_log_std: float | None = None
     """floor of the exploration log std (None: none; without one PPO lets it collapse)"""
     eval_every: int = 150
@@ -293,13 +300,17 @@ def _rate(outcome: np.ndarray, group: np.ndarray | None, member: bool) -> float:
 
 
 def save_checkpoint(path: Path, actor, critic, opt, args, iteration: int, global_step: int,
-                    wall_s: float, curriculum_level: int = 0, actor_key: str = "actor") -> None:
+                    wall_s: float, curriculum_level: int = 0, actor_key: str = "actor", anchor=None) -> None:
     """Write a PPO run's state atomically (``actor_key`` names the actor's entry: "actor" for
-    the point teacher, "pixel_rl" for the pixel-RL baseline, so an export can tell them apart)."""
+    the point teacher, "pixel_rl" for the pixel-RL baseline, so an export can tell them apart;
+    ``anchor``: the source actor of --anchor-coef, kept so that a resumed run keeps its anchor)."""
     tmp = path.with_suffix(".tmp")
-    torch.save({actor_key: actor.state_dict(), "critic": critic.state_dict(), "opt": opt.state_dict(),
-                "args": asdict(args), "iteration": iteration, "global_step": global_step, "wall_s": wall_s,
-                "curriculum_level": curriculum_level}, tmp)
+    state = {actor_key: actor.state_dict(), "critic": critic.state_dict(), "opt": opt.state_dict(),
+             "args": asdict(args), "iteration": iteration, "global_step": global_step, "wall_s": wall_s,
+             "curriculum_level": curriculum_level}
+    if anchor is not None:
+        state["anchor"] = anchor.state_dict()
+    torch.save(state, tmp)
     os.replace(tmp, path)  # never leave a half-written checkpoint
 
 
@@ -380,6 +391,19 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
     # with the 32 points of a step counted against a guessed 1e8 samples, the training success
     # fell from 65% to 10% in 20 iterations, whatever the actor's learning rate). Keep them.
     freeze_norm = args.freeze_obs_norm or onnx_source
+    anchor = None
+    if args.anchor_coef > 0:
+        if not args.init_from:
+            raise ValueError("anchor_coef keeps the actor near an init_from source; there is none")
+        anchor = copy.deepcopy(actor)  # the source, as loaded above (or, resumed, replaced below)
+        if state is not None:
+            ck = torch.load(ckpt_path, weights_only=False)
+            if "anchor" not in ck:
+                raise ValueError(f"{ckpt_path} has no anchor actor: it was not started with anchor_coef > 0")
+            anchor.load_state_dict(ck["anchor"])
+        anchor.requires_grad_(False)
+        if start_iter == 0:
+            log(f"anchor: a KL penalty of weight {args.anchor_coef} keeps the actor near {args.init_from}")
     if freeze_norm and not args.freeze_obs_norm and start_iter == 0:
         log("the actor's observation statistics stay as the ONNX source has them (the graph has no sample count)")
 
@@ -402,7 +426,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
     fields = ["iteration", "global_step", "wall_s", "env_steps_per_s", "episodes", "success_rate",
               "success_rate_full", "normalized_return_full", "gap_scale", "collision_rate", "timeout_rate", "normalized_return", "return", "ep_length", "from_bank_frac", "success_rate_bank", "success_rate_random", "success_rate_steep", "steep_frac",
               "lr", "approx_kl", "clip_frac", "value_loss", "explained_variance", "policy_loss", "std", "rollout_s", "update_s", "eval_success_rate",
-              "mirror_loss"]
+              "mirror_loss", "anchor_kl"]
     new_file = not csv_path.exists()
     if not new_file:  # a run resumed by a newer version keeps the columns its file started with
         with open(csv_path, newline="") as f:
@@ -469,7 +493,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         f_gi, f_u, f_logp = b_gi.reshape(B), b_u.reshape(B, 4), b_logp.reshape(B)
         f_adv, f_ret = adv.reshape(B), ret.reshape(B)
         mb = B // args.minibatches
-        kls, clips, vls, pls, syms = [], [], [], [], []
+        kls, clips, vls, pls, syms, anchors = [], [], [], [], [], []
         stop = False
         actor_learns = it >= warmup
         for epoch in range(args.epochs):
@@ -486,6 +510,13 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
                     sym = mirror_loss(actor, f_pts[idx], f_pro[idx], mean)
                     loss = loss + args.mirror_coef * sym
                     syms.append(sym.item())
+                if anchor is not None and actor_learns:
+                    with torch.no_grad():
+                        mean0 = anchor(f_pts[idx], f_pro[idx])
+                    # KL(N(mean0, std) || N(mean, std)), summed over the actions
+                    kl_src = (0.5 * ((mean - mean0) / torch.exp(actor.log_std).detach()) ** 2).sum(-1).mean()
+                    loss = loss + args.anchor_coef * kl_src
+                    anchors.append(kl_src.item())
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 # clip separately: the critic's gradient must not scale the actor's away
@@ -544,6 +575,7 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
             "lr": lr, "approx_kl": float(np.mean(kls)), "clip_frac": float(np.mean(clips)),
             "value_loss": float(np.mean(vls)), "policy_loss": float(np.mean(pls)),
             "mirror_loss": float(np.mean(syms)) if syms else float("nan"),
+            "anchor_kl": float(np.mean(anchors)) if anchors else float("nan"),
             "explained_variance": float(1.0 - torch.var(f_ret - b_val.reshape(B)) / (torch.var(f_ret) + 1e-8)),
             "std": float(torch.exp(actor.log_std.detach()).mean()),
             "rollout_s": round(t_update - t_iter, 2), "update_s": round(time.perf_counter() - t_update, 2),
@@ -553,7 +585,8 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
             log(f"it {it + 1}/{args.iterations} steps {global_step:,} | {row['env_steps_per_s']:,} steps/s | "
                 f"SR {row['success_rate']:.3f} (1x {row['success_rate_full']:.3f}, gaps {scale_now:.2f}x; IR {row['success_rate_bank']:.3f}; >45deg {row['success_rate_steep']:.3f}) coll {row['collision_rate']:.3f} ret {row['normalized_return']:.3f} "
                 f"len {row['ep_length']:.0f} | kl {row['approx_kl']:.4f} std {row['std']:.3f} vloss {row['value_loss']:.3f} ev {row['explained_variance']:.2f} "
-                + (f"mirror {row['mirror_loss']:.2e} " if syms else "") +
+                + (f"mirror {row['mirror_loss']:.2e} " if syms else "")
+                + (f"kl-to-source {row['anchor_kl']:.4f} " if anchors else "") +
                 f"| rollout {row['rollout_s']}s update {row['update_s']}s")
         evaluate_now = args.eval_every > 0 and (it + 1) % args.eval_every == 0
         if evaluate_now:
@@ -567,7 +600,8 @@ def train(args: PPOArgs, log=print, progress: bool = True) -> dict:
         csv_f.flush()
         stopping = args.stop_at_steps is not None and global_step >= args.stop_at_steps
         if (it + 1) % args.checkpoint_every == 0 or it + 1 == args.iterations or evaluate_now or stopping:
-            save_checkpoint(ckpt_path, actor, critic, opt, args, it + 1, global_step, wall, curriculum.level)
+            save_checkpoint(ckpt_path, actor, critic, opt, args, it + 1, global_step, wall, curriculum.level,
+                            anchor=anchor)
         if evaluate_now:
             snap = out / "snapshots" / f"iter_{it + 1:04d}.pt"
             snap.parent.mkdir(exist_ok=True)
