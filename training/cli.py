@@ -462,8 +462,9 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
     p.add_argument("--anchor-coef", dest="anchor_coef", type=float, default=d.anchor_coef, metavar="W",
                    help="teacher, with --init-from: add W x the KL between the actor's Gaussian and the source "
                         "actor's (same std) to the loss, a trust region around the source; every fine-tune of "
-                        "the shipped teacher without one lost 5-20 points in its first 10-20M steps "
-                        "(default 0: off)")
+                        "the shipped teacher without one lost 5-20 points in its first 10-20M steps; W = 0.3 at "
+                        "std 0.03 and lr 2.5e-4 held its level for 15M steps, without a gain (session 11; "
+                        "default 0: off)")
     p.add_argument("--eval-every", dest="eval_every", type=int, default=d.eval_every, metavar="ITERS",
                    help=f"teacher: every ITERS iterations fly --eval-episodes seeded episodes with the deterministic "
                         f"policy, log eval_success_rate and keep the checkpoint in OUT/snapshots/ for "
