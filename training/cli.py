@@ -461,8 +461,8 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
                         "the paper)")
     p.add_argument("--anchor-coef", dest="anchor_coef", type=float, default=d.anchor_coef, metavar="W",
                    help="teacher, with --init-from: add W x the KL between the actor's Gaussian and the source "
-                        "actor's (same std) to the loss, a trust region around the source; every fine-tune of "
-                        "the shipped teacher without one lost 5-20 points in its first 10-20M steps; W = 0.3 at "
+                        "actor's (same std) to the loss, a trust region around the source; without one, all "
+                        "fine-tunes of the shipped teacher but one lost 5-20 points in their first 10-20M steps; W = 0.3 at "
                         "std 0.03 and lr 2.5e-4 held its level for 15M steps, without a gain (session 11; "
                         "default 0: off)")
     p.add_argument("--eval-every", dest="eval_every", type=int, default=d.eval_every, metavar="ITERS",

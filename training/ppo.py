@@ -123,9 +123,9 @@ class PPOArgs:
     anchor_coef: float = 0.0
     """with init_from: weight of a penalty on the KL between the actor's Gaussian and the source
     actor's, at the same std: sum over actions of (mu - mu_source)^2 / (2 std^2), averaged over the
-    minibatch (a trust region around the source, as RLHF's KL penalty). 0 = off. Every fine-tune
-    of the shipped teacher without it lost 5-20 points of deterministic success in its first
-    10-20M steps (sessions 6-11)"""
+    minibatch (a trust region around the source, as RLHF's KL penalty). 0 = off. Without it,
+    all fine-tunes of the shipped teacher but one (session 8's at std 0.011, lr 5e-5) lost 5-20
+    points of deterministic success in their first 10-20M steps (sessions 6-11)"""
     min_log_std: float | None = None
     """floor of the exploration log std (None: none; without one PPO lets it collapse)"""
     eval_every: int = 150
