@@ -317,3 +317,20 @@ def test_ir_merge_weights_a_dataset_up(workdir, capsys):
     assert m.n_trajectories == 3 * n and np.array_equal(m.traj_gap_index[:n], m.traj_gap_index[n:2 * n])
     rc, _, err = _run(capsys, "ir-merge", str(src), "--repeat", "1", "2", "--out", str(out))
     assert rc == 2 and "one count per dataset" in err
+
+
+def test_es_fine_tunes_an_onnx_policy_and_refuses_bad_inputs(workdir, capsys):
+    out = workdir / "es"
+    rc, stdout, _ = _run(capsys, "es", "--source", "models/point_hard.onnx", "--out", str(out), "--pairs", "2",
+                         "--tasks", "4", "--updates", "2", "--eval-every", "1", "--eval-episodes", "8", "--json")
+    assert rc == 0
+    res = json.loads(stdout)
+    assert [h["iteration"] for h in res["history"]] == [0, 1, 2]
+    assert (out / "es_00002.onnx").exists()
+    rc, stdout, _ = _run(capsys, "evaluate", "--model", str(out / "es_00002.onnx"), "--episodes", "4", "--json")
+    assert rc == 0 and 0.0 <= json.loads(stdout)["success_rate"] <= 1.0
+    rc, _, err = _run(capsys, "es", "--source", "models/pixel.onnx", "--out", str(workdir / "es_pix"))
+    assert rc == 2 and "pixel policy" in err
+    rc, _, err = _run(capsys, "es", "--source", "models/point_hard.onnx", "--out", str(workdir / "es_bad"), "--pairs", "1")
+    assert rc == 2 and "--pairs >= 2" in err
+    assert not (workdir / "es_bad").exists()

@@ -235,6 +235,26 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_es(args) -> int:
+    from .es import ESArgs, train
+
+    a = ESArgs(source=args.source, out=args.out, gaps=args.gaps, pairs=args.pairs, tasks=args.tasks,
+               sigma=args.sigma, lr=args.lr, layers=args.layers, w_return=args.w_return,
+               steep_fraction=args.steep_fraction, steep_deg=args.steep_deg, iterations=args.updates,
+               eval_every=args.eval_every, eval_episodes=args.eval_episodes, eval_seed=args.eval_seed,
+               seed=args.seed, threads=args.threads)
+    if not args.json:
+        print(f"es: {args.source} -> {args.out} ({args.updates} updates of {2 * args.pairs} x {args.tasks} "
+              f"episodes; snapshots es_NNNNN.onnx every {args.eval_every})", file=sys.stderr, flush=True)
+    res = train(a, log=(lambda m: None) if args.json else (lambda m: print(m, file=sys.stderr, flush=True)))
+    best = max(res["history"], key=lambda h: h["success_rate"])
+    res = {"source": args.source, "out": args.out, **res, "best": best}
+    print(json.dumps(res) if args.json else
+          f"best snapshot: update {best['iteration']}, success {best['success_rate']:.3f} on seed {args.eval_seed} "
+          f"(update 0: {res['history'][0]['success_rate']:.3f}); decide with `gaprt-train compare` on other seeds")
+    return 0
+
+
 def cmd_perturb_search(args) -> int:
     from .perturb_search import SearchConfig, perturb_search
 
@@ -609,6 +629,38 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ONNX model files or built-in baselines (to-pid, hover); the first is the reference")
     _add_episode_args(p)
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("es", help="fine-tune a point policy's last layer by evolution strategies",
+                       description="Antithetic evolution strategies on the deterministic policy (what ships): each "
+                                   "update flies 2 x --pairs perturbed copies of the actor's last --layers head "
+                                   "layers on the same --tasks episodes and steps along the directions whose "
+                                   "plus copy flew better than its minus copy (fitness: success + --w-return x "
+                                   "normalised return). Every --eval-every updates it writes es_NNNNN.onnx and "
+                                   "es_NNNNN.pt to --out and evaluates on --eval-episodes seeded episodes; run "
+                                   "the same command again to resume. Measured (docs/teacher-experiments.md, "
+                                   "session 12): +0.5 points on point_hard.onnx in 60 updates (13 min), not "
+                                   "significant; PPO fine-tunes and the analytic gradient lost ground instead.")
+    p.add_argument("--source", required=True, help="point policy to start from (.onnx, or a teacher run)")
+    p.add_argument("--out", required=True, help="run directory (snapshots, resume)")
+    p.add_argument("--gaps", default="hard", help="gap set (default hard)")
+    p.add_argument("--pairs", type=int, default=16, help="antithetic direction pairs per update (default 16)")
+    p.add_argument("--tasks", type=int, default=256, help="episodes each copy flies, the same for all (default 256)")
+    p.add_argument("--sigma", type=float, default=0.0005,
+                   help="perturbation std per weight (default 0.0005: 0.002 costs the copies ~10 points)")
+    p.add_argument("--lr", type=float, default=1e-4, help="Adam step per weight (default 1e-4)")
+    p.add_argument("--layers", type=int, default=1, help="head layers searched, from the last (default 1)")
+    p.add_argument("--w-return", type=float, default=0.25, help="weight of the normalised return in the fitness")
+    p.add_argument("--steep-fraction", type=float, default=0.0,
+                   help="share of each update's tasks drawn from gaps needing >= --steep-deg of bank (default 0)")
+    p.add_argument("--steep-deg", type=float, default=45.0, help="bank of the steep share, deg (default 45)")
+    p.add_argument("--updates", type=int, default=60, help="updates in all, counting a resumed run's (default 60)")
+    p.add_argument("--eval-every", type=int, default=10, help="updates between snapshots (default 10)")
+    p.add_argument("--eval-episodes", type=int, default=1000, help="seeded evaluation episodes (default 1000)")
+    p.add_argument("--eval-seed", type=int, default=1, help="their seed (default 1: keep seed 0 for the card)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the tasks and directions (default 0)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--json", action="store_true", help="print one JSON object at the end")
+    p.set_defaults(func=cmd_es)
 
     p = sub.add_parser("perturb-search", help="how far a point policy's failures are from a pass",
                        description="Take the failed episodes (with --passes: the passed ones) of a point policy "

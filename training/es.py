@@ -1,0 +1,232 @@
+"""Evolution strategies on the deterministic policy: fine-tune the actor's last layers on what ships.
+
+PPO improves the policy under its exploration noise; the teacher ships its deterministic mean
+(tanh of the mean action), which PPO's updates move off its best point (docs/teacher-experiments.md,
+sessions 10-11), and whose analytic gradient through the simulator is valid only within ~1e-6 of
+the weights (training.diffsim, session 12). Antithetic evolution strategies see the deterministic
+policy as it flies: each update draws ``pairs`` directions ε in the weights of the actor's last
+``layers`` Linear layers and flies θ + σε and θ - σε on the same ``tasks`` episodes (common random
+numbers: the difference between the two is the direction's effect, not the tasks'); the fitness of
+an episode is success + ``w_return`` · normalised return. The step is Adam on the estimate
+Σ (F+ - F-) ε / (2 σ pairs), the differences standardised. Every ``eval_every`` updates the
+unperturbed policy flies the seeded evaluation episodes; those figures decide.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sim_bridge.env import SUCCESS, EnvConfig, GapVecEnv
+from sim_bridge.gapset import load_gapset
+
+from .apg import load_source
+from .evaluate import evaluate
+from .networks import PointPolicy
+from .ppo import TorchEvalPolicy
+
+
+@dataclass
+class ESArgs:
+    source: str  # .onnx or a teacher run / .pt checkpoint
+    out: str
+    gaps: str = "hard"
+    pairs: int = 32  # antithetic direction pairs per update
+    tasks: int = 256  # episodes each perturbed policy flies (the same for all)
+    sigma: float = 0.002  # perturbation std per weight
+    lr: float = 1e-4  # Adam, on the weights
+    layers: int = 1  # how many of the head's last Linear layers are searched
+    w_return: float = 0.25
+    steep_fraction: float = 0.0  # share of the tasks drawn from gaps needing >= steep_deg of bank
+    steep_deg: float = 45.0
+    horizon: int = 120  # control steps
+    iterations: int = 200
+    eval_every: int = 10
+    eval_episodes: int = 1000
+    eval_seed: int = 1
+    seed: int = 0
+    threads: int = 1
+
+
+class PerturbedHead:
+    """The actor with its last ``layers`` head layers replaced, per group of envs, by perturbed copies."""
+
+    def __init__(self, actor: PointPolicy, layers: int):
+        lin = [m for m in actor.head if isinstance(m, torch.nn.Linear)]
+        if not 1 <= layers <= len(lin):
+            raise ValueError(f"layers must be 1..{len(lin)}, got {layers}")
+        self.actor = actor
+        self.searched = lin[-layers:]
+        cut = list(actor.head).index(self.searched[0])
+        self.shared = actor.head[:cut]
+        self.params = [p for m in self.searched for p in (m.weight, m.bias)]
+        self.n = sum(p.numel() for p in self.params)
+
+    def flat(self) -> torch.Tensor:
+        return torch.cat([p.detach().reshape(-1) for p in self.params])
+
+    def load(self, flat: torch.Tensor) -> None:
+        i = 0
+        with torch.no_grad():
+            for p in self.params:
+                p.copy_(flat[i:i + p.numel()].reshape(p.shape))
+                i += p.numel()
+
+    def unflatten(self, flat: torch.Tensor):
+        """[G, n] -> per searched layer (weights [G, out, in], biases [G, out])."""
+        out, i = [], 0
+        for m in self.searched:
+            w = flat[:, i:i + m.weight.numel()].reshape(-1, *m.weight.shape)
+            i += m.weight.numel()
+            b = flat[:, i:i + m.bias.numel()]
+            i += m.bias.numel()
+            out.append((w, b))
+        return out
+
+    @torch.no_grad()
+    def actions(self, pts: np.ndarray, pro: np.ndarray, flat: torch.Tensor) -> np.ndarray:
+        """Actions [G * M, 4] of G weight vectors ``flat`` [G, n], each on its block of M envs."""
+        G = flat.shape[0]
+        x = self.shared(self.actor.features(torch.from_numpy(pts), torch.from_numpy(pro)))
+        x = x.reshape(G, -1, x.shape[-1])
+        layers = self.unflatten(flat.float())
+        for k, (w, b) in enumerate(layers):
+            x = torch.baddbmm(b[:, None], x, w.transpose(1, 2))
+            if k < len(layers) - 1:
+                x = torch.nn.functional.elu(x)
+        return torch.tanh(x + self.actor.mean_bias).reshape(-1, x.shape[-1]).numpy().astype(np.float64)
+
+
+def fly_groups(head: PerturbedHead, env: GapVecEnv, tasks, flat: torch.Tensor, horizon: int,
+               w_return: float) -> tuple[np.ndarray, np.ndarray]:
+    """Fly every weight vector of ``flat`` [G, n] on the same M tasks (``env`` has G * M envs);
+    return (fitness, passed), each [G, M] per episode."""
+    G = flat.shape[0]
+    obs, _ = env.reset(options={"tasks": tasks.take(np.tile(np.arange(len(tasks)), G))})
+    n = env.num_envs
+    done = np.zeros(n, dtype=bool)
+    fit = np.zeros(n)
+    ok = np.zeros(n, dtype=bool)
+    for _ in range(horizon):
+        obs, _, term, trunc, info = env.step(head.actions(obs["gap_points"], obs["proprio"], flat))
+        new = (term | trunc) & ~done
+        if new.any():
+            ep = info["episode"]
+            ok[new] = ep["outcome"][new] == SUCCESS
+            fit[new] = ok[new] + w_return * ep["normalized_return"][new]
+            done |= new
+            env.freeze(new)
+        if done.all():
+            break
+    return fit.reshape(G, -1), ok.reshape(G, -1)
+
+
+def sample_tasks(env: GapVecEnv, rng: np.random.Generator, n: int, steep_fraction: float, steep_deg: float):
+    """n tasks of the env's distribution, ``steep_fraction`` of them (rounded) among those whose gap
+    needs at least ``steep_deg`` of bank (the rest uniform)."""
+    k = int(round(n * steep_fraction))
+    if k == 0:
+        return env.tasks.sample(rng, n)
+    cand = env.tasks.sample(rng, 8 * n)
+    steep = np.rad2deg(env.task_tilt_rad(cand.gap_index, cand.roll_rad)) >= steep_deg
+    pick = np.concatenate([np.flatnonzero(steep)[:k], np.flatnonzero(~steep)[: n - k]])
+    if len(pick) < n:
+        raise ValueError(f"too few tasks with >= {steep_deg} deg of bank in the draw")
+    return cand.take(pick)
+
+
+def _source_training(path: str) -> dict:
+    """The source's training metadata (an ONNX file's), or the run's arguments (a checkpoint's)."""
+    from .onnx_import import is_onnx, point_actor_from_onnx
+
+    if is_onnx(path):
+        return dict(point_actor_from_onnx(path)[1])
+    return {"run": str(path)}
+
+
+def snapshot_path(out: Path, it: int, suffix: str) -> Path:
+    return out / f"es_{it:05d}{suffix}"
+
+
+def train(args: ESArgs, log=print) -> dict:
+    """Run (or resume, from the last snapshot in ``args.out``) the search; every ``eval_every``
+    updates write ``es_NNNNN.pt`` (state, to resume) and ``es_NNNNN.onnx`` (the policy, with the
+    source's training metadata and this fine-tune's) and evaluate. Returns the history."""
+    from .export import export_point_policy
+
+    if args.pairs < 2 or args.tasks < 1 or args.iterations < 1 or args.eval_every < 1:
+        raise ValueError("es needs --pairs >= 2, --tasks >= 1, --updates >= 1 and --eval-every >= 1")
+    if not (args.sigma > 0 and args.lr > 0 and 0.0 <= args.steep_fraction <= 1.0):
+        raise ValueError("es needs --sigma > 0, --lr > 0 and --steep-fraction in [0, 1]")
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(args.seed)
+    actor = load_source(args.source).eval()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    head = PerturbedHead(actor, args.layers)
+    theta = head.flat().double()
+    opt_m, opt_v = torch.zeros_like(theta), torch.zeros_like(theta)
+    history, start, wall0 = [], 0, 0.0
+    snaps = sorted(out.glob("es_*.pt"))
+    if snaps:
+        ck = torch.load(snaps[-1], weights_only=False)
+        mine = {k: v for k, v in asdict(args).items() if k not in ("iterations", "eval_every", "threads")}
+        theirs = {k: v for k, v in ck["args"].items() if k not in ("iterations", "eval_every", "threads")}
+        if mine != theirs:
+            diff = sorted(k for k in mine if mine.get(k) != theirs.get(k))
+            raise ValueError(f"{out} holds a run with other settings ({', '.join(diff)}); use another --out")
+        theta, opt_m, opt_v = ck["theta"], ck["opt_m"], ck["opt_v"]
+        rng.bit_generator.state = ck["rng"]
+        history, start, wall0 = ck["history"], ck["iteration"], ck["wall_s"]
+        log(f"resuming {out} at update {start}")
+    training = {**_source_training(args.source),
+                "fine_tune": {"method": "evolution strategies on the deterministic policy (gaprt-train es)",
+                              "source": args.source, **{k: v for k, v in asdict(args).items()
+                                                        if k not in ("source", "out", "threads")}}}
+    gapset = load_gapset(args.gaps)
+    env = GapVecEnv(2 * args.pairs * args.tasks, gapset, config=EnvConfig(max_episode_steps=args.horizon,
+                                                                          informed_reset_prob=0.0), autoreset=False)
+    t0 = time.perf_counter() - wall0
+
+    def snapshot(it):
+        head.load(theta.float())
+        r = evaluate(TorchEvalPolicy(actor), gapset, args.eval_episodes, seed=args.eval_seed)
+        wall = round(time.perf_counter() - t0, 1)
+        history.append({"iteration": it, "success_rate": r["success_rate"],
+                        "normalized_return": r["normalized_return"], "wall_s": wall})
+        log(f"[eval] update {it}: success {r['success_rate']:.3f} on {args.eval_episodes} seed-{args.eval_seed} "
+            f"episodes ({wall:.0f} s)")
+        export_point_policy(actor, snapshot_path(out, it, ".onnx"),
+                            {**training, "fine_tune": {**training["fine_tune"], "updates": it, "wall_s": wall}})
+        tmp = snapshot_path(out, it, ".pt.tmp")
+        torch.save({"actor": actor.state_dict(), "theta": theta, "opt_m": opt_m, "opt_v": opt_v,
+                    "rng": rng.bit_generator.state, "iteration": it, "args": asdict(args), "history": history,
+                    "wall_s": wall}, tmp)
+        tmp.rename(snapshot_path(out, it, ".pt"))
+
+    if start == 0:
+        snapshot(0)
+    for it in range(start + 1, args.iterations + 1):
+        ts = time.perf_counter()
+        tasks = sample_tasks(env, rng, args.tasks, args.steep_fraction, args.steep_deg)
+        eps = torch.from_numpy(rng.standard_normal((args.pairs, head.n)))
+        flat = torch.cat([theta + args.sigma * eps, theta - args.sigma * eps])
+        fit, passed = fly_groups(head, env, tasks, flat, args.horizon, args.w_return)
+        d = fit[: args.pairs].mean(1) - fit[args.pairs:].mean(1)  # [pairs]
+        g = torch.from_numpy(d / (d.std() + 1e-12)) @ eps / (args.pairs * args.sigma)
+        # Adam ascent
+        opt_m.mul_(0.9).add_(0.1 * g)
+        opt_v.mul_(0.999).add_(0.001 * g * g)
+        step = args.lr * (opt_m / (1 - 0.9 ** it)) / ((opt_v / (1 - 0.999 ** it)).sqrt() + 1e-8)
+        theta = theta + step
+        log(json.dumps({"update": it, "success_perturbed": round(float(passed.mean()), 4),
+                        "fitness": round(float(fit.mean()), 4), "pair_diff": round(float(np.abs(d).mean()), 5),
+                        "step_norm": round(float(step.norm()), 5), "update_s": round(time.perf_counter() - ts, 2)}))
+        if it % args.eval_every == 0 or it == args.iterations:
+            snapshot(it)
+    head.load(theta.float())
+    return {"history": history}
