@@ -6,17 +6,19 @@ fine-tune optimises that deterministic policy directly: it flies a batch of epis
 :mod:`training.diffsim` (the simulator's physics in torch, exact to float rounding) and
 back-propagates through the closed loop of policy and dynamics
 
-* a margin loss: at every physics step while the collider's cross-section is inside the wall's
-  slab, ``huber(relu(margin - clearance) / margin)`` (clearance: the section's distance to the gap's
-  edges, negative when it collides; quadratic up to twice the margin, linear beyond, so that a
-  deep collision does not drown the near misses), summed over the pass;
+* a margin loss: ``huber(relu(margin - c) / margin)`` per episode, c the smallest clearance of
+  the collider's cross-section inside the wall's slab to the gap's edges over the flight
+  (negative at a collision, where the simulator's episode ends and so does the sum);
 * a through loss: how far (m) the collider still is from being through the wall at the end;
 * an anchor: the squared distance of the pre-squash mean action from the source policy's on
-  the same observations, so that the rest of the flight stays what PPO learned.
+  the same observations.
 
-Episodes start from the task distribution (uniform over geometries, rolls and start states, or
-weighted to the steep gaps). Every ``eval_every`` iterations the policy flies the seeded
-evaluation episodes in the real simulator; those figures decide.
+Measured in session 12 (docs/teacher-experiments.md): the gradient is right, but only within
+about 1e-6 of the weights (``scripts/apg_gradient_check.py``); a step of 1e-5 along it already
+raises the loss, and 20 Adam updates at lr 3e-5 took ``point_hard.onnx`` from 71.9% to 57.8% of
+seed 1. Truncating the back-propagation (``window``) shrinks the gradient 150-fold and moves the
+limit to ~1e-5, no further. Kept for that check and as the record; ``gaprt-train es``, which
+sees the policy through perturbations of a useful size, is the fine-tune to use.
 """
 from __future__ import annotations
 
