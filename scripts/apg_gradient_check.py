@@ -20,13 +20,14 @@ import numpy as np
 import torch
 
 from sim_bridge.env import EnvConfig, GapVecEnv
-from training.apg import APGArgs, load_source, rollout_loss
+from training.apg import APGArgs, rollout_loss
+from training.ppo import load_point_actor
 from training.diffsim import DiffWorld
 
 
 def check(model: str, windows: list[int], eps_list: list[float], tasks: int, seed: int) -> list[dict]:
     torch.set_num_threads(1)
-    actor = load_source(model)
+    actor = load_point_actor(model)[0]
     env = GapVecEnv(tasks, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
     env.reset(options={"tasks": env.tasks.sample(np.random.default_rng(seed), tasks)})
     world = DiffWorld(env)

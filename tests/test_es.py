@@ -6,7 +6,7 @@ import torch
 from sim_bridge.env import EnvConfig, GapVecEnv
 from training.es import ESArgs, PerturbedHead, fly_groups, train
 from training.networks import PointPolicy
-from training.ppo import TorchEvalPolicy
+from training.ppo import TorchEvalPolicy, load_point_actor
 
 
 def _actor(seed=0):
@@ -69,14 +69,12 @@ def test_fitness_is_the_same_for_the_same_weights_on_the_same_tasks():
 
 
 def test_a_short_run_moves_only_the_searched_weights_and_checkpoints(tmp_path):
-    from training.apg import load_source
-
     args = ESArgs(source="models/point_hard.onnx", out=str(tmp_path / "es"), pairs=2, tasks=4, iterations=2,
                   eval_every=2, eval_episodes=10, horizon=80, lr=1e-3)
     res = train(args, log=lambda *_: None)
     assert [h["iteration"] for h in res["history"]] == [0, 2]
     assert all(0.0 <= h["success_rate"] <= 1.0 for h in res["history"])
-    before = load_source(args.source).state_dict()
+    before = load_point_actor(args.source)[0].state_dict()
     after = torch.load(tmp_path / "es" / "es_00002.pt", weights_only=False)["actor"]
     changed = sorted(k for k in before if not torch.equal(before[k], after[k]))
     assert changed == ["head.4.bias", "head.4.weight"]

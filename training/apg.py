@@ -39,7 +39,7 @@ from sim_bridge.kernels import HALF_DIAGONAL_M
 from .diffsim import DiffWorld, State
 from .evaluate import evaluate
 from .networks import PointPolicy
-from .ppo import TorchEvalPolicy
+from .ppo import TorchEvalPolicy, load_point_actor
 
 
 @dataclass
@@ -64,16 +64,6 @@ class APGArgs:
     seed: int = 0
     threads: int = 1
     extra: dict = field(default_factory=dict)
-
-
-def load_source(path: str) -> PointPolicy:
-    """The actor to fine-tune, from an exported point model (.onnx) or a teacher checkpoint."""
-    from .onnx_import import is_onnx, point_actor_from_onnx
-    from .ppo import load_actor
-
-    if is_onnx(path):
-        return point_actor_from_onnx(path)[0]
-    return load_actor(path)[0]
 
 
 def rollout_loss(actor: PointPolicy, anchor: PointPolicy | None, world: DiffWorld, args: APGArgs) -> tuple[torch.Tensor, dict]:
@@ -134,7 +124,7 @@ def train(args: APGArgs, log=print) -> dict:
     torch.manual_seed(args.seed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    actor = load_source(args.source)
+    actor = load_point_actor(args.source)[0]
     anchor = copy.deepcopy(actor).eval()
     for p in anchor.parameters():
         p.requires_grad_(False)

@@ -24,10 +24,9 @@ import torch
 from sim_bridge.env import SUCCESS, EnvConfig, GapVecEnv
 from sim_bridge.gapset import load_gapset
 
-from .apg import load_source
 from .evaluate import evaluate
 from .networks import PointPolicy
-from .ppo import TorchEvalPolicy
+from .ppo import TorchEvalPolicy, load_point_actor
 
 
 @dataclass
@@ -35,16 +34,16 @@ class ESArgs:
     source: str  # .onnx or a teacher run / .pt checkpoint
     out: str
     gaps: str = "hard"
-    pairs: int = 32  # antithetic direction pairs per update
+    pairs: int = 16  # antithetic direction pairs per update
     tasks: int = 256  # episodes each perturbed policy flies (the same for all)
-    sigma: float = 0.002  # perturbation std per weight
+    sigma: float = 0.0005  # perturbation std per weight (0.002 costs the perturbed copies ~10 points)
     lr: float = 1e-4  # Adam, on the weights
     layers: int = 1  # how many of the head's last Linear layers are searched
     w_return: float = 0.25
     steep_fraction: float = 0.0  # share of the tasks drawn from gaps needing >= steep_deg of bank
     steep_deg: float = 45.0
     horizon: int = 120  # control steps
-    iterations: int = 200
+    iterations: int = 60  # updates
     eval_every: int = 10
     eval_episodes: int = 1000
     eval_seed: int = 1
@@ -139,15 +138,6 @@ def sample_tasks(env: GapVecEnv, rng: np.random.Generator, n: int, steep_fractio
     return cand.take(pick)
 
 
-def _source_training(path: str) -> dict:
-    """The source's training metadata (an ONNX file's), or the run's arguments (a checkpoint's)."""
-    from .onnx_import import is_onnx, point_actor_from_onnx
-
-    if is_onnx(path):
-        return dict(point_actor_from_onnx(path)[1])
-    return {"run": str(path)}
-
-
 def snapshot_path(out: Path, it: int, suffix: str) -> Path:
     return out / f"es_{it:05d}{suffix}"
 
@@ -164,7 +154,8 @@ def train(args: ESArgs, log=print) -> dict:
         raise ValueError("es needs --sigma > 0, --lr > 0 and --steep-fraction in [0, 1]")
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
-    actor = load_source(args.source).eval()
+    actor, source_training = load_point_actor(args.source)
+    actor.eval()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     head = PerturbedHead(actor, args.layers)
@@ -183,7 +174,7 @@ def train(args: ESArgs, log=print) -> dict:
         rng.bit_generator.state = ck["rng"]
         history, start, wall0 = ck["history"], ck["iteration"], ck["wall_s"]
         log(f"resuming {out} at update {start}")
-    training = {**_source_training(args.source),
+    training = {**source_training,
                 "fine_tune": {"method": "evolution strategies on the deterministic policy (gaprt-train es)",
                               "source": args.source, **{k: v for k, v in asdict(args).items()
                                                         if k not in ("source", "out", "threads")}}}

@@ -624,5 +624,15 @@ def load_actor(run_dir: str | Path) -> tuple[PointPolicy, dict]:
     return actor, ck
 
 
+def load_point_actor(path: str | Path) -> tuple[PointPolicy, dict]:
+    """A point actor from an exported model (.onnx) or a teacher run / checkpoint, with what is
+    known of its training (the ONNX metadata's ``training``, or the run's path and arguments)."""
+    if is_onnx(path):
+        actor, training = point_actor_from_onnx(path)
+        return actor, dict(training)
+    actor, ck = load_actor(path)
+    return actor, {"run": str(path), "args": ck["args"]}
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit("use `gaprt-train teacher`")
