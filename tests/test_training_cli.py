@@ -334,3 +334,26 @@ def test_es_fine_tunes_an_onnx_policy_and_refuses_bad_inputs(workdir, capsys):
     rc, _, err = _run(capsys, "es", "--source", "models/point_hard.onnx", "--out", str(workdir / "es_bad"), "--pairs", "1")
     assert rc == 2 and "--pairs >= 2" in err
     assert not (workdir / "es_bad").exists()
+
+
+def test_es_snapshots_average_and_export_like_a_teacher_run(workdir, capsys):
+    """`average` takes ES snapshots, `export` writes the mean as a model with its lineage, and `es` resumes
+    from a snapshot file as a source."""
+    import torch
+
+    out = workdir / "es"  # written by the test above
+    files = [str(out / "es_00001.pt"), str(out / "es_00002.pt")]
+    rc, _, _ = _run(capsys, "average", *files, "--out", str(workdir / "avg" / "es_mean.pt"))
+    assert rc == 0
+    rc, _, _ = _run(capsys, "export", str(workdir / "avg" / "es_mean.pt"), "--out", str(workdir / "es_mean.onnx"))
+    assert rc == 0
+    from training.onnx_import import point_actor_from_onnx
+
+    actor, training = point_actor_from_onnx(workdir / "es_mean.onnx")
+    assert training["fine_tune"]["averaged_from"] == files
+    assert training["algorithm"].startswith("PPO")  # the source's lineage is kept
+    w = [torch.load(f, weights_only=False)["actor"]["head.4.weight"] for f in files]
+    torch.testing.assert_close(actor.state_dict()["head.4.weight"], (w[0] + w[1]) / 2, atol=1e-6, rtol=0)
+    rc, _, _ = _run(capsys, "es", "--source", files[1], "--out", str(workdir / "es_from_pt"), "--pairs", "2",
+                    "--tasks", "2", "--updates", "1", "--eval-every", "1", "--eval-episodes", "4", "--json")
+    assert rc == 0

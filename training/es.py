@@ -138,6 +138,23 @@ def sample_tasks(env: GapVecEnv, rng: np.random.Generator, n: int, steep_fractio
     return cand.take(pick)
 
 
+def actor_arch(actor: PointPolicy) -> dict:
+    """The widths that rebuild ``actor``'s PointPolicy (an ONNX-read actor has no run arguments)."""
+    lin = lambda seq: [m.out_features for m in seq if isinstance(m, torch.nn.Linear)]  # noqa: E731
+    return {"point_widths": lin(actor.encoder.net), "hidden": lin(actor.head)[:-1]}
+
+
+def load_es_actor(path: str | Path) -> tuple[PointPolicy, dict]:
+    """The actor of an ES snapshot (``es_NNNNN.pt``) or of a mean of them (``gaprt-train average``)."""
+    ck = torch.load(path, weights_only=False, map_location="cpu")
+    if ck.get("kind") != "es":
+        raise ValueError(f"{path} is not a snapshot of `gaprt-train es`")
+    a = ck["arch"]
+    actor = PointPolicy(tuple(a["point_widths"]), tuple(a["hidden"]))
+    actor.load_state_dict(ck["actor"])
+    return actor.eval(), ck
+
+
 def snapshot_path(out: Path, it: int, suffix: str) -> Path:
     return out / f"es_{it:05d}{suffix}"
 
@@ -194,7 +211,9 @@ def train(args: ESArgs, log=print) -> dict:
         export_point_policy(actor, snapshot_path(out, it, ".onnx"),
                             {**training, "fine_tune": {**training["fine_tune"], "updates": it, "wall_s": wall}})
         tmp = snapshot_path(out, it, ".pt.tmp")
-        torch.save({"actor": actor.state_dict(), "theta": theta, "opt_m": opt_m, "opt_v": opt_v,
+        torch.save({"kind": "es", "actor": actor.state_dict(), "arch": actor_arch(actor), "training": {
+                        **training, "fine_tune": {**training["fine_tune"], "updates": it, "wall_s": wall}},
+                    "theta": theta, "opt_m": opt_m, "opt_v": opt_v,
                     "rng": rng.bit_generator.state, "iteration": it, "args": asdict(args), "history": history,
                     "wall_s": wall}, tmp)
         tmp.rename(snapshot_path(out, it, ".pt"))

@@ -96,11 +96,14 @@ def torch_pixel_reference(student, image: np.ndarray, proprio: np.ndarray, h: np
 
 def run_kind(run_dir: str | Path) -> str | None:
     """What ``run_dir/checkpoint.pt`` (or a checkpoint file) holds: "distill" (a pixel student), "pixel_rl" (the
-    pixel-RL baseline), "teacher" (a point policy); None without a checkpoint."""
+    pixel-RL baseline), "teacher" (a point policy), "es" (a snapshot of ``gaprt-train es``, or a mean of
+    them); None without a checkpoint."""
     path = checkpoint_file(run_dir)
     if not path.exists():
         return None
     ck = torch.load(path, weights_only=False, map_location="cpu")
+    if ck.get("kind") == "es":
+        return "es"
     return "distill" if "student" in ck else "pixel_rl" if "pixel_rl" in ck else "teacher"
 
 
@@ -129,6 +132,14 @@ def export_run(run_dir: str | Path, out: str | Path) -> Path:
             "env_steps": int(ck["global_step"]), "wall_s": round(float(ck["wall_s"]), 1), "seed": a["seed"],
             "awareness_reward": bool(a.get("awareness", True)), "run": str(run_dir),
             "args": json.loads(json.dumps(a, default=str))})
+    if kind == "es":
+        from .es import load_es_actor
+
+        actor, ck = load_es_actor(run_dir)
+        training = dict(ck["training"])
+        if ck.get("averaged_from"):
+            training["fine_tune"] = {**training["fine_tune"], "averaged_from": ck["averaged_from"]}
+        return export_point_policy(actor, out, training)
     from .ppo import load_actor
 
     actor, ck = load_actor(run_dir)

@@ -625,11 +625,17 @@ def load_actor(run_dir: str | Path) -> tuple[PointPolicy, dict]:
 
 
 def load_point_actor(path: str | Path) -> tuple[PointPolicy, dict]:
-    """A point actor from an exported model (.onnx) or a teacher run / checkpoint, with what is
-    known of its training (the ONNX metadata's ``training``, or the run's path and arguments)."""
+    """A point actor from an exported model (.onnx), a teacher run / checkpoint or an ES snapshot, with
+    what is known of its training (the metadata's ``training``, or the run's path and arguments)."""
     if is_onnx(path):
         actor, training = point_actor_from_onnx(path)
         return actor, dict(training)
+    ck_path = checkpoint_file(path)
+    if ck_path.is_file() and torch.load(ck_path, weights_only=False, map_location="cpu").get("kind") == "es":
+        from .es import load_es_actor
+
+        actor, ck = load_es_actor(ck_path)
+        return actor, dict(ck["training"])
     actor, ck = load_actor(path)
     return actor, {"run": str(path), "args": ck["args"]}
 
