@@ -357,3 +357,6 @@ def test_es_snapshots_average_and_export_like_a_teacher_run(workdir, capsys):
     rc, _, _ = _run(capsys, "es", "--source", files[1], "--out", str(workdir / "es_from_pt"), "--pairs", "2",
                     "--tasks", "2", "--updates", "1", "--eval-every", "1", "--eval-episodes", "4", "--json")
     assert rc == 0
+    _, training2 = point_actor_from_onnx(workdir / "es_from_pt" / "es_00001.onnx")
+    assert training2["fine_tune"]["source"] == files[1]
+    assert training2["fine_tune"]["source_fine_tune"]["updates"] == 2  # the first fine-tune's record travels on

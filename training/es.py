@@ -191,10 +191,12 @@ def train(args: ESArgs, log=print) -> dict:
         rng.bit_generator.state = ck["rng"]
         history, start, wall0 = ck["history"], ck["iteration"], ck["wall_s"]
         log(f"resuming {out} at update {start}")
+    prior = source_training.pop("fine_tune", None)  # a source that was itself fine-tuned keeps that record
     training = {**source_training,
                 "fine_tune": {"method": "evolution strategies on the deterministic policy (gaprt-train es)",
                               "source": args.source, **{k: v for k, v in asdict(args).items()
-                                                        if k not in ("source", "out", "threads")}}}
+                                                        if k not in ("source", "out", "threads")},
+                              **({"source_fine_tune": prior} if prior else {})}}
     gapset = load_gapset(args.gaps)
     env = GapVecEnv(2 * args.pairs * args.tasks, gapset, config=EnvConfig(max_episode_steps=args.horizon,
                                                                           informed_reset_prob=0.0), autoreset=False)
