@@ -360,3 +360,7 @@ def test_es_snapshots_average_and_export_like_a_teacher_run(workdir, capsys):
     _, training2 = point_actor_from_onnx(workdir / "es_from_pt" / "es_00001.onnx")
     assert training2["fine_tune"]["source"] == files[1]
     assert training2["fine_tune"]["source_fine_tune"]["updates"] == 2  # the first fine-tune's record travels on
+    rc, _, _ = _run(capsys, "card", str(workdir / "es_from_pt" / "es_00001.onnx"))
+    card = (workdir / "es_from_pt" / "es_00001.md").read_text()
+    assert rc == 0 and "| fine-tune 1 | evolution strategies" in card and "| fine-tune 2 |" in card
+    assert "from models/point_hard.onnx" in card and f"from {files[1]}" in card

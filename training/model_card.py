@@ -47,6 +47,18 @@ def write_card(model: str, evals: dict[str, str], commands: list[str], notes: st
     if tr.get("averaged_from"):  # `gaprt-train average`
         src = tr["averaged_from"]
         lines.append(f"| weights | the mean of {len(src)} checkpoints: {', '.join(src)} |")
+    chain, ft = [], tr.get("fine_tune")
+    while isinstance(ft, dict):  # `gaprt-train es` runs, the latest outermost
+        chain.append(ft)
+        ft = ft.get("source_fine_tune")
+    for i, ft in enumerate(reversed(chain), 1):
+        row = f"{ft.get('method', 'fine-tune')}: {ft.get('updates', '?')} updates"
+        if "wall_s" in ft:
+            row += f" ({ft['wall_s']:.0f} s)"
+        row += f" from {ft.get('source', '?')}"
+        if ft.get("averaged_from"):
+            row += f"; the mean of {len(ft['averaged_from'])} snapshots: {', '.join(ft['averaged_from'])}"
+        lines.append(f"| fine-tune {i} | {row} |")
     if evals:
         lines += ["", "## Scores (deterministic policy, seeded episodes of the built-in simulator)", "",
                   "| gap set | episodes | seed | success | collision | timeout | normalized return |",
