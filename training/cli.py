@@ -638,8 +638,10 @@ def build_parser() -> argparse.ArgumentParser:
                                    "normalised return). Every --eval-every updates it writes es_NNNNN.onnx and "
                                    "es_NNNNN.pt to --out and evaluates on --eval-episodes seeded episodes; run "
                                    "the same command again to resume. Measured (docs/teacher-experiments.md, "
-                                   "session 12): +0.5 points on point_hard.onnx in 60 updates (13 min), not "
-                                   "significant; PPO fine-tunes and the analytic gradient lost ground instead.")
+                                   "session 12): from session 9's point_hard.onnx, +0.5 points in 60 updates (13 "
+                                   "min), then with --steep-fraction 0.75 --lr 2e-4 150 more and the mean of their "
+                                   "snapshots (gaprt-train average, export): +2.7 points on hard, the shipped "
+                                   "point_hard.onnx. PPO fine-tunes and the analytic gradient lost ground instead.")
     p.add_argument("--source", required=True, help="point policy to start from (.onnx, or a teacher run)")
     p.add_argument("--out", required=True, help="run directory (snapshots, resume)")
     p.add_argument("--gaps", default="hard", help="gap set (default hard)")
