@@ -4,11 +4,14 @@
 # stopped (--stop-at) where the shipped chain was stopped by hand; stages 4 to 8 are averaged
 # over their snapshots. Run it again after an interruption: every stage resumes from its
 # checkpoint, and a finished stage only re-reads its checkpoint. ~660M env steps: ~4 h alone on
-# 2 cores, ~8 h with a second run on the machine.
+# 2 cores, ~8 h with a second run on the machine. Stage 8's average (PREFIX.pt) is session 9's teacher,
+# the one pixel.onnx was distilled from; stages 9-10 (session 12, ~1 h) fine-tune it by evolution
+# strategies into the shipped point_hard.onnx (PREFIX-es.pt).
 #
 # usage: scripts/point_hard_chain.sh PREFIX [TEACHER_ARGS...]
-#   PREFIX        run directories PREFIX-1 .. PREFIX-8, the stage averages PREFIX-4.pt .. PREFIX-7.pt
-#                 (PREFIX-6.pt: the teacher pixel.onnx was distilled from) and the final teacher PREFIX.pt
+#   PREFIX        run directories PREFIX-1 .. PREFIX-10, the stage averages PREFIX-4.pt .. PREFIX-7.pt
+#                 (PREFIX-6.pt: session 8's teacher), PREFIX.pt (session 9's, pixel.onnx's teacher) and
+#                 PREFIX-es.pt (the shipped point_hard.onnx)
 #   TEACHER_ARGS  added to every stage, e.g. --no-awareness (the paper's w/o-DA ablation);
 #                 not --reward, which the stages set themselves
 #
@@ -18,7 +21,7 @@
 # 150 iterations (stages 1-2 of the shipped chain predate that).
 set -euo pipefail
 if [ $# -lt 1 ] || [[ $1 == -* ]]; then
-    sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'
     exit 2
 fi
 prefix=$1
@@ -73,3 +76,12 @@ gaprt-train teacher --gaps hard --ir runs/ir_hard8k.npz --init-from "$prefix-7.p
     --steps 200000000 --stop-at 39321600 --out "$prefix-8" "${common[@]}"
 [ -f "$prefix.pt" ] || gaprt-train average "$prefix-8" --first 300 --last 600 --out "$prefix.pt"
 echo "teacher: $prefix.pt (export with: gaprt-train export $prefix.pt --out FILE.onnx)"
+# 9-10 (session 12): evolution strategies on the deterministic policy's last layer, then the steep gaps weighted
+# up (150 updates), and the mean of those snapshots: the shipped point_hard.onnx. ES is as sensitive to float
+# rounding as the policy: from PREFIX.pt instead of the session's ONNX file it replays the method, not the weights.
+gaprt-train es --source "$prefix.pt" --out "$prefix-9" --updates 60 --eval-every 10 --threads "${THREADS:-1}"
+gaprt-train es --source "$prefix-9/es_00060.pt" --out "$prefix-10" --lr 2e-4 --steep-fraction 0.75 --steep-deg 45 \
+    --updates 150 --eval-every 25 --threads "${THREADS:-1}"
+[ -f "$prefix-es.pt" ] || gaprt-train average "$prefix-10"/es_000{25,50,75}.pt "$prefix-10"/es_00{100,125,150}.pt \
+    --out "$prefix-es.pt"
+echo "teacher after ES: $prefix-es.pt (export with: gaprt-train export $prefix-es.pt --out FILE.onnx)"
