@@ -1,7 +1,7 @@
 """`gaprt-train`: offline training and evaluation.
 
 The pipeline (each command's --help says more; README.md has the exact commands):
-  trajopt -> teacher (PPO + informed reset) -> average / select -> export -> evaluate / compare
+  trajopt -> teacher (PPO + informed reset) -> average / select -> export -> es -> evaluate / compare
   -> distill (the pixel student from a teacher .onnx) -> select -> card; report draws the curves.
 """
 from __future__ import annotations
@@ -642,7 +642,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "min), then with --steep-fraction 0.75 --lr 2e-4 150 more and the mean of their "
                                    "snapshots (gaprt-train average, export): +2.7 points on hard, the shipped "
                                    "point_hard.onnx. PPO fine-tunes and the analytic gradient lost ground instead.")
-    p.add_argument("--source", required=True, help="point policy to start from (.onnx, or a teacher run)")
+    p.add_argument("--source", required=True, help="point policy to start from: .onnx, a teacher run or checkpoint, or an es snapshot (.pt)")
     p.add_argument("--out", required=True, help="run directory (snapshots, resume)")
     p.add_argument("--gaps", default="hard", help="gap set (default hard)")
     p.add_argument("--pairs", type=int, default=16, help="antithetic direction pairs per update (default 16)")
