@@ -21,11 +21,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sim_bridge.env import SUCCESS, EnvConfig, GapVecEnv
+from sim_bridge.env import EnvConfig, GapVecEnv
 from sim_bridge.gapset import load_gapset
 
 from .evaluate import evaluate
 from .networks import PointPolicy
+from .perturb_search import fly
 from .ppo import TorchEvalPolicy, load_point_actor
 
 
@@ -106,21 +107,8 @@ def fly_groups(head: PerturbedHead, env: GapVecEnv, tasks, flat: torch.Tensor, h
     return (fitness, passed), each [G, M] per episode."""
     G = flat.shape[0]
     obs, _ = env.reset(options={"tasks": tasks.take(np.tile(np.arange(len(tasks)), G))})
-    n = env.num_envs
-    done = np.zeros(n, dtype=bool)
-    fit = np.zeros(n)
-    ok = np.zeros(n, dtype=bool)
-    for _ in range(horizon):
-        obs, _, term, trunc, info = env.step(head.actions(obs["gap_points"], obs["proprio"], flat))
-        new = (term | trunc) & ~done
-        if new.any():
-            ep = info["episode"]
-            ok[new] = ep["outcome"][new] == SUCCESS
-            fit[new] = ok[new] + w_return * ep["normalized_return"][new]
-            done |= new
-            env.freeze(new)
-        if done.all():
-            break
+    _, ok, _, nret = fly(env, obs, lambda o, t: head.actions(o["gap_points"], o["proprio"], flat), horizon)
+    fit = ok + w_return * nret
     return fit.reshape(G, -1), ok.reshape(G, -1)
 
 

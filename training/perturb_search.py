@@ -48,9 +48,10 @@ def _smooth_noise(rng: np.random.Generator, shape: tuple) -> np.ndarray:
 def fly(env: GapVecEnv, obs: dict, act, horizon: int, after_step=None):
     """Step ``env`` (without autoreset) with ``act(obs, t)`` until every episode has ended (each is
     frozen when it ends) or for ``horizon`` steps; ``after_step()`` runs after each step. Returns
-    (the return, passed, length in steps) per env."""
+    (the return, passed, length in steps, normalised return) per env; an episode still flying at
+    the horizon has not passed and a normalised return of 0."""
     n = env.num_envs
-    ret, done, ok = np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+    ret, done, ok, nret = np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.zeros(n)
     length = np.full(n, horizon)
     for t in range(horizon):
         obs, r, term, trunc, info = env.step(act(obs, t))
@@ -58,6 +59,7 @@ def fly(env: GapVecEnv, obs: dict, act, horizon: int, after_step=None):
         new = (term | trunc) & ~done
         if new.any():
             ok[new] = info["episode"]["outcome"][new] == SUCCESS
+            nret[new] = info["episode"]["normalized_return"][new]
             length[new] = t + 1
             done |= new
             env.freeze(new)
@@ -65,7 +67,7 @@ def fly(env: GapVecEnv, obs: dict, act, horizon: int, after_step=None):
             after_step()
         if done.all():
             break
-    return ret, ok, length
+    return ret, ok, length, nret
 
 
 def _offset_env(make_policy, gapset, tasks, offsets):
@@ -82,7 +84,7 @@ def rollout_with_offsets(make_policy, gapset: GapSet, tasks, offsets: np.ndarray
     """Fly ``tasks`` (one per row of ``offsets`` [N, T, 4]) with the policy's action plus the
     offsets, clipped to [-1, 1]; return (return + bonus on a pass, passed) per rollout."""
     env, obs, act = _offset_env(make_policy, gapset, tasks, offsets)
-    ret, ok, _ = fly(env, obs, act, offsets.shape[1])
+    ret, ok, _, _ = fly(env, obs, act, offsets.shape[1])
     return ret + pass_bonus * ok, ok
 
 
@@ -102,7 +104,7 @@ def record_states(make_policy, gapset: GapSet, tasks, offsets: np.ndarray) -> tu
             log[k].append(np.array(v, dtype=np.float32))
 
     snap()
-    _, ok, length = fly(env, obs, act, offsets.shape[1], after_step=snap)  # states 0..length: the last is terminal
+    _, ok, length, _ = fly(env, obs, act, offsets.shape[1], after_step=snap)  # states 0..length: the last is terminal
     arr = {k: np.stack(v, axis=1) for k, v in log.items()}  # [N, steps + 1, ...]
     out = []
     for i in range(n):
