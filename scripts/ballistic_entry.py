@@ -67,7 +67,7 @@ def ballistic_passes(gaps: str, geometry: str, bank_deg: float, speed_m_s: float
     env.xg = np.einsum("ni,ni->n", env.R_wg[:, :, 0], d)
     env.dist = np.linalg.norm(d, axis=1)
     floor = np.tile(np.array([-1.0, 0.0, 0.0, 0.0]), (n, 1))  # normalised: thrust floor, zero rates
-    _, ok, _ = fly(env, None, lambda obs, t: floor, 40)
+    _, ok, _, _ = fly(env, None, lambda obs, t: floor, 40)
     return grid, ok
 
 
