@@ -15,7 +15,7 @@ back-propagates through the closed loop of policy and dynamics
 
 Measured in session 12 (docs/teacher-experiments.md): the gradient is right, but only within
 about 1e-6 of the weights (``scripts/apg_gradient_check.py``); a step of 1e-5 along it already
-raises the loss, and 20 Adam updates at lr 3e-5 took ``point_hard.onnx`` from 71.9% to 57.8% of
+raises the loss, and 20 Adam updates at lr 3e-5 took session 9's ``point_hard.onnx`` from 71.9% to 57.8% of
 seed 1. Truncating the back-propagation (``window``) shrinks the gradient 150-fold and moves the
 limit to ~1e-5, no further. Kept for that check and as the record; ``gaprt-train es``, which
 sees the policy through perturbations of a useful size, is the fine-tune to use.
@@ -25,7 +25,7 @@ from __future__ import annotations
 import copy
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -33,10 +33,10 @@ import torch
 
 from sim_bridge.env import EnvConfig, GapVecEnv
 from sim_bridge.gapset import load_gapset
-
 from sim_bridge.kernels import HALF_DIAGONAL_M
 
 from .diffsim import DiffWorld, State
+from .es import sample_tasks
 from .evaluate import evaluate
 from .networks import PointPolicy
 from .ppo import TorchEvalPolicy, load_point_actor
@@ -63,7 +63,6 @@ class APGArgs:
     eval_seed: int = 1
     seed: int = 0
     threads: int = 1
-    extra: dict = field(default_factory=dict)
 
 
 def rollout_loss(actor: PointPolicy, anchor: PointPolicy | None, world: DiffWorld, args: APGArgs) -> tuple[torch.Tensor, dict]:
@@ -145,10 +144,7 @@ def train(args: APGArgs, log=print) -> dict:
 
     run_eval(0)
     for it in range(1, args.iterations + 1):
-        tasks = env.tasks.sample(rng, 4 * args.batch if args.min_bank_deg > 0 else args.batch)
-        if args.min_bank_deg > 0:
-            keep = np.flatnonzero(np.rad2deg(env.task_tilt_rad(tasks.gap_index, tasks.roll_rad)) >= args.min_bank_deg)
-            tasks = tasks.take(keep[: args.batch]) if len(keep) >= args.batch else tasks.take(np.arange(args.batch))
+        tasks = sample_tasks(env, rng, args.batch, 1.0 if args.min_bank_deg > 0 else 0.0, args.min_bank_deg)
         env.reset(options={"tasks": tasks})
         world = DiffWorld(env)
         ts = time.perf_counter()

@@ -50,8 +50,9 @@ class DiffWorld:
     """The episodes an env was just reset onto, as tensors: their walls and gaps and the initial state.
 
     ``DiffWorld(env)`` copies the state and geometry of every env of ``env`` (a
-    :class:`sim_bridge.env.GapVecEnv` after ``reset``); :meth:`step` advances a :class:`State`
-    by one control period under normalised actions, differentiably."""
+    :class:`sim_bridge.env.GapVecEnv` after ``reset``); :meth:`command` maps normalised actions to
+    commands and :meth:`substep` advances a :class:`State` by one physics step under them,
+    differentiably (``n_sub`` substeps make a control period)."""
 
     def __init__(self, env: GapVecEnv):
         t = lambda a: torch.as_tensor(np.asarray(a), dtype=_F64)  # noqa: E731
@@ -79,15 +80,14 @@ class DiffWorld:
         V = polys.shape[1]
         idx = torch.arange(V)
         nxt = torch.where(idx[None] + 1 < nv[:, None], idx[None] + 1, torch.zeros_like(idx)[None])
-        self.edge_a = polys
-        self.edge_d = torch.gather(polys, 1, nxt[..., None].expand(-1, -1, 2)) - polys
-        self.edge_ok = idx[None] < nv[:, None]  # [B, V]
-        edge_len = self.edge_d.norm(dim=-1).clamp_min(1e-12)
+        edge_d = torch.gather(polys, 1, nxt[..., None].expand(-1, -1, 2)) - polys
+        edge_ok = idx[None] < nv[:, None]  # [B, V]
+        edge_len = edge_d.norm(dim=-1).clamp_min(1e-12)
         # inward normals [B, 2, V] and offsets [B, V] of the edge lines; padding edges never bind
-        self.edge_normal = torch.stack([-self.edge_d[..., 1], self.edge_d[..., 0]], dim=1) / edge_len[:, None]
-        self.edge_offset = (self.edge_normal * polys.transpose(1, 2)).sum(1)
-        self.edge_normal = torch.where(self.edge_ok[:, None], self.edge_normal, torch.zeros_like(self.edge_normal))
-        self.edge_offset = torch.where(self.edge_ok, self.edge_offset, torch.full_like(self.edge_offset, -1e9))
+        normal = torch.stack([-edge_d[..., 1], edge_d[..., 0]], dim=1) / edge_len[:, None]
+        offset = (normal * polys.transpose(1, 2)).sum(1)
+        self.edge_normal = torch.where(edge_ok[:, None], normal, torch.zeros_like(normal))
+        self.edge_offset = torch.where(edge_ok, offset, torch.full_like(offset, -1e9))
         self.half_thickness = t(env._thickness[env._kgi]) / 2.0
         self.corners_b = t(CORNERS_BODY)  # [8, 3]
         self.edges = torch.as_tensor(EDGES)
@@ -171,7 +171,7 @@ class DiffWorld:
         inside iff it is inside every edge's half-plane). Only the episodes whose collider can
         reach the slab (centre within half the thickness plus the half-diagonal) are computed."""
         B = s.p.shape[0]
-        xc = ((s.p - self.center)[:, :, None] * self.R_wg).sum(1)[:, 0]
+        xc = ((s.p - self.center) * self.R_wg[:, :, 0]).sum(-1)  # along the wall's normal
         near = torch.nonzero(xc.detach().abs() <= self.half_thickness + HALF_DIAGONAL_M).squeeze(-1)
         out = torch.full((B,), float("inf"), dtype=_F64)
         if len(near) == 0:

@@ -198,11 +198,10 @@ def train(args: ESArgs, log=print) -> dict:
                         "normalized_return": r["normalized_return"], "wall_s": wall})
         log(f"[eval] update {it}: success {r['success_rate']:.3f} on {args.eval_episodes} seed-{args.eval_seed} "
             f"episodes ({wall:.0f} s)")
-        export_point_policy(actor, snapshot_path(out, it, ".onnx"),
-                            {**training, "fine_tune": {**training["fine_tune"], "updates": it, "wall_s": wall}})
+        meta = {**training, "fine_tune": {**training["fine_tune"], "updates": it, "wall_s": wall}}
+        export_point_policy(actor, snapshot_path(out, it, ".onnx"), meta)
         tmp = snapshot_path(out, it, ".pt.tmp")
-        torch.save({"kind": "es", "actor": actor.state_dict(), "arch": actor_arch(actor), "training": {
-                        **training, "fine_tune": {**training["fine_tune"], "updates": it, "wall_s": wall}},
+        torch.save({"kind": "es", "actor": actor.state_dict(), "arch": actor_arch(actor), "training": meta,
                     "theta": theta, "opt_m": opt_m, "opt_v": opt_v,
                     "rng": rng.bit_generator.state, "iteration": it, "args": asdict(args), "history": history,
                     "wall_s": wall}, tmp)
