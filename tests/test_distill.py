@@ -24,6 +24,7 @@ from training.distill import (  # noqa: E402
     add_parser,
     buffer_loss,
     distill,
+    init_student,
     make_groups,
     make_student,
     run,
@@ -302,6 +303,65 @@ def test_unified_student_splits_envs_between_teachers(teacher, tmp_path):
     assert dagger["success_rate_hard"] != "nan" and dagger["success_rate_simple"] != "nan"
     with pytest.raises(ValueError, match="go together"):
         make_groups(DistillArgs(teacher=teacher, teacher2=teacher))
+
+
+def test_init_from_starts_from_the_earlier_student_and_keeps_its_lineage(teacher, tmp_path):
+    from training.averaging import average_to_file
+    from training.export import export_run
+
+    kw = dict(teacher=teacher, num_envs=2, chunk_len=4, bc_steps=8, bc_epochs=1, steps_per_iter=8, capacity=32,
+              epochs=1, batch=2, max_episode_steps=6, dagger_iterations=1, **SMALL)
+    distill(DistillArgs(out=str(tmp_path / "a"), **kw), log=lambda m: None)
+    src = average_to_file(sorted((tmp_path / "a" / "snapshots").glob("iter_*.pt")), tmp_path / "avg.pt")
+    src_state = torch.load(src, weights_only=False)["student"]
+
+    # the network (weights and norm statistics) is the source's, tensor for tensor
+    fresh = make_student(DistillArgs(**kw))
+    lineage = init_student(fresh, DistillArgs(init_from=str(src), **kw))
+    assert all(torch.equal(v, src_state[k]) for k, v in fresh.state_dict().items())
+    assert lineage["path"] == str(src) and lineage["iterations"] == 2 and len(lineage["averaged_from"]) == 2
+    assert lineage["teachers"][0]["path"] == teacher
+
+    logs = []
+    distill(DistillArgs(out=str(tmp_path / "b"), init_from=str(src), tilt_weights=(0, 0, 0, 1, 1, 1), **kw),
+            log=logs.append)
+    assert any("initialised from" in m for m in logs)
+    ck = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
+    assert ck["init_from"]["path"] == str(src) and ck["args"]["tilt_weights"] == (0, 0, 0, 1, 1, 1)
+    assert torch.load(tmp_path / "b" / "snapshots" / "iter_01.pt", weights_only=False)["init_from"] == ck["init_from"]
+    from gaprt.policy import OnnxPolicy
+
+    tr = OnnxPolicy(str(export_run(tmp_path / "b", tmp_path / "b.onnx")), threads=1).meta["training"]
+    assert tr["init_from"]["path"] == str(src) and tr["init_from"]["env_steps"] > 0
+    from training.model_card import write_card
+
+    card = write_card(str(tmp_path / "b.onnx"), {}, []).read_text()
+    assert f"| started from 1 | {src}: 2 iterations" in card and f"taught by {teacher} on hard" in card
+    # a resume keeps the lineage and ignores --init-from (the checkpoint holds the student)
+    logs.clear()
+    distill(DistillArgs(out=str(tmp_path / "b"), init_from="no/such/file", **{**kw, "dagger_iterations": 2}),
+            log=logs.append)
+    assert not any("initialised" in m for m in logs)
+    assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["init_from"] == ck["init_from"]
+
+    with pytest.raises(FileNotFoundError, match="no distillation checkpoint"):
+        init_student(make_student(DistillArgs(**kw)), DistillArgs(init_from=str(tmp_path / "nope"), **kw))
+    with pytest.raises(ValueError, match="--hidden 16"):
+        other = {**kw, "hidden": 8}
+        init_student(make_student(DistillArgs(**other)), DistillArgs(init_from=str(src), **other))
+    torch.save({"actor": {}}, tmp_path / "not_a_student.pt")
+    with pytest.raises(ValueError, match="not a distillation checkpoint"):
+        init_student(make_student(DistillArgs(**kw)), DistillArgs(init_from=str(tmp_path / "not_a_student.pt"), **kw))
+
+
+def test_tilt_weights_reach_the_envs(teacher):
+    groups = make_groups(DistillArgs(teacher=teacher, teacher2=teacher, gaps2="simple", num_envs=4,
+                                     tilt_weights=(1, 1, 1, 2, 2, 4)))
+    for g in groups:
+        np.testing.assert_allclose(g.env.tilt_weights, [0.25, 0.25, 0.25, 0.5, 0.5, 1.0])
+    assert make_groups(DistillArgs(teacher=teacher, num_envs=2))[0].env.tilt_weights is None
+    with pytest.raises(ValueError, match="tilt weights"):
+        make_groups(DistillArgs(teacher=teacher, num_envs=2, tilt_weights=(1, 1, 1)))
 
 
 def _cli(argv):

@@ -106,6 +106,14 @@ class DistillArgs:
     centre plane (m, 0 from there on; 0 = every label alike)"""
     near_gap_scale_m: float = 0.5
     """length scale of near_gap_weight's decay, m"""
+    tilt_weights: tuple[float, ...] | None = None
+    """weights of the six bank-angle bins (0-15 ... 75-90 deg) in the episodes' task draw
+    (GapVecEnv.set_tilt_weights); None: the gap set's distribution as is"""
+    init_from: str | None = None
+    """a distillation checkpoint (run directory, RUN/snapshots/iter_NN.pt or an averaged .pt)
+    whose student (weights and norm statistics) starts this run instead of a fresh network,
+    e.g. to re-distil the shipped student from a better teacher; its architecture must match.
+    Ignored on resume (the run's own checkpoint holds the student)"""
 
     def label_weight(self, xg: np.ndarray) -> np.ndarray:
         """Loss weight [N] of samples whose vehicle is at ``xg`` (m along the wall normal, < 0 in front)."""
@@ -195,6 +203,7 @@ def make_groups(args: DistillArgs) -> list[Group]:
     groups, start = [], 0
     for (_, gaps), teacher, n in zip(specs, teachers, sizes):
         env = GapVecEnv(n, gaps, config=cfg, pixels=True)
+        env.set_tilt_weights(args.tilt_weights)
         groups.append(Group(gap_label(gaps), env, teacher, slice(start, start + n)))
         start += n
     if len(groups) == 2 and groups[0].label == groups[1].label:
@@ -471,12 +480,13 @@ def make_student(args: DistillArgs | dict) -> PixelPolicy:
 
 
 def save_checkpoint(path: Path, student, opt, args: DistillArgs, iteration: int, counters: dict,
-                    teachers: list[dict]) -> None:
+                    teachers: list[dict], init_from: dict | None = None) -> None:
     """Write the resumable checkpoint ``path`` and, next to it, ``snapshots/iter_NN.pt`` (the
     same without the optimizer): the student changes from one DAgger iteration to the next by
-    more than it improves, so every iteration is kept for evaluation and export."""
+    more than it improves, so every iteration is kept for evaluation and export. ``init_from``:
+    the lineage of the student this run started from (:func:`init_student`), kept in both."""
     state = {"student": student.state_dict(), "args": asdict(args), "iteration": iteration,
-             "teachers": teachers, **counters}
+             "teachers": teachers, **counters, **({"init_from": init_from} if init_from else {})}
     snap = path.parent / "snapshots" / f"iter_{iteration:02d}.pt"
     snap.parent.mkdir(exist_ok=True)
     for target, extra in ((snap, {}), (path, {"opt": opt.state_dict()})):
@@ -494,6 +504,37 @@ def load_student(run_dir: str | Path) -> tuple[PixelPolicy, dict]:
     return student, ck
 
 
+ARCH_FIELDS = ("hidden", "channels", "feature_dim", "head")
+
+
+def init_student(student: PixelPolicy, args: DistillArgs) -> dict:
+    """Load ``args.init_from``'s student into ``student`` (weights and proprioception norm
+    statistics); return its lineage for the new run's checkpoints: the source's path, its
+    teachers, iterations, env steps, wall time, the snapshots it averages and its own
+    ``init_from``. Raises ``FileNotFoundError`` / ``ValueError`` for a missing file, a
+    checkpoint that holds no student, or a different architecture."""
+    path = checkpoint_file(args.init_from)
+    if not path.is_file():
+        raise FileNotFoundError(f"--init-from {args.init_from}: no distillation checkpoint there")
+    ck = torch.load(path, weights_only=False, map_location="cpu")
+    if not isinstance(ck, dict) or "student" not in ck:
+        raise ValueError(f"--init-from {path}: not a distillation checkpoint (no student in it)")
+    def arch(a: dict) -> dict:
+        return {k: tuple(a[k]) if isinstance(a[k], (list, tuple)) else a[k] for k in ARCH_FIELDS}
+
+    src, mine = arch(ck["args"]), arch(asdict(args))
+    if src != mine:
+        raise ValueError(f"--init-from {path}: its student is {src}, this run's is {mine} (pass e.g. --hidden "
+                         f"{src['hidden']})")
+    student.load_state_dict(ck["student"])
+    lineage = {"path": str(path), "teachers": ck.get("teachers", []), "iterations": int(ck["iteration"]),
+               "env_steps": int(ck["env_steps"]), "wall_s": round(float(ck["wall_s"]), 1)}
+    for k in ("averaged_from", "init_from"):
+        if ck.get(k):
+            lineage[k] = ck[k]
+    return lineage
+
+
 def training_metadata(ck: dict, run_dir: str | Path) -> dict:
     """The ``training`` entry of the exported model's metadata."""
     a = ck["args"]
@@ -504,7 +545,8 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
             "samples_trained": int(ck["samples_trained"]), "wall_s": round(float(ck["wall_s"]), 1),
             "seed": a["seed"], "noise": a.get("noise", {}), "run": str(run_dir),
             "args": json.loads(json.dumps(a, default=str)),
-            **({"averaged_from": ck["averaged_from"]} if ck.get("averaged_from") else {})}
+            **({"averaged_from": ck["averaged_from"]} if ck.get("averaged_from") else {}),
+            **({"init_from": ck["init_from"]} if ck.get("init_from") else {})}
 
 
 def _teacher_info(groups: list[Group]) -> list[dict]:
@@ -538,6 +580,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     ckpt_path = out / "checkpoint.pt"
     start_iter = 0
     counters = {"env_steps": 0, "samples_trained": 0, "wall_s": 0.0}
+    init_from = None
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, weights_only=False, map_location="cpu")
         if "student" not in ck:
@@ -546,7 +589,12 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
         opt.load_state_dict(ck["opt"])
         start_iter = int(ck["iteration"])
         counters = {k: ck[k] for k in counters}
+        init_from = ck.get("init_from")
         log(f"resumed from {ckpt_path} at iteration {start_iter} ({counters['env_steps']:,} env steps)")
+    elif args.init_from:
+        init_from = init_student(student, args)
+        log(f"student initialised from {init_from['path']} ({init_from['iterations']} iterations, "
+            f"{init_from['env_steps']:,} env steps, teachers {[t.get('path') for t in init_from['teachers']]})")
     (out / "args.json").write_text(json.dumps(asdict(args), indent=2))
     teachers = _teacher_info(groups)
 
@@ -630,7 +678,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
                 f"(n={row['teacher_episodes']}) | label mse {row['label_mse']:.4f} train loss {tr['loss']:.4f} | "
                 f"{row['env_steps_per_s']:,} steps/s, render {row['render_fps']:,} fps, train "
                 f"{row['train_samples_per_s']:,} samples/s | collect {row['collect_s']}s train {row['train_s']}s")
-        save_checkpoint(ckpt_path, student, opt, args, it + 1, counters, teachers)
+        save_checkpoint(ckpt_path, student, opt, args, it + 1, counters, teachers, init_from)
     csv_f.close()
     return {"iterations": args.iterations, "env_steps": counters["env_steps"],
             "samples_trained": counters["samples_trained"], "wall_s": round(wall_prev + time.perf_counter() - t_start, 1),
@@ -655,6 +703,9 @@ Distil a point teacher (ONNX, from `gaprt-train export` of a PPO run) into the p
 Loss: MSE on normalised actions, truncated BPTT over chunks of CHUNK_LEN steps (GRU state
 stored per chunk at collection, zeroed at episode starts). With --teacher2/--gaps2, half
 the envs fly each gap set, each labelled by its own teacher (the unified student).
+With --init-from the student starts from an earlier distillation's (re-distilling it from a
+better teacher costs a fraction of a run from scratch); iteration 0 still collects teacher-driven
+labels and trains --bc-epochs over them.
 Resumes from OUT/checkpoint.pt (written after every iteration; the replay buffer is not
 saved and is refilled by one collection pass). Logs to OUT/train.log and OUT/progress.csv
 (student success rate and normalised return of the episodes it drove, label loss,
@@ -706,6 +757,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "distance in front of the wall (m); the last metres decide a pass (default 0: all alike)")
     p.add_argument("--near-gap-scale", dest="near_gap_scale_m", type=float, default=d.near_gap_scale_m,
                    help=f"decay length of --near-gap-weight, m (default {d.near_gap_scale_m})")
+    p.add_argument("--tilt-weights", dest="tilt_weights", type=float, nargs=6, metavar="W",
+                   help="weights of the bank-angle bins 0-15 ... 75-90 deg in the task draw, e.g. 1 1 1 2 2 2 to fly "
+                        "the steep gaps twice as often (default: the gap set as is)")
+    p.add_argument("--init-from", dest="init_from", default=None, metavar="CKPT",
+                   help="start the student from a distillation checkpoint (run directory, snapshot or "
+                        "`gaprt-train average` output) instead of a fresh network, e.g. to re-distil the shipped "
+                        "student from a better teacher (ignored on resume)")
     p.add_argument("--noise", nargs="*", metavar="KEY=VALUE",
                    help="sensor noise for robustness runs (NoiseConfig fields), e.g. depth_m=0.02 "
                         "velocity_m_s=0.05 latency_steps=0,2")

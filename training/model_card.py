@@ -59,6 +59,17 @@ def write_card(model: str, evals: dict[str, str], commands: list[str], notes: st
         if ft.get("averaged_from"):
             row += f"; the mean of {len(ft['averaged_from'])} snapshots: {', '.join(ft['averaged_from'])}"
         lines.append(f"| fine-tune {i} | {row} |")
+    starts, src = [], tr.get("init_from")
+    while isinstance(src, dict):  # `gaprt-train distill --init-from`, the latest outermost
+        starts.append(src)
+        src = src.get("init_from")
+    for i, src in enumerate(reversed(starts), 1):
+        teachers = ", ".join(f"{t.get('path', '?')} on {t.get('gaps', '?')}" for t in src.get("teachers", []))
+        row = (f"{src.get('path', '?')}: {src.get('iterations', '?')} iterations, {src.get('env_steps', 0):,} env "
+               f"steps, {src.get('wall_s', 0):.0f} s, taught by {teachers or '?'}")
+        if src.get("averaged_from"):
+            row += f"; the mean of {len(src['averaged_from'])} snapshots"
+        lines.append(f"| started from {i} | {row} |")
     if evals:
         lines += ["", "## Scores (deterministic policy, seeded episodes of the built-in simulator)", "",
                   "| gap set | episodes | seed | success | collision | timeout | normalized return |",
