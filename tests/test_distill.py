@@ -3,6 +3,7 @@ behaviour cloning on a tiny problem, a tiny run that checkpoints and resumes, th
 (two-teacher) student, the export of a run and the CLI."""
 import argparse
 import csv
+import hashlib
 import json
 
 import numpy as np
@@ -321,6 +322,7 @@ def test_init_from_starts_from_the_earlier_student_and_keeps_its_lineage(teacher
     assert all(torch.equal(v, src_state[k]) for k, v in fresh.state_dict().items())
     assert lineage["path"] == str(src) and lineage["iterations"] == 2 and len(lineage["averaged_from"]) == 2
     assert lineage["teachers"][0]["path"] == teacher
+    assert lineage["teachers"][0]["sha256"] == hashlib.sha256(open(teacher, "rb").read()).hexdigest()
 
     logs = []
     distill(DistillArgs(out=str(tmp_path / "b"), init_from=str(src), tilt_weights=(0, 0, 0, 1, 1, 1), **kw),

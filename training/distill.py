@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import math
 import os
@@ -519,6 +520,7 @@ def init_student(student: PixelPolicy, args: DistillArgs) -> dict:
     ck = torch.load(path, weights_only=False, map_location="cpu")
     if not isinstance(ck, dict) or "student" not in ck:
         raise ValueError(f"--init-from {path}: not a distillation checkpoint (no student in it)")
+
     def arch(a: dict) -> dict:
         return {k: tuple(a[k]) if isinstance(a[k], (list, tuple)) else a[k] for k in ARCH_FIELDS}
 
@@ -550,11 +552,14 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
 
 
 def _teacher_info(groups: list[Group]) -> list[dict]:
+    """Per teacher: path, gap set, reward setting, algorithm, env steps and the file's SHA-256
+    (a path such as models/point_hard.onnx names a different model once a better one ships)."""
     out = []
     for g in groups:
         tr = g.teacher.meta.get("training", {})
         out.append({"path": g.teacher.path, "gaps": g.label, "awareness_reward": tr.get("awareness_reward"),
-                    "algorithm": tr.get("algorithm"), "env_steps": tr.get("env_steps")})
+                    "algorithm": tr.get("algorithm"), "env_steps": tr.get("env_steps"),
+                    "sha256": hashlib.sha256(Path(g.teacher.path).read_bytes()).hexdigest()})
     return out
 
 
