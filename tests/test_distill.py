@@ -307,8 +307,10 @@ def test_unified_student_splits_envs_between_teachers(teacher, tmp_path):
 
 
 def test_init_from_starts_from_the_earlier_student_and_keeps_its_lineage(teacher, tmp_path):
+    from gaprt.policy import OnnxPolicy
     from training.averaging import average_to_file
     from training.export import export_run
+    from training.model_card import write_card
 
     kw = dict(teacher=teacher, num_envs=2, chunk_len=4, bc_steps=8, bc_epochs=1, steps_per_iter=8, capacity=32,
               epochs=1, batch=2, max_episode_steps=6, dagger_iterations=1, **SMALL)
@@ -331,14 +333,10 @@ def test_init_from_starts_from_the_earlier_student_and_keeps_its_lineage(teacher
     ck = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
     assert ck["init_from"]["path"] == str(src) and ck["args"]["tilt_weights"] == (0, 0, 0, 1, 1, 1)
     assert torch.load(tmp_path / "b" / "snapshots" / "iter_01.pt", weights_only=False)["init_from"] == ck["init_from"]
-    from gaprt.policy import OnnxPolicy
-
     tr = OnnxPolicy(str(export_run(tmp_path / "b", tmp_path / "b.onnx")), threads=1).meta["training"]
     assert tr["init_from"]["path"] == str(src) and tr["init_from"]["env_steps"] > 0
-    from training.model_card import write_card
-
     card = write_card(str(tmp_path / "b.onnx"), {}, []).read_text()
-    assert f"| started from 1 | {src}: 2 iterations" in card and f"taught by {teacher} on hard" in card
+    assert f"| started from 1 | {src}: 2 iterations" in card and f"taught by {teacher} (sha256 {lineage['teachers'][0]['sha256'][:12]}) on hard" in card
     # a resume keeps the lineage and ignores --init-from (the checkpoint holds the student)
     logs.clear()
     distill(DistillArgs(out=str(tmp_path / "b"), init_from="no/such/file", **{**kw, "dagger_iterations": 2}),

@@ -24,6 +24,12 @@ def _meta(model: str) -> dict:
     raise ValueError(f"{model}: no gaprt metadata")
 
 
+def _teacher_name(t: dict) -> str:
+    """``PATH (sha256 PREFIX) on GAPS`` for a distillation's teacher entry (the hash when recorded)."""
+    sha = f" (sha256 {t['sha256'][:12]})" if t.get("sha256") else ""
+    return f"{t.get('path', '?')}{sha} on {t.get('gaps', '?')}"
+
+
 def write_card(model: str, evals: dict[str, str], commands: list[str], notes: str = "") -> Path:
     meta = _meta(model)
     tr = meta.get("training", {})
@@ -64,7 +70,7 @@ def write_card(model: str, evals: dict[str, str], commands: list[str], notes: st
         starts.append(src)
         src = src.get("init_from")
     for i, src in enumerate(reversed(starts), 1):
-        teachers = ", ".join(f"{t.get('path', '?')} on {t.get('gaps', '?')}" for t in src.get("teachers", []))
+        teachers = ", ".join(_teacher_name(t) for t in src.get("teachers", []))
         row = (f"{src.get('path', '?')}: {src.get('iterations', '?')} iterations, {src.get('env_steps', 0):,} env "
                f"steps, {src.get('wall_s', 0):.0f} s, taught by {teachers or '?'}")
         if src.get("averaged_from"):
