@@ -124,6 +124,9 @@ class EnvConfig:
     start_bins: int = 1
     gap_scales: tuple[float, ...] = (1.0,)  # polygon scale factors an episode can be given
     # (curriculum: ``GapVecEnv.set_scale_probs``); index 0 must be 1.0, the real gaps
+    ghost_wall: bool = False  # the wall stops nothing: the body flies on through it, no episode
+    # ends in a collision, and ``GapVecEnv.min_clearance`` says by how much each one missed (search
+    # methods that need a distance to a pass; a pass is min_clearance > 0 with a success outcome)
 
 
 class GapVecEnv:
@@ -206,6 +209,9 @@ class GapVecEnv:
         self.ep_task = z()
         self.region = z(dt=np.int64)
         self.collided = z(dt=bool)
+        # smallest clearance of the collider's cross-section in the slab to the gap's edges this
+        # episode, m (kernels.NO_SECTION until the body reaches the wall; <= 0: it touched)
+        self.min_clearance = np.full(n, kernels.NO_SECTION)
         self.n_visible = z(dt=np.int64)  # gap points inside the camera's FOV after the last step
         self.from_bank = z(dt=bool)
         self.ep_terms = z(len(TERMS))
@@ -273,6 +279,7 @@ class GapVecEnv:
         self.ep_terms[idx] = 0.0
         self.ep_task[idx] = 0.0
         self.collided[idx] = False
+        self.min_clearance[idx] = kernels.NO_SECTION
         # derived quantities at the start
         d = self.p[idx] - self.center[idx]
         self.xg[idx] = np.einsum("ni,ni->n", self.R_wg[idx, :, 0], d)
@@ -352,7 +359,8 @@ class GapVecEnv:
         collided = np.zeros(self.num_envs, dtype=bool)
         kernels.step_kernel(self.p, self.v, self.q, self.w, self.f, cmd, self._active, self._prm, self.n_sub,
                             self._kgi, self._polys, self._nverts, self._thickness, self.center, self.R_wg,
-                            self._scratch_c, self._scratch_p, collided, self.region, self.accel_body, self.R_wb)
+                            self._scratch_c, self._scratch_p, collided, self.region, self.accel_body, self.R_wb,
+                            self.min_clearance, self.cfg.ghost_wall)
         self.steps += 1
         # geometry for rewards and terminations
         d = self.p - self.center

@@ -20,6 +20,7 @@ CORNERS_BODY = collider_corners_body(COLLIDER_SIZE_M)
 EDGES = np.array(CUBOID_EDGES, dtype=np.int64)
 HALF_DIAGONAL_M = 0.5 * float(np.linalg.norm(COLLIDER_SIZE_M))  # broad-phase radius
 MAX_SECTION_POINTS = 8 + 2 * len(CUBOID_EDGES)
+NO_SECTION = 1e30  # clearance where no part of the collider is inside the wall's slab, m
 
 _jit = dict(cache=True, fastmath=False)
 
@@ -65,7 +66,10 @@ def _deriv(v0, v1, v2, q0, q1, q2, q3, w0, w1, w2, T, tx, ty, tz, Jx, Jy, Jz, m,
 
 @nb.njit(**_jit)
 def _collide_one(p, q, center, Rg, poly, nv, thickness, corners, pts):
-    """Exact collision test and region for one env. Returns (collided, region)."""
+    """Exact collision test, region and clearance for one env. Returns (collided, region,
+    clearance): clearance is the smallest signed distance (m, positive inside) of the collider's
+    cross-section inside the slab to the gap's edge lines, NO_SECTION where nothing is in the
+    slab; collided is clearance <= 0 (exact for convex gaps)."""
     q0, q1, q2, q3 = q[0], q[1], q[2], q[3]
     r00 = 1 - 2 * (q2 * q2 + q3 * q3); r01 = 2 * (q1 * q2 - q0 * q3); r02 = 2 * (q1 * q3 + q0 * q2)
     r10 = 2 * (q1 * q2 + q0 * q3); r11 = 1 - 2 * (q1 * q1 + q3 * q3); r12 = 2 * (q2 * q3 - q0 * q1)
@@ -75,9 +79,9 @@ def _collide_one(p, q, center, Rg, poly, nv, thickness, corners, pts):
     xg = Rg[0, 0] * dx + Rg[1, 0] * dy + Rg[2, 0] * dz
     # broad phase: the whole collider is on one side of the slab
     if xg < -h - HALF_DIAGONAL_M:
-        return False, 0
+        return False, 0, NO_SECTION
     if xg > h + HALF_DIAGONAL_M:
-        return False, 2
+        return False, 2, NO_SECTION
     xmin, xmax = 1e30, -1e30
     for c in range(8):
         bx, by, bz = CORNERS_BODY[c, 0], CORNERS_BODY[c, 1], CORNERS_BODY[c, 2]
@@ -89,9 +93,9 @@ def _collide_one(p, q, center, Rg, poly, nv, thickness, corners, pts):
         xmin = min(xmin, corners[c, 0])
         xmax = max(xmax, corners[c, 0])
     if xmax < -h:
-        return False, 0
+        return False, 0, NO_SECTION
     if xmin > h:
-        return False, 2
+        return False, 2, NO_SECTION
     n = 0
     for c in range(8):
         if abs(corners[c, 0]) <= h:
@@ -107,23 +111,27 @@ def _collide_one(p, q, center, Rg, poly, nv, thickness, corners, pts):
                 pts[n, 0] = corners[a, 1] + t * (corners[b, 1] - corners[a, 1])
                 pts[n, 1] = corners[a, 2] + t * (corners[b, 2] - corners[a, 2])
                 n += 1
-    for i in range(n):
-        for j in range(nv):
-            ay, az = poly[j, 0], poly[j, 1]
-            k = j + 1 if j + 1 < nv else 0
-            ey, ez = poly[k, 0] - ay, poly[k, 1] - az
-            if ey * (pts[i, 1] - az) - ez * (pts[i, 0] - ay) <= 0.0:
-                return True, 1
-    return False, 1
+    clearance = NO_SECTION
+    for j in range(nv):
+        ay, az = poly[j, 0], poly[j, 1]
+        k = j + 1 if j + 1 < nv else 0
+        ey, ez = poly[k, 0] - ay, poly[k, 1] - az
+        inv_len = 1.0 / math.sqrt(ey * ey + ez * ez)
+        for i in range(n):
+            sd = (ey * (pts[i, 1] - az) - ez * (pts[i, 0] - ay)) * inv_len
+            clearance = min(clearance, sd)
+    return clearance <= 0.0, 1, clearance
 
 
 @nb.njit(parallel=True, **_jit)
 def step_kernel(p, v, q, w, f, cmd, active, prm, n_sub, gap_index, polys, nverts, thickness,
-                center, R_wg, scratch_c, scratch_p, collided, region, accel_body, R_wb):
+                center, R_wg, scratch_c, scratch_p, collided, region, accel_body, R_wb, min_clearance, ghost):
     """Advance every active env by ``n_sub`` physics steps under the command
-    ``cmd = [twr, p, q, r]``. Stops an env at the physics step where it collides.
+    ``cmd = [twr, p, q, r]``. Stops an env at the physics step where it collides, unless
+    ``ghost``: then the body flies on through the wall and no collision is reported.
 
-    In place: p, v (world NED), q (w-x-y-z), w (body FRD), f (motor N).
+    In place: p, v (world NED), q (w-x-y-z), w (body FRD), f (motor N), min_clearance [N]
+    (running minimum of the clearance over the physics steps, m; see ``_collide_one``).
     Out: collided [N] bool, region [N] (0 F^0, 1 F^g, 2 F^1), accel_body [N, 3] specific
     force at the end (body FRD, m/s^2), R_wb [N, 3, 3] attitude at the end.
     """
@@ -199,10 +207,11 @@ def step_kernel(p, v, q, w, f, cmd, active, prm, n_sub, gap_index, polys, nverts
             w[i, 0] = w0 + s6 * (k1[7] + 2 * k2[7] + 2 * k3[7] + k4[7])
             w[i, 1] = w1 + s6 * (k1[8] + 2 * k2[8] + 2 * k3[8] + k4[8])
             w[i, 2] = w2 + s6 * (k1[9] + 2 * k2[9] + 2 * k3[9] + k4[9])
-            c, r = _collide_one(p[i], q[i], center[i], R_wg[i], polys[gi], nverts[gi], thickness[gi],
-                                scratch_c[i], scratch_p[i])
+            c, r, cl = _collide_one(p[i], q[i], center[i], R_wg[i], polys[gi], nverts[gi], thickness[gi],
+                                    scratch_c[i], scratch_p[i])
             region[i] = r
-            if c:
+            min_clearance[i] = min(min_clearance[i], cl)
+            if c and not ghost:
                 collided[i] = True
                 break
         # outputs at the end of the control period
@@ -221,14 +230,16 @@ def step_kernel(p, v, q, w, f, cmd, active, prm, n_sub, gap_index, polys, nverts
 
 @nb.njit(parallel=True, **_jit)
 def collide_kernel(p, q, gap_index, polys, nverts, thickness, center, R_wg, scratch_c, scratch_p,
-                   collided, region):
-    """Collision test and region for every env at its current pose (no dynamics)."""
+                   collided, region, clearance):
+    """Collision test, region and clearance (m, see ``_collide_one``) for every env at its current
+    pose (no dynamics)."""
     for i in nb.prange(p.shape[0]):
         gi = gap_index[i]
-        c, r = _collide_one(p[i], q[i], center[i], R_wg[i], polys[gi], nverts[gi], thickness[gi],
-                            scratch_c[i], scratch_p[i])
+        c, r, cl = _collide_one(p[i], q[i], center[i], R_wg[i], polys[gi], nverts[gi], thickness[gi],
+                                scratch_c[i], scratch_p[i])
         collided[i] = c
         region[i] = r
+        clearance[i] = cl
 
 
 @nb.njit(parallel=True, **_jit)

@@ -41,15 +41,19 @@ def check(gs, name, pos_g, roll_gap=0.0, body_rpy_g=(0.0, 0.0, 0.0), yaw=0.0, ce
     return bool(ref_c), int(ref_r)
 
 
-def kernel_collide(gs, p, q, gi, center, R_wg):
+def kernel_collide(gs, p, q, gi, center, R_wg, with_clearance=False):
     n = len(p)
     polys, nverts = gs.padded_polygons()
     thick = np.array([g.thickness_m for g in gs.gaps])
     collided = np.zeros(n, dtype=bool)
     region = np.zeros(n, dtype=np.int64)
+    clearance = np.zeros(n)
     kernels.collide_kernel(np.ascontiguousarray(p), np.ascontiguousarray(q), np.asarray(gi, np.int64), polys,
                            nverts, thick, np.ascontiguousarray(center), np.ascontiguousarray(R_wg),
-                           np.zeros((n, 8, 3)), np.zeros((n, kernels.MAX_SECTION_POINTS, 2)), collided, region)
+                           np.zeros((n, 8, 3)), np.zeros((n, kernels.MAX_SECTION_POINTS, 2)), collided, region,
+                           clearance)
+    if with_clearance:
+        return collided, region, clearance
     return collided, region
 
 
@@ -259,7 +263,7 @@ def test_kernel_matches_reference_random_poses(gs):
     q_rand = rng.normal(size=(n, 4))
     q_rand /= np.linalg.norm(q_rand, axis=1, keepdims=True)
     q = np.where(even[:, None], q_al, q_rand)
-    ker_c, ker_r = kernel_collide(gs, p, q, gi, center, R_wg)
+    ker_c, ker_r, ker_cl = kernel_collide(gs, p, q, gi, center, R_wg, with_clearance=True)
     ref_c = np.zeros(n, dtype=bool)
     ref_r = np.zeros(n, dtype=np.int64)
     for i in range(n):
@@ -269,9 +273,34 @@ def test_kernel_matches_reference_random_poses(gs):
         ref_r[i] = reference.region(cg, g.thickness_m)
     assert np.array_equal(ker_c, ref_c)
     assert np.array_equal(ker_r, ref_r)
+    # the clearance says the same: a collision is a clearance <= 0, nothing in the slab none at all
+    assert np.array_equal(ker_c, ker_cl <= 0.0)
+    assert np.all((ker_cl == kernels.NO_SECTION) == (ker_r != 1))
     # the sample covers every case
     assert ref_c.sum() > 50 and (~ref_c & (ref_r == 1)).sum() > 20
     assert set(np.unique(ref_r)) == {0, 1, 2}
+
+
+def test_clearance_is_the_distance_to_the_nearest_edge():
+    """Hard rectangle (44 x 16 cm) at zero roll, a level body (30 x 10 cm cross-section) in the
+    slab: centred it clears the long edges by 3 cm, 2 cm up by 1 cm, 4 cm up it is 1 cm inside the
+    edge (-1 cm, a collision); a corner of a 10-degree-rolled body reaches 0.15 sin 10 + 0.05 cos 10
+    above the centre, so centred it clears 8 cm - 7.53 cm."""
+    gi = _idx(HARD, "rectangle")
+    R = np.eye(3)[None]
+    level = np.array([[1.0, 0.0, 0.0, 0.0]])
+
+    def clearance(pos_g, q=level):
+        _, _, cl = kernel_collide(HARD, CENTER + np.asarray([pos_g]), q, [gi], CENTER[None], R, with_clearance=True)
+        return float(cl[0])
+
+    assert clearance([0.0, 0.0, 0.0]) == pytest.approx(0.03, abs=1e-12)
+    assert clearance([0.04, 0.0, -0.02]) == pytest.approx(0.01, abs=1e-12)  # NED: z up is negative
+    assert clearance([0.0, 0.0, 0.04]) == pytest.approx(-0.01, abs=1e-12)
+    q = quat_from_euler(np.radians(10.0), 0.0, 0.0)[None]
+    want = 0.08 - (0.15 * np.sin(np.radians(10.0)) + 0.05 * np.cos(np.radians(10.0)))
+    assert clearance([0.0, 0.0, 0.0], q) == pytest.approx(want, abs=1e-12)
+    assert clearance([-0.5, 0.0, 0.0]) == kernels.NO_SECTION
 
 
 def test_per_gap_thickness():

@@ -58,6 +58,43 @@ def test_trajectories_observations_and_collisions_match_the_kernel():
     assert np.all((first_t[other] < 0) | (first_t[other] > end_step[other]))
 
 
+def test_ghost_wall_flies_on_and_keeps_the_minimum_clearance_the_copy_computes():
+    """With ``ghost_wall`` the kernel flies on through the wall as the copy does (no episode ends in
+    a collision), and its per-episode minimum clearance over the physics steps is the copy's."""
+    from gaprt.policy import OnnxPolicy
+    from sim_bridge.env import COLLISION, SUCCESS
+
+    policy = OnnxPolicy("models/point_hard.onnx", threads=1)
+    env = GapVecEnv(64, "hard", config=EnvConfig(informed_reset_prob=0.0, ghost_wall=True), autoreset=False)
+    obs, _ = env.reset(seed=3)
+    world = DiffWorld(env)
+    s = world.initial
+    rng = np.random.default_rng(0)
+    ended = np.zeros(env.num_envs, dtype=bool)
+    low = np.full(env.num_envs, np.inf)
+    outcome = np.zeros(env.num_envs, dtype=np.int64)
+    for t in range(60):
+        a = _flown_actions(policy, obs, rng)
+        cmd = world.command(torch.from_numpy(a))
+        for _ in range(world.n_sub):
+            s = world.substep(s, cmd[:, 0], cmd[:, 1:])
+            low = np.where(ended, low, np.minimum(low, world.clearance(s)[0].numpy()))
+        obs, _, term, trunc, info = env.step(a)
+        alive = ~ended
+        for name in ("p", "v", "q", "w"):
+            np.testing.assert_allclose(getattr(s, name).numpy()[alive], getattr(env, name)[alive], atol=1e-9, err_msg=name)
+        seen = alive & (low < 1e29)
+        np.testing.assert_allclose(env.min_clearance[seen], low[seen], atol=1e-9)
+        assert not env.collided.any()
+        outcome[(term | trunc) & alive] = info["outcome"][(term | trunc) & alive]
+        ended |= term | trunc
+        env.freeze(term | trunc)
+    assert not (outcome == COLLISION).any()
+    touched = env.min_clearance <= 0.0
+    assert touched.sum() >= 5 and (outcome[touched] == SUCCESS).sum() >= 1, "some fly on through the wall"
+    assert (~touched & (outcome == SUCCESS)).sum() >= 5
+
+
 def test_clearance_is_the_distance_to_the_nearest_edge_at_the_gap_centre():
     """A level body at the centre of the hard rectangle (44 x 16 cm, roll 0) clears its long
     edges by (16 - 10) / 2 = 3 cm and the short ones by (44 - 30) / 2 = 7 cm: 3 cm."""

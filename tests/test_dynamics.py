@@ -60,13 +60,14 @@ class KernelBatch:
         self.region = np.zeros(n, dtype=np.int64)
         self.accel_body = np.zeros((n, 3))
         self.R_wb = np.zeros((n, 3, 3))
+        self.min_clearance = np.full(n, kernels.NO_SECTION)
 
     def step(self, cmd, n_sub=N_SUB):
         cmd = np.ascontiguousarray(np.broadcast_to(np.asarray(cmd, dtype=np.float64), (self.n, 4)))
         kernels.step_kernel(self.p, self.v, self.q, self.w, self.f, cmd, self.active, self.prm, n_sub,
                             self.gap_index, POLYS, NVERTS, THICK, self.center, self.R_wg,
                             self.scratch_c, self.scratch_p, self.collided, self.region,
-                            self.accel_body, self.R_wb)
+                            self.accel_body, self.R_wb, self.min_clearance, False)
         return self.collided.copy()
 
 

@@ -68,6 +68,32 @@ def test_fitness_is_the_same_for_the_same_weights_on_the_same_tasks():
     np.testing.assert_allclose(fit[0], fit[1], atol=1e-6)
 
 
+def test_margin_fitness_keeps_the_passes_and_grades_every_episode():
+    """Through a ghost wall the passes are exactly the real wall's (the flights are the same up to
+    the first contact); the margin term ranks every pass above every failure and grades both."""
+    from gaprt.policy import OnnxPolicy
+    from training.perturb_search import fly
+
+    actor = load_point_actor("models/point_hard.onnx")[0].eval()
+    head = PerturbedHead(actor, 1)
+    M = 48
+    real = GapVecEnv(M, "hard", config=EnvConfig(max_episode_steps=120, informed_reset_prob=0.0), autoreset=False)
+    tasks = real.tasks.sample(np.random.default_rng(4), M)
+    obs, _ = real.reset(options={"tasks": tasks})
+    policy = OnnxPolicy("models/point_hard.onnx", threads=1)
+    _, ok_real, _, _ = fly(real, obs, lambda o, t: policy(o)[0], 120)
+    ghost = GapVecEnv(2 * M, "hard", config=EnvConfig(max_episode_steps=120, informed_reset_prob=0.0,
+                                                      ghost_wall=True), autoreset=False)
+    fit, ok = fly_groups(head, ghost, tasks, head.flat()[None].repeat(2, 1), 120, 0.25, w_margin=0.5)
+    np.testing.assert_array_equal(ok[0], ok_real)
+    assert 5 <= ok_real.sum() <= M - 5, "the batch should hold passes and failures"
+    assert np.all((fit[0] > 1.0) == ok[0])
+    assert np.all(fit[0][~ok[0]] >= -0.5) and np.all(fit[0][ok[0]] > 1.0)
+    assert len(np.unique(np.round(fit[0][~ok[0]], 6))) > 3, "failures are graded, not all equal"
+    with pytest.raises(ValueError, match="ghost_wall"):
+        fly_groups(head, real, tasks, head.flat()[None], 120, 0.25, w_margin=0.5)
+
+
 def test_a_short_run_moves_only_the_searched_weights_and_checkpoints(tmp_path):
     args = ESArgs(source="models/point_hard.onnx", out=str(tmp_path / "es"), pairs=2, tasks=4, iterations=2,
                   eval_every=2, eval_episodes=10, horizon=80, lr=1e-3)
@@ -84,7 +110,12 @@ def test_a_short_run_moves_only_the_searched_weights_and_checkpoints(tmp_path):
     onnx_actor, training = point_actor_from_onnx(tmp_path / "es" / "es_00002.onnx")
     assert training["fine_tune"]["updates"] == 2 and training["fine_tune"]["source"] == args.source
     assert all(torch.allclose(onnx_actor.state_dict()[k], after[k], atol=1e-6) for k in ("head.4.weight", "head.4.bias"))
-    # resuming to 3 updates continues from update 2 (the same as one run to 3)
+    # resuming to 3 updates continues from update 2 (the same as one run to 3), also from a
+    # checkpoint written before the margin settings existed
+    ck = torch.load(tmp_path / "es" / "es_00002.pt", weights_only=False)
+    for k in ("w_margin", "margin_scale_m"):
+        del ck["args"][k]
+    torch.save(ck, tmp_path / "es" / "es_00002.pt")
     res3 = train(ESArgs(**{**args.__dict__, "iterations": 3}), log=lambda *_: None)
     assert [h["iteration"] for h in res3["history"]] == [0, 2, 3]
     one = ESArgs(**{**args.__dict__, "out": str(tmp_path / "one"), "iterations": 3, "eval_every": 3})

@@ -240,7 +240,7 @@ def cmd_es(args) -> int:
 
     a = ESArgs(source=args.source, out=args.out, gaps=args.gaps, pairs=args.pairs, tasks=args.tasks,
                sigma=args.sigma, lr=args.lr, layers=args.layers, w_return=args.w_return,
-               steep_fraction=args.steep_fraction, steep_deg=args.steep_deg, iterations=args.updates,
+               w_margin=args.w_margin, margin_scale_m=args.margin_scale_cm / 100.0, steep_fraction=args.steep_fraction, steep_deg=args.steep_deg, iterations=args.updates,
                eval_every=args.eval_every, eval_episodes=args.eval_episodes, eval_seed=args.eval_seed,
                seed=args.seed, threads=args.threads)
     if not args.json:
@@ -652,6 +652,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=1e-4, help="Adam step per weight (default 1e-4)")
     p.add_argument("--layers", type=int, default=1, help="head layers searched, from the last (default 1)")
     p.add_argument("--w-return", type=float, default=0.25, help="weight of the normalised return in the fitness")
+    p.add_argument("--w-margin", type=float, default=0.0,
+                   help="> 0: the copies fly through a ghost wall (nothing stops them) and each episode adds "
+                        "W x clip(clearance / --margin-scale-cm, -1, 1), its smallest clearance to the gap's "
+                        "edges (negative: how far it missed), to a fitness of success x (1 + --w-return x "
+                        "normalised return): a signal from every episode, where success changes only by "
+                        "whole episodes (default 0: off)")
+    p.add_argument("--margin-scale-cm", type=float, default=1.0,
+                   help="clearance at which the margin term saturates, cm (default 1)")
     p.add_argument("--steep-fraction", type=float, default=0.0,
                    help="share of each update's tasks drawn from gaps needing >= --steep-deg of bank (default 0)")
     p.add_argument("--steep-deg", type=float, default=45.0, help="bank of the steep share, deg (default 45)")

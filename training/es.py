@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +23,7 @@ import torch
 
 from sim_bridge.env import EnvConfig, GapVecEnv
 from sim_bridge.gapset import load_gapset
+from sim_bridge.kernels import NO_SECTION
 
 from .evaluate import evaluate
 from .networks import PointPolicy
@@ -41,6 +42,8 @@ class ESArgs:
     lr: float = 1e-4  # Adam, on the weights
     layers: int = 1  # how many of the head's last Linear layers are searched
     w_return: float = 0.25
+    w_margin: float = 0.0  # > 0: fly through a ghost wall and add w_margin * clip(clearance / margin_scale)
+    margin_scale_m: float = 0.01
     steep_fraction: float = 0.0  # share of the tasks drawn from gaps needing >= steep_deg of bank
     steep_deg: float = 45.0
     horizon: int = 120  # control steps
@@ -102,13 +105,27 @@ class PerturbedHead:
 
 
 def fly_groups(head: PerturbedHead, env: GapVecEnv, tasks, flat: torch.Tensor, horizon: int,
-               w_return: float) -> tuple[np.ndarray, np.ndarray]:
+               w_return: float, w_margin: float = 0.0, margin_scale_m: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
     """Fly every weight vector of ``flat`` [G, n] on the same M tasks (``env`` has G * M envs);
-    return (fitness, passed), each [G, M] per episode."""
+    return (fitness, passed), each [G, M] per episode.
+
+    Fitness: passed + ``w_return`` x normalised return; with ``w_margin`` > 0 (``env`` must have a
+    ghost wall) passed x (1 + ``w_return`` x normalised return) + ``w_margin`` x clip(c / scale, -1, 1),
+    c the episode's smallest clearance to the gap's edges (m; negative: by how much it missed;
+    an episode that never reached the wall counts -1): a measure of how near a failure came to a
+    pass and how far a pass stayed from a failure, where passed alone changes only by whole episodes."""
     G = flat.shape[0]
     obs, _ = env.reset(options={"tasks": tasks.take(np.tile(np.arange(len(tasks)), G))})
     _, ok, _, nret = fly(env, obs, lambda o, t: head.actions(o["gap_points"], o["proprio"], flat), horizon)
-    fit = ok + w_return * nret
+    if w_margin > 0.0:
+        if not env.cfg.ghost_wall:
+            raise ValueError("a margin fitness needs an env with ghost_wall=True")
+        c = env.min_clearance
+        ok = ok & (c > 0.0)
+        margin = np.where(c >= NO_SECTION, -1.0, np.clip(c / margin_scale_m, -1.0, 1.0))
+        fit = ok * (1.0 + w_return * nret) + w_margin * margin
+    else:
+        fit = ok + w_return * nret
     return fit.reshape(G, -1), ok.reshape(G, -1)
 
 
@@ -157,6 +174,8 @@ def train(args: ESArgs, log=print) -> dict:
         raise ValueError("es needs --pairs >= 2, --tasks >= 1, --updates >= 1 and --eval-every >= 1")
     if not (args.sigma > 0 and args.lr > 0 and 0.0 <= args.steep_fraction <= 1.0):
         raise ValueError("es needs --sigma > 0, --lr > 0 and --steep-fraction in [0, 1]")
+    if args.w_margin < 0 or args.margin_scale_m <= 0:
+        raise ValueError("es needs --w-margin >= 0 and --margin-scale-cm > 0")
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
     actor, source_training = load_point_actor(args.source)
@@ -171,7 +190,10 @@ def train(args: ESArgs, log=print) -> dict:
     if snaps:
         ck = torch.load(snaps[-1], weights_only=False)
         mine = {k: v for k, v in asdict(args).items() if k not in ("iterations", "eval_every", "threads")}
-        theirs = {k: v for k, v in ck["args"].items() if k not in ("iterations", "eval_every", "threads")}
+        # a run from before a setting existed ran with its default
+        theirs = {**{f.name: f.default for f in fields(ESArgs) if f.default is not MISSING},
+                  **{k: v for k, v in ck["args"].items()}}
+        theirs = {k: v for k, v in theirs.items() if k not in ("iterations", "eval_every", "threads")}
         if mine != theirs:
             diff = sorted(k for k in mine if mine.get(k) != theirs.get(k))
             raise ValueError(f"{out} holds a run with other settings ({', '.join(diff)}); use another --out")
@@ -186,8 +208,9 @@ def train(args: ESArgs, log=print) -> dict:
                                                         if k not in ("source", "out", "threads")},
                               **({"source_fine_tune": prior} if prior else {})}}
     gapset = load_gapset(args.gaps)
-    env = GapVecEnv(2 * args.pairs * args.tasks, gapset, config=EnvConfig(max_episode_steps=args.horizon,
-                                                                          informed_reset_prob=0.0), autoreset=False)
+    env = GapVecEnv(2 * args.pairs * args.tasks, gapset,
+                    config=EnvConfig(max_episode_steps=args.horizon, informed_reset_prob=0.0,
+                                     ghost_wall=args.w_margin > 0), autoreset=False)
     t0 = time.perf_counter() - wall0
 
     def snapshot(it):
@@ -214,7 +237,8 @@ def train(args: ESArgs, log=print) -> dict:
         tasks = sample_tasks(env, rng, args.tasks, args.steep_fraction, args.steep_deg)
         eps = torch.from_numpy(rng.standard_normal((args.pairs, head.n)))
         flat = torch.cat([theta + args.sigma * eps, theta - args.sigma * eps])
-        fit, passed = fly_groups(head, env, tasks, flat, args.horizon, args.w_return)
+        fit, passed = fly_groups(head, env, tasks, flat, args.horizon, args.w_return, args.w_margin,
+                                 args.margin_scale_m)
         d = fit[: args.pairs].mean(1) - fit[args.pairs:].mean(1)  # [pairs]
         g = torch.from_numpy(d / (d.std() + 1e-12)) @ eps / (args.pairs * args.sigma)
         # Adam ascent
