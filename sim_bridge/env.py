@@ -479,6 +479,29 @@ class GapVecEnv:
         across2 = np.maximum(lat2 - along * along, 0.0)
         return np.sqrt(xg * xg + k * along * along + kc * across2)
 
+    # the per-episode state (first axis: env) that ``copy_state_from`` copies
+    _EPISODE_STATE = ("p", "v", "q", "w", "f", "accel_body", "R_wb", "last_action", "gap_index", "scale_level",
+                      "_kgi", "roll", "yaw", "center", "R_wg", "gap_pts_w", "subspace", "tilt_bin", "steps", "xg",
+                      "dist", "start_dist", "shape_dist", "ep_task", "region", "collided", "min_clearance",
+                      "n_visible", "from_bank", "ep_terms", "latency", "_active")
+
+    def copy_state_from(self, src: "GapVecEnv", idx: np.ndarray) -> dict:
+        """Make env i a copy of ``src``'s env ``idx[i]`` (the body, its task and the episode so far)
+        and return the copies' observations: stepping a copy with the same actions flies what the
+        source would (lookahead search flies them ahead). Both envs must share the gap set and
+        scales and have no observation latency or noise (the copies would not see the same)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        if idx.shape != (self.num_envs,):
+            raise ValueError(f"copy_state_from needs {self.num_envs} source indices, got shape {idx.shape}")
+        if (self._polys.shape != src._polys.shape or not np.array_equal(self._polys, src._polys)
+                or not np.array_equal(self._thickness, src._thickness)):
+            raise ValueError("copy_state_from needs the same gap set and gap scales in both envs")
+        if self._hist_len > 1 or src._hist_len > 1 or self.cfg.noise.any or src.cfg.noise.any:
+            raise ValueError("copy_state_from needs envs without observation noise or latency")
+        for name in self._EPISODE_STATE:
+            setattr(self, name, np.ascontiguousarray(getattr(src, name)[idx]))
+        return self._observe()
+
     def freeze(self, mask: np.ndarray) -> None:
         """Stop simulating the envs in ``mask`` (their state stays as it is) until they reset.
         Used by evaluation without autoreset, so finished episodes cost nothing."""

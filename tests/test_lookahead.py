@@ -1,0 +1,59 @@
+"""Env copies fly what their source flies; the lookahead never loses a pass of its base policy."""
+import numpy as np
+import pytest
+
+from sim_bridge.env import SUCCESS, EnvConfig, GapVecEnv, NoiseConfig
+from training.evaluate import run_episodes
+from training.lookahead import LookaheadConfig, LookaheadPolicy
+from training.ppo import TorchEvalPolicy, load_point_actor
+
+
+@pytest.fixture(scope="module")
+def base():
+    return TorchEvalPolicy(load_point_actor("models/point_hard.onnx")[0].eval())
+
+
+def test_a_copy_flies_what_its_source_flies(base):
+    src = GapVecEnv(24, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    obs, _ = src.reset(seed=5)
+    for _ in range(15):
+        obs, *_ = src.step(base(obs, src))
+    cp = GapVecEnv(48, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    cobs = cp.copy_state_from(src, np.repeat(np.arange(24), 2))
+    for k in obs:
+        np.testing.assert_array_equal(cobs[k][::2], obs[k])
+        np.testing.assert_array_equal(cobs[k][1::2], obs[k])
+    ended = 0
+    for _ in range(40):
+        a = base(obs, src)
+        obs, r, te, tr, info = src.step(a)
+        cobs, cr, cte, ctr, cinfo = cp.step(np.repeat(a, 2, axis=0))
+        for name in ("p", "v", "q", "w", "f", "min_clearance"):
+            np.testing.assert_array_equal(getattr(cp, name)[::2], getattr(src, name))
+        np.testing.assert_array_equal(cinfo["outcome"][1::2], info["outcome"])
+        np.testing.assert_array_equal(cr[::2], r)
+        ended += int((te | tr).sum())
+        src.freeze(te | tr)
+        cp.freeze(np.repeat(te | tr, 2))
+    assert ended >= 12, "the flights should reach the wall and end"
+
+
+def test_copy_refuses_other_gaps_or_noisy_envs():
+    src = GapVecEnv(4, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    src.reset(seed=0)
+    with pytest.raises(ValueError, match="same gap set"):
+        GapVecEnv(4, "simple", autoreset=False).copy_state_from(src, np.arange(4))
+    noisy = GapVecEnv(4, "hard", config=EnvConfig(noise=NoiseConfig(latency_steps=(1, 2))), autoreset=False)
+    with pytest.raises(ValueError, match="latency"):
+        noisy.copy_state_from(src, np.arange(4))
+    with pytest.raises(ValueError, match="indices"):
+        GapVecEnv(3, "hard", autoreset=False).copy_state_from(src, np.arange(4))
+
+
+def test_lookahead_keeps_every_pass_of_its_base_and_adds_some(base):
+    r0 = run_episodes(base, "hard", 60, seed=1)
+    la = LookaheadPolicy(base, "hard", LookaheadConfig(candidates=8, sigma=0.1))
+    r1 = run_episodes(la, "hard", 60, seed=1, batch=60)
+    a, b = r0.outcome == SUCCESS, r1.outcome == SUCCESS
+    assert not (a & ~b).any(), "a pass of the base policy was lost"
+    assert (b & ~a).sum() >= 2 and la.changed > 0 and la.searched > la.changed

@@ -1,0 +1,113 @@
+"""One-step lookahead on a point policy: a policy-improvement operator through the simulator.
+
+At every control step, for each episode whose body is near the wall, ``candidates`` actions (the
+base policy's own and ``candidates - 1`` perturbed ones) are flown ahead in copies of the env
+(``GapVecEnv.copy_state_from``), each followed by the base policy to the end of the episode through
+a ghost wall; the action whose flight scores best, pass + ``w_margin`` x clip(clearance / scale, -1, 1)
+(the smallest clearance to the gap's edges, negative where it would have touched), is the one taken.
+This is rollout-based policy improvement (Bertsekas): in a deterministic simulator the base action
+is a candidate and wins ties, so the lookahead passes every episode the base policy passes whose
+flight it does not change, and it changes a flight only for one that scores better.
+
+It uses the simulator as a model, so it is a teacher for distillation and an upper reference for
+what a point policy could fly, not something that ships.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_bridge.env import SUCCESS, EnvConfig, GapVecEnv
+from sim_bridge.kernels import NO_SECTION
+
+
+@dataclass
+class LookaheadConfig:
+    candidates: int = 32  # actions flown ahead per episode and step, the base policy's included
+    sigma: float = 0.1  # std of the perturbations, normalised action units (the action is in [-1, 1])
+    hold_steps: int = 1  # a candidate's offset is applied for this many steps, then the base policy flies
+    near_m: float = 1.5  # search only while the centre is at most this far in front of the wall's centre plane
+    horizon: int = 60  # control steps a copy flies ahead at most
+    w_margin: float = 0.5
+    margin_scale_m: float = 0.02
+    max_copies: int = 16384  # copies flown at once (memory)
+    seed: int = 0
+
+
+def flight_scores(env: GapVecEnv, obs: dict, base, offsets: np.ndarray, hold: int, horizon: int,
+                  w_margin: float, scale: float) -> np.ndarray:
+    """Fly every copy in ``env`` (a ghost-wall env) with the base policy's action plus ``offsets``
+    [N, 4] (clipped to [-1, 1]) for ``hold`` steps, then the base policy alone, until it ends or
+    ``horizon`` steps; return each copy's score: pass (a success with clearance > 0) + w_margin x
+    clip(clearance / scale, -1, 1), -w_margin for a copy that never reached the wall."""
+    n = env.num_envs
+    ok = np.zeros(n, dtype=bool)
+    done = ~env._active.copy()
+    for t in range(horizon):
+        act = base(obs, env)
+        if t < hold:
+            act = np.clip(act + offsets, -1.0, 1.0)
+        obs, _, term, trunc, info = env.step(act)
+        new = (term | trunc) & ~done
+        if new.any():
+            ok[new] = info["outcome"][new] == SUCCESS
+            done |= new
+            env.freeze(new)
+        if done.all():
+            break
+    c = env.min_clearance
+    ok &= c > 0.0
+    margin = np.where(c >= NO_SECTION, -1.0, np.clip(c / scale, -1.0, 1.0))
+    return ok + w_margin * margin
+
+
+class LookaheadPolicy:
+    """A base point policy (``base(obs, env) -> actions [N, 4]``, deterministic and stateless) with
+    one-step lookahead near the wall; for :func:`training.evaluate.evaluate` and as a teacher.
+
+    ``searched`` counts the (episode, step) pairs searched and ``changed`` those where a perturbed
+    candidate won."""
+
+    pixels = False
+
+    def __init__(self, base, gapset, config: LookaheadConfig | None = None, env_config: EnvConfig | None = None):
+        self.base = base
+        self.gapset = gapset
+        self.cfg = config or LookaheadConfig()
+        if self.cfg.candidates < 1 or self.cfg.hold_steps < 1 or self.cfg.sigma < 0:
+            raise ValueError("lookahead needs candidates >= 1, hold_steps >= 1 and sigma >= 0")
+        self.env_config = env_config or EnvConfig()
+        self.rng = np.random.default_rng(self.cfg.seed)
+        self.searched = 0
+        self.changed = 0
+
+    def reset(self, n: int, mask=None) -> None:
+        pass
+
+    def __call__(self, obs: dict, env: GapVecEnv) -> np.ndarray:
+        act = np.asarray(self.base(obs, env), dtype=np.float64)
+        near = np.flatnonzero(env._active & (env.xg >= -self.cfg.near_m))
+        K = self.cfg.candidates
+        if K == 1 or len(near) == 0:
+            return act
+        per = max(1, self.cfg.max_copies // K)
+        for s in range(0, len(near), per):
+            idx = near[s:s + per]
+            act[idx] = self._search(obs, env, idx, act[idx])
+        return act
+
+    def _search(self, obs, env, idx, base_act):
+        K, m = self.cfg.candidates, len(idx)
+        cfg = EnvConfig(**{**self.env_config.__dict__, "ghost_wall": True, "informed_reset_prob": 0.0,
+                           "max_episode_steps": env.cfg.max_episode_steps})
+        copies = GapVecEnv(m * K, env.gapset, config=cfg, params=env.params, autoreset=False)
+        cobs = copies.copy_state_from(env, np.repeat(idx, K))
+        off = self.rng.normal(0.0, self.cfg.sigma, (m, K, 4))
+        off[:, 0] = 0.0  # the base action itself, first: argmax keeps it on a tie
+        score = flight_scores(copies, cobs, self.base, off.reshape(m * K, 4), self.cfg.hold_steps,
+                              self.cfg.horizon, self.cfg.w_margin, self.cfg.margin_scale_m).reshape(m, K)
+        best = score.argmax(axis=1)
+        self.searched += m
+        self.changed += int((best > 0).sum())
+        return np.clip(base_act + off[np.arange(m), best], -1.0, 1.0)
