@@ -57,3 +57,32 @@ def test_lookahead_keeps_every_pass_of_its_base_and_adds_some(base):
     a, b = r0.outcome == SUCCESS, r1.outcome == SUCCESS
     assert not (a & ~b).any(), "a pass of the base policy was lost"
     assert (b & ~a).sum() >= 2 and la.changed > 0 and la.searched > la.changed
+
+
+def test_lookahead_teacher_labels_near_the_wall_and_keeps_the_teacher_elsewhere():
+    from gaprt.policy import OnnxPolicy
+    from training.distill import DistillArgs, make_groups
+    from training.lookahead import LookaheadTeacher
+
+    pol = OnnxPolicy("models/point_hard.onnx", threads=1)
+    env = GapVecEnv(32, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    obs, _ = env.reset(seed=2)
+    teacher = LookaheadTeacher(pol, env, LookaheadConfig(candidates=8, sigma=0.1))
+    near_seen = differ = 0
+    for _ in range(45):
+        own = pol(obs)[0]
+        label, _ = teacher(obs)
+        far = env._active & (env.xg < -teacher.search.cfg.near_m)
+        np.testing.assert_array_equal(label[far], own[far])
+        near = env._active & ~far
+        near_seen += int(near.sum())
+        differ += int((np.abs(label - own).max(axis=1) > 1e-6)[near].sum())
+        obs, _, te, tr, _ = env.step(own)
+        env.freeze(te | tr)
+    assert near_seen > 50 and differ > 0
+    # distill wraps each group's teacher; with noise it refuses
+    args = DistillArgs(teacher="models/point_hard.onnx", num_envs=2, teacher_lookahead=4)
+    assert isinstance(make_groups(args)[0].teacher, LookaheadTeacher)
+    with pytest.raises(ValueError, match="noise"):
+        make_groups(DistillArgs(teacher="models/point_hard.onnx", num_envs=2, teacher_lookahead=4,
+                                noise={"accel_m_s2": 0.2}))

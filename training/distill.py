@@ -122,6 +122,10 @@ class DistillArgs:
             return np.ones(len(xg), np.float32)
         d = np.maximum(-np.asarray(xg, dtype=np.float64), 0.0)
         return (1.0 + self.near_gap_weight * np.exp(-d / self.near_gap_scale_m)).astype(np.float32)
+    teacher_lookahead: int = 0
+    """> 1: near the wall (1.5 m) the labels come from a one-step lookahead search around the teacher
+    with this many candidate actions (training.lookahead: 71% -> 86-88% of `hard` for the point
+    teacher); 0: the teacher's own action everywhere. Not with noise"""
     max_episode_steps: int = 250
     noise: dict = field(default_factory=dict)
     """sensor noise (sim_bridge.env.NoiseConfig fields), e.g. {"depth_m": 0.02, "latency_steps": [0, 2]}"""
@@ -205,6 +209,11 @@ def make_groups(args: DistillArgs) -> list[Group]:
     for (_, gaps), teacher, n in zip(specs, teachers, sizes):
         env = GapVecEnv(n, gaps, config=cfg, pixels=True)
         env.set_tilt_weights(args.tilt_weights)
+        if args.teacher_lookahead > 1:
+            from .lookahead import LookaheadConfig, LookaheadTeacher
+
+            teacher = LookaheadTeacher(teacher, env, LookaheadConfig(candidates=args.teacher_lookahead,
+                                                                     seed=args.seed + start))
         groups.append(Group(gap_label(gaps), env, teacher, slice(start, start + n)))
         start += n
     if len(groups) == 2 and groups[0].label == groups[1].label:
@@ -769,6 +778,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="start the student from a distillation checkpoint (run directory, snapshot or "
                         "`gaprt-train average` output) instead of a fresh network, e.g. to re-distil the shipped "
                         "student from a better teacher (ignored on resume)")
+    p.add_argument("--teacher-lookahead", dest="teacher_lookahead", type=int, default=d.teacher_lookahead,
+                   metavar="K",
+                   help="label the states within 1.5 m of the wall with a one-step lookahead search around the "
+                        "teacher, K candidate actions each flown ahead in copies of the env (training/lookahead.py; "
+                        "the shipped point teacher: 71%% -> 86-88%% of hard). Costs collection time; not with "
+                        "--noise (default 0: the teacher's own action)")
     p.add_argument("--noise", nargs="*", metavar="KEY=VALUE",
                    help="sensor noise for robustness runs (NoiseConfig fields), e.g. depth_m=0.02 "
                         "velocity_m_s=0.05 latency_steps=0,2")
@@ -798,6 +813,10 @@ def run(ns: argparse.Namespace) -> int:
     if args.teacher_sees_noise and not args.noise:
         print("error: --teacher-sees-noise needs --noise (without noise the teacher sees what the student sees)",
               file=sys.stderr)
+        return 2
+    if args.teacher_lookahead > 1 and args.noise:
+        print("error: --teacher-lookahead needs clean sensors (the search flies copies of the env, which do not "
+              "see the student's noise)", file=sys.stderr)
         return 2
     for t in (args.teacher, args.teacher2):
         if t is not None:

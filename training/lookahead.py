@@ -32,6 +32,7 @@ class LookaheadConfig:
     w_margin: float = 0.5
     margin_scale_m: float = 0.02
     max_copies: int = 16384  # copies flown at once (memory)
+    label_tolerance: float = 0.1  # labels (act_and_label): candidates within this score of the best count as best
     seed: int = 0
 
 
@@ -86,16 +87,24 @@ class LookaheadPolicy:
         pass
 
     def __call__(self, obs: dict, env: GapVecEnv) -> np.ndarray:
+        return self.act_and_label(obs, env)[0]
+
+    def act_and_label(self, obs: dict, env: GapVecEnv) -> tuple[np.ndarray, np.ndarray]:
+        """(the best candidate's action, a label for imitation) [N, 4] each. The label is the base
+        action where it scores within ``label_tolerance`` of the best, else the base action plus the
+        mean offset of the candidates that do: a random best offset is a noisy target, and the mean
+        of several that all work is a central one."""
         act = np.asarray(self.base(obs, env), dtype=np.float64)
+        label = act.copy()
         near = np.flatnonzero(env._active & (env.xg >= -self.cfg.near_m))
         K = self.cfg.candidates
         if K == 1 or len(near) == 0:
-            return act
+            return act, label
         per = max(1, self.cfg.max_copies // K)
         for s in range(0, len(near), per):
             idx = near[s:s + per]
-            act[idx] = self._search(obs, env, idx, act[idx])
-        return act
+            act[idx], label[idx] = self._search(obs, env, idx, act[idx])
+        return act, label
 
     def _search(self, obs, env, idx, base_act):
         K, m = self.cfg.candidates, len(idx)
@@ -110,4 +119,27 @@ class LookaheadPolicy:
         best = score.argmax(axis=1)
         self.searched += m
         self.changed += int((best > 0).sum())
-        return np.clip(base_act + off[np.arange(m), best], -1.0, 1.0)
+        top = score >= score.max(axis=1, keepdims=True) - self.cfg.label_tolerance
+        mean_off = (off * top[..., None]).sum(1) / top.sum(1, keepdims=True)
+        mean_off[top[:, 0]] = 0.0  # the base is among the best: keep it
+        return (np.clip(base_act + off[np.arange(m), best], -1.0, 1.0),
+                np.clip(base_act + mean_off, -1.0, 1.0))
+
+
+class LookaheadTeacher:
+    """A point teacher (``gaprt.policy.OnnxPolicy``: obs -> (action, command)) whose labels come from
+    the lookahead around it on the env it labels (``training.distill --teacher-lookahead``): near the
+    wall the label is the lookahead's (``LookaheadPolicy.act_and_label``), elsewhere its own action.
+    ``path`` and ``meta`` are the teacher's, for the run's records."""
+
+    def __init__(self, policy, env: GapVecEnv, config: LookaheadConfig | None = None):
+        if env.cfg.noise.any:
+            raise ValueError("a lookahead teacher needs an env without sensor noise or latency "
+                             "(its copies of the env would not see what the student sees)")
+        self.policy, self.env = policy, env
+        self.path, self.meta = policy.path, policy.meta
+        self.search = LookaheadPolicy(lambda obs, _env: np.asarray(policy(obs)[0], dtype=np.float64),
+                                      env.gapset, config)
+
+    def __call__(self, obs: dict) -> tuple[np.ndarray, None]:
+        return self.search.act_and_label(obs, self.env)[1].astype(np.float32), None

@@ -1,0 +1,172 @@
+"""Expert iteration for the point policy: DAgger from the lookahead search (``training.lookahead``).
+
+PPO improves the policy under its exploration noise and its updates move the deterministic policy
+that ships off its best point (docs/teacher-experiments.md, sessions 10-12). The lookahead around
+the deterministic policy is a better one (71% -> 86-88% of `hard`), but it needs the simulator as a
+model. This module distils it back into a point policy of the same architecture: episodes are
+flown by the learner (a share by the lookahead itself), every state is labelled with the
+lookahead's action, and the learner is regressed onto the labels (weighted MSE on the squashed
+action, heavier near the wall), starting from the source's weights and normalisation (kept fixed).
+With ``rebase_every`` the lookahead's base policy becomes the latest learner, so the search starts
+from a better policy each time (expert iteration); otherwise it stays the source.
+"""
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sim_bridge.env import EnvConfig, GapVecEnv
+from sim_bridge.gapset import load_gapset
+
+from .evaluate import evaluate
+from .lookahead import LookaheadConfig, LookaheadPolicy
+from .ppo import TorchEvalPolicy, load_point_actor
+
+
+@dataclass
+class PointDaggerArgs:
+    source: str  # the point policy to start from (.onnx, run, checkpoint, es snapshot)
+    out: str
+    gaps: str = "hard"
+    iterations: int = 20
+    episodes: int = 256  # per iteration
+    expert_share: float = 0.25  # share of each iteration's episodes the lookahead flies itself
+    candidates: int = 32
+    sigma: float = 0.1
+    near_m: float = 1.5
+    rebase_every: int = 0  # 0: the lookahead's base stays the source
+    capacity: int = 262144  # samples kept (first in, first out)
+    epochs: int = 2
+    batch: int = 4096
+    lr: float = 1e-4
+    near_weight: float = 4.0  # loss weight of samples within near_m of the wall (1 elsewhere)
+    eval_episodes: int = 300
+    eval_seed: int = 1
+    seed: int = 0
+    threads: int = 1
+
+
+def _actions(actor, pts, pro):
+    return torch.tanh(actor(torch.from_numpy(pts), torch.from_numpy(pro)))
+
+
+def collect(learner_policy, expert: LookaheadPolicy, env: GapVecEnv, tasks, expert_share: float,
+            rng: np.random.Generator, horizon: int):
+    """Fly ``tasks``: a share by the expert, the rest by the learner; label every visited state with
+    the expert's action. Returns (gap_points, proprio, labels, near, passed-per-episode, expert_flown)."""
+    n = len(tasks)
+    obs, _ = env.reset(options={"tasks": tasks})
+    by_expert = rng.random(n) < expert_share
+    P, R, Y, NR = [], [], [], []
+    done = np.zeros(n, dtype=bool)
+    from sim_bridge.env import SUCCESS
+
+    ok = np.zeros(n, dtype=bool)
+    for _ in range(horizon):
+        alive = np.flatnonzero(env._active)
+        best, label = expert.act_and_label(obs, env)
+        P.append(obs["gap_points"][alive].copy())
+        R.append(obs["proprio"][alive].copy())
+        Y.append(label[alive].astype(np.float32))
+        NR.append(env.xg[alive] >= -expert.cfg.near_m)
+        act = np.where(by_expert[:, None], best, learner_policy(obs, env))
+        obs, _, term, trunc, info = env.step(act)
+        new = (term | trunc) & ~done
+        if new.any():
+            ok[new] = info["outcome"][new] == SUCCESS
+            done |= new
+            env.freeze(new)
+        if done.all():
+            break
+    return (np.concatenate(P), np.concatenate(R), np.concatenate(Y), np.concatenate(NR), ok, by_expert)
+
+
+def train(args: PointDaggerArgs, log=print) -> dict:
+    """Run the expert iteration; per iteration write ``it_NNN.onnx`` and a row of ``progress.csv``."""
+    from .export import export_point_policy
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    learner, source_training = load_point_actor(args.source)
+    learner.train()
+    base = copy.deepcopy(learner).eval()
+    gapset = load_gapset(args.gaps)
+    la_cfg = LookaheadConfig(candidates=args.candidates, sigma=args.sigma, near_m=args.near_m, seed=args.seed)
+    expert = LookaheadPolicy(TorchEvalPolicy(base), gapset, la_cfg)
+    env = GapVecEnv(args.episodes, gapset, config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    opt = torch.optim.Adam([p for n, p in learner.named_parameters() if n != "log_std"], lr=args.lr)
+    buf = {k: [] for k in ("pts", "pro", "y", "w")}
+    history = []
+    t0 = time.perf_counter()
+    r = evaluate(TorchEvalPolicy(learner.eval()), gapset, args.eval_episodes, seed=args.eval_seed)
+    history.append({"iteration": 0, "success_rate": r["success_rate"], "wall_s": 0.0})
+    log(f"[eval] iteration 0: success {r['success_rate']:.3f} on {args.eval_episodes} seed-{args.eval_seed} episodes")
+    fields = ["iteration", "success_rate", "collect_success_learner", "collect_success_expert", "samples",
+              "changed_share", "loss", "collect_s", "train_s", "wall_s"]
+    with open(out / "progress.csv", "w", newline="") as fh:
+        csv.writer(fh).writerow(fields)
+    for it in range(1, args.iterations + 1):
+        tc = time.perf_counter()
+        tasks = env.tasks.sample(rng, args.episodes)
+        ch0, se0 = expert.changed, expert.searched
+        learner.eval()
+        pts, pro, y, near, ok, by_exp = collect(TorchEvalPolicy(learner), expert, env, tasks, args.expert_share,
+                                                rng, env.cfg.max_episode_steps)
+        collect_s = time.perf_counter() - tc
+        w = np.where(near, args.near_weight, 1.0).astype(np.float32)
+        for k, v in (("pts", pts), ("pro", pro), ("y", y), ("w", w)):
+            buf[k].append(v)
+        size = sum(len(b) for b in buf["y"])
+        while size - len(buf["y"][0]) >= args.capacity:
+            size -= len(buf["y"][0])
+            for k in buf:
+                buf[k].pop(0)
+        P, R, Y, W = (torch.from_numpy(np.concatenate(buf[k])) for k in ("pts", "pro", "y", "w"))
+        tt = time.perf_counter()
+        learner.train()
+        losses = []
+        for _ in range(args.epochs):
+            perm = torch.randperm(len(Y))
+            for s in range(0, len(Y), args.batch):
+                b = perm[s:s + args.batch]
+                err = ((_actions(learner, P[b].numpy(), R[b].numpy()) - Y[b]) ** 2).sum(-1)
+                loss = (W[b] * err).sum() / W[b].sum()
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                losses.append(float(loss.detach()))
+        train_s = time.perf_counter() - tt
+        learner.eval()
+        r = evaluate(TorchEvalPolicy(learner), gapset, args.eval_episodes, seed=args.eval_seed)
+        wall = time.perf_counter() - t0
+        row = {"iteration": it, "success_rate": r["success_rate"],
+               "collect_success_learner": round(float(ok[~by_exp].mean()), 4) if (~by_exp).any() else None,
+               "collect_success_expert": round(float(ok[by_exp].mean()), 4) if by_exp.any() else None,
+               "samples": len(Y), "changed_share": round((expert.changed - ch0) / max(1, expert.searched - se0), 4),
+               "loss": round(float(np.mean(losses)), 6), "collect_s": round(collect_s, 1),
+               "train_s": round(train_s, 1), "wall_s": round(wall, 1)}
+        history.append(row)
+        with open(out / "progress.csv", "a", newline="") as fh:
+            csv.writer(fh).writerow([row[f] for f in fields])
+        log(json.dumps(row))
+        meta = {**source_training, "fine_tune": {"method": "expert iteration: DAgger from the lookahead search "
+                                                           "(gaprt training.point_dagger)",
+                                                 **{k: v for k, v in asdict(args).items() if k not in ("out", "threads")},
+                                                 "iterations_done": it, "wall_s": round(wall, 1)}}
+        export_point_policy(learner, out / f"it_{it:03d}.onnx", meta)
+        torch.save({"kind": "point_dagger", "actor": learner.state_dict(), "args": asdict(args), "iteration": it,
+                    "history": history}, out / f"it_{it:03d}.pt")
+        if args.rebase_every and it % args.rebase_every == 0:
+            base.load_state_dict(learner.state_dict())
+            log(f"iteration {it}: the lookahead's base is now the learner")
+    return {"history": history}
