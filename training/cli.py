@@ -1,7 +1,7 @@
 """`gaprt-train`: offline training and evaluation.
 
 The pipeline (each command's --help says more; README.md has the exact commands):
-  trajopt -> teacher (PPO + informed reset) -> average / select -> export -> es -> evaluate / compare
+  trajopt -> teacher (PPO + informed reset) -> average / select -> export -> es / point-dagger -> evaluate / compare
   -> distill (the pixel student from a teacher .onnx) -> select -> card; report draws the curves.
 """
 from __future__ import annotations
@@ -252,6 +252,30 @@ def cmd_es(args) -> int:
     print(json.dumps(res) if args.json else
           f"best snapshot: update {best['iteration']}, success {best['success_rate']:.3f} on seed {args.eval_seed} "
           f"(update 0: {res['history'][0]['success_rate']:.3f}); decide with `gaprt-train compare` on other seeds")
+    return 0
+
+
+def cmd_point_dagger(args) -> int:
+    from .point_dagger import PointDaggerArgs, train
+
+    a = PointDaggerArgs(source=args.source, out=args.out, gaps=args.gaps, iterations=args.iterations,
+                        episodes=args.episodes, expert_share=args.expert_share, candidates=args.candidates,
+                        sigma=args.sigma, near_m=args.near_m, rebase_every=args.rebase_every, capacity=args.capacity,
+                        epochs=args.epochs, batch=args.batch, lr=args.lr, near_weight=args.near_weight,
+                        eval_episodes=args.eval_episodes, eval_seed=args.eval_seed, seed=args.seed,
+                        threads=args.threads)
+    if args.candidates < 2 or args.iterations < 1 or args.episodes < 1:
+        print("error: point-dagger needs --candidates >= 2, --iterations >= 1 and --episodes >= 1", file=sys.stderr)
+        return 2
+    if not args.json:
+        print(f"point-dagger: {args.source} -> {args.out} ({args.iterations} iterations of {args.episodes} episodes, "
+              f"lookahead {args.candidates} candidates; it_NNN.onnx and progress.csv per iteration)",
+              file=sys.stderr, flush=True)
+    res = train(a, log=(lambda m: None) if args.json else (lambda m: print(m, file=sys.stderr, flush=True)))
+    best = max(res["history"], key=lambda h: h["success_rate"])
+    print(json.dumps({"source": args.source, "out": args.out, **res, "best": best}) if args.json else
+          f"best iteration: {best['iteration']}, success {best['success_rate']:.3f} on seed {args.eval_seed} "
+          f"(iteration 0: {res['history'][0]['success_rate']:.3f}); decide with `gaprt-train compare` on other seeds")
     return 0
 
 
@@ -671,6 +695,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object at the end")
     p.set_defaults(func=cmd_es)
+
+    p = sub.add_parser("point-dagger", help="expert iteration: distil the lookahead search around a point policy back into it",
+                       description="DAgger for the point policy with the one-step lookahead search around it as the "
+                                   "expert (training/lookahead.py: K candidate actions flown ahead in copies of the env "
+                                   "through a ghost wall, the best by pass + clearance; the shipped teacher passes 71%% "
+                                   "of 300 seed-1 hard episodes, the search around it 86-88%%). Each iteration flies "
+                                   "--episodes episodes (a share --expert-share by the search itself, the rest by the "
+                                   "learner), labels every state with the search's action (near the wall; the base's "
+                                   "elsewhere), and regresses the learner onto all labels kept (weighted MSE on the "
+                                   "squashed action), from the source's weights with its normalisation fixed. Writes "
+                                   "it_NNN.onnx / .pt and progress.csv per iteration and evaluates on --eval-episodes "
+                                   "seeded episodes; run the same command again to resume (the sample buffer starts "
+                                   "empty). With --rebase-every N the search's base becomes the learner every N "
+                                   "iterations. Measured: docs/teacher-experiments.md, session 14.")
+    p.add_argument("--source", required=True, help="point policy to start from (.onnx, teacher run or checkpoint, es snapshot)")
+    p.add_argument("--out", required=True, help="run directory (snapshots, progress.csv, resume)")
+    p.add_argument("--gaps", default="hard", help="gap set (default hard)")
+    p.add_argument("--iterations", type=int, default=20, help="iterations in all, counting a resumed run's (default 20)")
+    p.add_argument("--episodes", type=int, default=256, help="episodes per iteration (default 256)")
+    p.add_argument("--expert-share", type=float, default=0.25, help="share of the episodes the search flies (default 0.25)")
+    p.add_argument("--candidates", type=int, default=32, help="candidate actions per searched step, the base's included (default 32)")
+    p.add_argument("--sigma", type=float, default=0.1, help="std of the candidates' offsets, normalised action units (default 0.1)")
+    p.add_argument("--near-m", type=float, default=1.5, help="search within this distance in front of the wall, m (default 1.5)")
+    p.add_argument("--rebase-every", type=int, default=0, help="the search's base becomes the learner every N iterations (default 0: never)")
+    p.add_argument("--capacity", type=int, default=262144, help="samples kept, oldest dropped (default 262,144)")
+    p.add_argument("--epochs", type=int, default=2, help="epochs over the samples per iteration (default 2)")
+    p.add_argument("--batch", type=int, default=4096, help="samples per gradient step (default 4096)")
+    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4)")
+    p.add_argument("--near-weight", type=float, default=4.0, help="loss weight of the samples near the wall (default 4)")
+    p.add_argument("--eval-episodes", type=int, default=300, help="seeded evaluation episodes per iteration (default 300)")
+    p.add_argument("--eval-seed", type=int, default=1, help="their seed (default 1: keep seed 0 for the card)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the tasks and the search (default 0)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--json", action="store_true", help="print one JSON object at the end")
+    p.set_defaults(func=cmd_point_dagger)
 
     p = sub.add_parser("perturb-search", help="how far a point policy's failures are from a pass",
                        description="Take the failed episodes (with --passes: the passed ones) of a point policy "

@@ -100,22 +100,41 @@ def train(args: PointDaggerArgs, log=print) -> dict:
     learner, source_training = load_point_actor(args.source)
     learner.train()
     base = copy.deepcopy(learner).eval()
+    snaps = sorted(out.glob("it_*.pt"))
+    ck = torch.load(snaps[-1], weights_only=False) if snaps else None
+    if ck is not None:
+        mine = {k: v for k, v in asdict(args).items() if k not in ("iterations", "threads")}
+        theirs = {k: v for k, v in ck["args"].items() if k not in ("iterations", "threads")}
+        if mine != theirs:
+            diff = sorted(k for k in mine if mine.get(k) != theirs.get(k))
+            raise ValueError(f"{out} holds a run with other settings ({', '.join(diff)}); use another --out")
     gapset = load_gapset(args.gaps)
     la_cfg = LookaheadConfig(candidates=args.candidates, sigma=args.sigma, near_m=args.near_m, seed=args.seed)
     expert = LookaheadPolicy(TorchEvalPolicy(base), gapset, la_cfg)
     env = GapVecEnv(args.episodes, gapset, config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
     opt = torch.optim.Adam([p for n, p in learner.named_parameters() if n != "log_std"], lr=args.lr)
     buf = {k: [] for k in ("pts", "pro", "y", "w")}
-    history = []
-    t0 = time.perf_counter()
-    r = evaluate(TorchEvalPolicy(learner.eval()), gapset, args.eval_episodes, seed=args.eval_seed)
-    history.append({"iteration": 0, "success_rate": r["success_rate"], "wall_s": 0.0})
-    log(f"[eval] iteration 0: success {r['success_rate']:.3f} on {args.eval_episodes} seed-{args.eval_seed} episodes")
     fields = ["iteration", "success_rate", "collect_success_learner", "collect_success_expert", "samples",
               "changed_share", "loss", "collect_s", "train_s", "wall_s"]
-    with open(out / "progress.csv", "w", newline="") as fh:
-        csv.writer(fh).writerow(fields)
-    for it in range(1, args.iterations + 1):
+    if ck is not None:  # resume: the learner, its optimiser, the base and the rng; the buffer starts empty
+        learner.load_state_dict(ck["actor"])
+        base.load_state_dict(ck["base"])
+        opt.load_state_dict(ck["opt"])
+        rng.bit_generator.state = ck["rng"]
+        expert.rng.bit_generator.state = ck["expert_rng"]
+        history, start = ck["history"], ck["iteration"]
+        t0 = time.perf_counter() - history[-1]["wall_s"]
+        log(f"resuming {out} at iteration {start} (the sample buffer starts empty)")
+    else:
+        history, start = [], 0
+        t0 = time.perf_counter()
+        r = evaluate(TorchEvalPolicy(learner.eval()), gapset, args.eval_episodes, seed=args.eval_seed)
+        history.append({"iteration": 0, "success_rate": r["success_rate"], "wall_s": 0.0})
+        log(f"[eval] iteration 0: success {r['success_rate']:.3f} on {args.eval_episodes} seed-{args.eval_seed} "
+            f"episodes")
+        with open(out / "progress.csv", "w", newline="") as fh:
+            csv.writer(fh).writerow(fields)
+    for it in range(start + 1, args.iterations + 1):
         tc = time.perf_counter()
         tasks = env.tasks.sample(rng, args.episodes)
         ch0, se0 = expert.changed, expert.searched
@@ -163,10 +182,14 @@ def train(args: PointDaggerArgs, log=print) -> dict:
                                                            "(gaprt training.point_dagger)",
                                                  **{k: v for k, v in asdict(args).items() if k not in ("out", "threads")},
                                                  "iterations_done": it, "wall_s": round(wall, 1)}}
-        export_point_policy(learner, out / f"it_{it:03d}.onnx", meta)
-        torch.save({"kind": "point_dagger", "actor": learner.state_dict(), "args": asdict(args), "iteration": it,
-                    "history": history}, out / f"it_{it:03d}.pt")
         if args.rebase_every and it % args.rebase_every == 0:
             base.load_state_dict(learner.state_dict())
             log(f"iteration {it}: the lookahead's base is now the learner")
+        export_point_policy(learner, out / f"it_{it:03d}.onnx", meta)
+        tmp = out / f"it_{it:03d}.pt.tmp"
+        torch.save({"kind": "point_dagger", "actor": learner.state_dict(), "base": base.state_dict(),
+                    "opt": opt.state_dict(), "rng": rng.bit_generator.state,
+                    "expert_rng": expert.rng.bit_generator.state, "args": asdict(args), "iteration": it,
+                    "history": history, "training": meta}, tmp)
+        tmp.rename(out / f"it_{it:03d}.pt")
     return {"history": history}

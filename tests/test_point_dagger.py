@@ -1,0 +1,43 @@
+"""Expert iteration for the point policy: a tiny run learns, snapshots, resumes and refuses other settings."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from training.onnx_import import point_actor_from_onnx
+from training.point_dagger import PointDaggerArgs, train
+from training.ppo import load_point_actor
+
+
+def test_a_tiny_run_moves_the_learner_snapshots_and_resumes(tmp_path):
+    args = PointDaggerArgs(source="models/point_hard.onnx", out=str(tmp_path / "pd"), iterations=2, episodes=12,
+                           candidates=4, eval_episodes=10, epochs=1, batch=256, lr=1e-3)
+    res = train(args, log=lambda *_: None)
+    assert [h["iteration"] for h in res["history"]] == [0, 1, 2]
+    row = res["history"][-1]
+    assert row["samples"] > 12 * 10 and 0.0 <= row["changed_share"] <= 1.0 and row["loss"] >= 0.0
+    before = load_point_actor(args.source)[0].state_dict()
+    ck = torch.load(tmp_path / "pd" / "it_002.pt", weights_only=False)
+    moved = [k for k in before if "norm" not in k and k != "log_std" and not torch.equal(before[k], ck["actor"][k])]
+    assert moved, "the learner should have moved"
+    for k in before:  # the normalisation stays the source's
+        if "norm" in k:
+            assert torch.equal(before[k], ck["actor"][k])
+    actor, training = point_actor_from_onnx(tmp_path / "pd" / "it_002.onnx")
+    assert all(torch.allclose(actor.state_dict()[k], ck["actor"][k], atol=1e-6) for k in moved)
+    assert training["fine_tune"]["iterations_done"] == 2
+    lines = (tmp_path / "pd" / "progress.csv").read_text().splitlines()
+    assert len(lines) == 3 and lines[0].startswith("iteration,success_rate")
+    res3 = train(PointDaggerArgs(**{**args.__dict__, "iterations": 3}), log=lambda *_: None)
+    assert [h["iteration"] for h in res3["history"]] == [0, 1, 2, 3]
+    assert len((tmp_path / "pd" / "progress.csv").read_text().splitlines()) == 4
+    with pytest.raises(ValueError, match="other settings"):
+        train(PointDaggerArgs(**{**args.__dict__, "sigma": 0.3}), log=lambda *_: None)
+
+
+def test_cli_refuses_a_search_without_candidates(capsys):
+    from training.cli import main
+
+    assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", "/tmp/x", "--candidates", "1"]) == 2
+    assert "candidates" in capsys.readouterr().err
