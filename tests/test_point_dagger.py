@@ -29,6 +29,16 @@ def test_a_tiny_run_moves_the_learner_snapshots_and_resumes(tmp_path):
     assert training["fine_tune"]["iterations_done"] == 2
     lines = (tmp_path / "pd" / "progress.csv").read_text().splitlines()
     assert len(lines) == 3 and lines[0].startswith("iteration,success_rate")
+    # the mean of two iterations exports as a point policy that flies the mean weights
+    from training.averaging import average_to_file
+    from training.export import export_run
+
+    avg = average_to_file([tmp_path / "pd" / "it_001.pt", tmp_path / "pd" / "it_002.pt"], tmp_path / "avg.pt")
+    mean_actor, meta = point_actor_from_onnx(export_run(avg, tmp_path / "avg.onnx"))
+    one = torch.load(tmp_path / "pd" / "it_001.pt", weights_only=False)["actor"]
+    for k in moved:
+        torch.testing.assert_close(mean_actor.state_dict()[k], (one[k] + ck["actor"][k]) / 2, atol=1e-6, rtol=0)
+    assert len(meta["fine_tune"]["averaged_from"]) == 2
     res3 = train(PointDaggerArgs(**{**args.__dict__, "iterations": 3}), log=lambda *_: None)
     assert [h["iteration"] for h in res3["history"]] == [0, 1, 2, 3]
     assert len((tmp_path / "pd" / "progress.csv").read_text().splitlines()) == 4

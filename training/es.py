@@ -149,11 +149,16 @@ def actor_arch(actor: PointPolicy) -> dict:
     return {"point_widths": lin(actor.encoder.net), "hidden": lin(actor.head)[:-1]}
 
 
+# snapshots of the point fine-tunes (``es``, ``point-dagger``): kind, arch, actor, training
+FINE_TUNE_KINDS = ("es", "point_dagger")
+
+
 def load_es_actor(path: str | Path) -> tuple[PointPolicy, dict]:
-    """The actor of an ES snapshot (``es_NNNNN.pt``) or of a mean of them (``gaprt-train average``)."""
+    """The actor of a point fine-tune's snapshot (``es_NNNNN.pt`` of ``gaprt-train es``, ``it_NNN.pt``
+    of ``gaprt-train point-dagger``) or of a mean of them (``gaprt-train average``)."""
     ck = torch.load(path, weights_only=False, map_location="cpu")
-    if ck.get("kind") != "es":
-        raise ValueError(f"{path} is not a snapshot of `gaprt-train es`")
+    if ck.get("kind") not in FINE_TUNE_KINDS:
+        raise ValueError(f"{path} is not a snapshot of `gaprt-train es` or `gaprt-train point-dagger`")
     a = ck["arch"]
     actor = PointPolicy(tuple(a["point_widths"]), tuple(a["hidden"]))
     actor.load_state_dict(ck["actor"])

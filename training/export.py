@@ -96,14 +96,14 @@ def torch_pixel_reference(student, image: np.ndarray, proprio: np.ndarray, h: np
 
 def run_kind(run_dir: str | Path) -> str | None:
     """What ``run_dir/checkpoint.pt`` (or a checkpoint file) holds: "distill" (a pixel student), "pixel_rl" (the
-    pixel-RL baseline), "teacher" (a point policy), "es" (a snapshot of ``gaprt-train es``, or a mean of
-    them); None without a checkpoint."""
+    pixel-RL baseline), "teacher" (a point policy), "es" / "point_dagger" (a snapshot of ``gaprt-train es`` /
+    ``point-dagger``, or a mean of them); None without a checkpoint."""
     path = checkpoint_file(run_dir)
     if not path.exists():
         return None
     ck = torch.load(path, weights_only=False, map_location="cpu")
-    if ck.get("kind") == "es":
-        return "es"
+    if ck.get("kind") in ("es", "point_dagger"):
+        return ck["kind"]
     return "distill" if "student" in ck else "pixel_rl" if "pixel_rl" in ck else "teacher"
 
 
@@ -132,7 +132,7 @@ def export_run(run_dir: str | Path, out: str | Path) -> Path:
             "env_steps": int(ck["global_step"]), "wall_s": round(float(ck["wall_s"]), 1), "seed": a["seed"],
             "awareness_reward": bool(a.get("awareness", True)), "run": str(run_dir),
             "args": json.loads(json.dumps(a, default=str))})
-    if kind == "es":
+    if kind in ("es", "point_dagger"):
         from .es import load_es_actor
 
         actor, ck = load_es_actor(run_dir)

@@ -25,6 +25,7 @@ import torch
 from sim_bridge.env import EnvConfig, GapVecEnv
 from sim_bridge.gapset import load_gapset
 
+from .es import actor_arch
 from .evaluate import evaluate
 from .lookahead import LookaheadConfig, LookaheadPolicy
 from .ppo import TorchEvalPolicy, load_point_actor
@@ -187,7 +188,8 @@ def train(args: PointDaggerArgs, log=print) -> dict:
             log(f"iteration {it}: the lookahead's base is now the learner")
         export_point_policy(learner, out / f"it_{it:03d}.onnx", meta)
         tmp = out / f"it_{it:03d}.pt.tmp"
-        torch.save({"kind": "point_dagger", "actor": learner.state_dict(), "base": base.state_dict(),
+        torch.save({"kind": "point_dagger", "arch": actor_arch(learner), "actor": learner.state_dict(),
+                    "base": base.state_dict(),
                     "opt": opt.state_dict(), "rng": rng.bit_generator.state,
                     "expert_rng": expert.rng.bit_generator.state, "args": asdict(args), "iteration": it,
                     "history": history, "training": meta}, tmp)

@@ -631,7 +631,7 @@ def load_point_actor(path: str | Path) -> tuple[PointPolicy, dict]:
         actor, training = point_actor_from_onnx(path)
         return actor, dict(training)
     ck_path = checkpoint_file(path)
-    if ck_path.is_file() and torch.load(ck_path, weights_only=False, map_location="cpu").get("kind") == "es":
+    if ck_path.is_file() and torch.load(ck_path, weights_only=False, map_location="cpu").get("kind") in ("es", "point_dagger"):
         from .es import load_es_actor
 
         actor, ck = load_es_actor(ck_path)
