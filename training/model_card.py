@@ -54,11 +54,14 @@ def write_card(model: str, evals: dict[str, str], commands: list[str], notes: st
         src = tr["averaged_from"]
         lines.append(f"| weights | the mean of {len(src)} checkpoints: {', '.join(src)} |")
     chain, ft = [], tr.get("fine_tune")
-    while isinstance(ft, dict):  # `gaprt-train es` runs, the latest outermost
+    while isinstance(ft, dict):  # `gaprt-train es` / `point-dagger` runs, the latest outermost
         chain.append(ft)
         ft = ft.get("source_fine_tune")
     for i, ft in enumerate(reversed(chain), 1):
-        row = f"{ft.get('method', 'fine-tune')}: {ft.get('updates', '?')} updates"
+        if "iterations_done" in ft:  # gaprt-train point-dagger
+            row = f"{ft.get('method', 'fine-tune')}: {ft['iterations_done']} iterations"
+        else:  # gaprt-train es
+            row = f"{ft.get('method', 'fine-tune')}: {ft.get('updates', '?')} updates"
         if "wall_s" in ft:
             row += f" ({ft['wall_s']:.0f} s)"
         row += f" from {ft.get('source', '?')}"

@@ -99,6 +99,7 @@ def train(args: PointDaggerArgs, log=print) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     learner, source_training = load_point_actor(args.source)
+    prior = source_training.pop("fine_tune", None)  # a source that was itself fine-tuned keeps that record
     learner.train()
     base = copy.deepcopy(learner).eval()
     snaps = sorted(out.glob("it_*.pt"))
@@ -180,9 +181,10 @@ def train(args: PointDaggerArgs, log=print) -> dict:
             csv.writer(fh).writerow([row[f] for f in fields])
         log(json.dumps(row))
         meta = {**source_training, "fine_tune": {"method": "expert iteration: DAgger from the lookahead search "
-                                                           "(gaprt training.point_dagger)",
+                                                           "(gaprt-train point-dagger)",
                                                  **{k: v for k, v in asdict(args).items() if k not in ("out", "threads")},
-                                                 "iterations_done": it, "wall_s": round(wall, 1)}}
+                                                 "iterations_done": it, "wall_s": round(wall, 1),
+                                                 **({"source_fine_tune": prior} if prior else {})}}
         if args.rebase_every and it % args.rebase_every == 0:
             base.load_state_dict(learner.state_dict())
             log(f"iteration {it}: the lookahead's base is now the learner")
