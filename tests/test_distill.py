@@ -344,6 +344,20 @@ def test_init_from_starts_from_the_earlier_student_and_keeps_its_lineage(teacher
     assert not any("initialised" in m for m in logs)
     assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["init_from"] == ck["init_from"]
 
+    # from the exported model: the same network, the lineage from its metadata
+    from_onnx = make_student(DistillArgs(**kw))
+    lineage = init_student(from_onnx, DistillArgs(init_from=str(tmp_path / "b.onnx"), **kw))
+    for k, v in from_onnx.state_dict().items():  # ck: b's checkpoint when b.onnx was exported
+        if not k.endswith(("var", "count")):
+            assert torch.equal(v, ck["student"][k]), k
+    assert lineage["path"] == str(tmp_path / "b.onnx") and lineage["iterations"] == 2
+    assert lineage["sha256"] == hashlib.sha256((tmp_path / "b.onnx").read_bytes()).hexdigest()
+    assert lineage["init_from"]["path"] == str(src) and lineage["teachers"][0]["path"] == teacher
+    with pytest.raises(ValueError, match="--hidden 16"):
+        other = {**kw, "hidden": 8}
+        init_student(make_student(DistillArgs(**other)), DistillArgs(init_from=str(tmp_path / "b.onnx"), **other))
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        init_student(make_student(DistillArgs(**kw)), DistillArgs(init_from=str(tmp_path / "nope.onnx"), **kw))
     with pytest.raises(FileNotFoundError, match="no distillation checkpoint"):
         init_student(make_student(DistillArgs(**kw)), DistillArgs(init_from=str(tmp_path / "nope"), **kw))
     with pytest.raises(ValueError, match="--hidden 16"):

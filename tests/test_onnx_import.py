@@ -1,5 +1,6 @@
 """An exported point policy reads back into the torch actor it came from, and a teacher run
-can start from the ONNX file (fresh critic trained alone first)."""
+can start from the ONNX file (fresh critic trained alone first); an exported pixel student reads
+back into its PixelPolicy."""
 import json
 
 import numpy as np
@@ -10,7 +11,7 @@ torch = pytest.importorskip("torch")
 from training.cli import main  # noqa: E402
 from training.export import export_point_policy  # noqa: E402
 from training.networks import PointPolicy  # noqa: E402
-from training.onnx_import import OBS_COUNT, point_actor_from_onnx  # noqa: E402
+from training.onnx_import import OBS_COUNT, pixel_student_from_onnx, point_actor_from_onnx  # noqa: E402
 
 
 def _random_actor(widths=(16, 32), hidden=(128, 128)) -> PointPolicy:
@@ -44,6 +45,40 @@ def test_export_then_import_gives_back_the_actor(tmp_path):
         else:
             assert torch.equal(v, want[k].float()), k
     assert tuple(got.head[0].weight.shape) == (128, 55)
+
+
+def test_pixel_export_then_import_gives_back_the_student(tmp_path):
+    from training.export import export_pixel_policy
+    from training.student import PixelPolicy
+
+    torch.manual_seed(5)
+    src = PixelPolicy(hidden=24, channels=(8, 16, 16, 16), feature_dim=32, head=(32, 16),
+                      init_action=torch.tensor([0.1, 0.0, 0.2, -0.3]))
+    with torch.no_grad():
+        for name, p in src.named_parameters():
+            if name.endswith("bias"):
+                p.normal_(0.0, 0.3)  # zero-initialised biases would hide a mixed-up GRU gate order
+        src.proprio_norm.mean.normal_()
+        var = torch.rand(12) + 0.05
+        var[4] = 0.0
+        src.proprio_norm.var.copy_(var)
+    path = export_pixel_policy(src.eval(), tmp_path / "s.onnx", training={"iterations": 7})
+    got, training = pixel_student_from_onnx(path)  # also checked against the graph over 3 steps
+    assert training == {"iterations": 7}
+    assert (got.hidden, got.encoder.out_dim) == (24, 32)
+    want = src.state_dict()
+    assert set(got.state_dict()) == set(want)
+    for k, v in got.state_dict().items():
+        if k.endswith("count"):
+            assert float(v) == OBS_COUNT
+        elif k.endswith("var"):
+            assert torch.allclose(v, want[k], rtol=1e-5, atol=1e-7), k
+        else:
+            assert torch.equal(v, want[k].float()), k
+    shipped, tr = pixel_student_from_onnx("models/pixel.onnx")
+    assert shipped.hidden == 128 and tr["teachers"]
+    with pytest.raises(ValueError, match="point policy"):
+        pixel_student_from_onnx("models/point_hard.onnx")
 
 
 def test_the_shipped_teachers_import(tmp_path):

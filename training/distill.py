@@ -59,6 +59,7 @@ from gaprt.contract import ACTION_DIM, CAMERA, HOVER_ACTION, IMAGE_SHAPE, PROPRI
 from sim_bridge.env import COLLISION, SUCCESS, TIMEOUT, EnvConfig, GapVecEnv, NoiseConfig
 from sim_bridge.rewards import RewardConfig
 
+from .onnx_import import is_onnx, pixel_student_from_onnx
 from .runlog import checkpoint_file
 from .student import PixelPolicy, chunk_loss
 
@@ -521,22 +522,45 @@ def init_student(student: PixelPolicy, args: DistillArgs) -> dict:
     """Load ``args.init_from``'s student into ``student`` (weights and proprioception norm
     statistics); return its lineage for the new run's checkpoints: the source's path, its
     teachers, iterations, env steps, wall time, the snapshots it averages and its own
-    ``init_from``. Raises ``FileNotFoundError`` / ``ValueError`` for a missing file, a
-    checkpoint that holds no student, or a different architecture."""
+    ``init_from``. An ONNX file (``models/pixel.onnx``: run directories stay out of git) gives its
+    graph's weights (:func:`training.onnx_import.pixel_student_from_onnx`) and its metadata's
+    lineage. Raises ``FileNotFoundError`` / ``ValueError`` for a missing file, a checkpoint that
+    holds no student, or a different architecture."""
+
+    def arch(a: dict) -> dict:
+        return {k: tuple(a[k]) if isinstance(a[k], (list, tuple)) else a[k] for k in ARCH_FIELDS}
+
+    def check_arch(src: dict, where) -> None:
+        mine = arch(asdict(args))
+        if src != mine:
+            raise ValueError(f"--init-from {where}: its student is {src}, this run's is {mine} (pass e.g. --hidden "
+                             f"{src['hidden']})")
+
+    if is_onnx(args.init_from):
+        path = Path(args.init_from)
+        if not path.is_file():
+            raise FileNotFoundError(f"--init-from {path}: no such file")
+        src, tr = pixel_student_from_onnx(path)
+        check_arch({"hidden": src.hidden, "channels": tuple(int(c.out_channels) for c in src.encoder.conv
+                                                             if isinstance(c, torch.nn.Conv2d)),
+                    "feature_dim": src.encoder.out_dim,
+                    "head": tuple(int(m.out_features) for m in src.head if isinstance(m, torch.nn.Linear))[:-1]},
+                   path)
+        student.load_state_dict(src.state_dict())
+        lineage = {"path": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+                   "teachers": tr.get("teachers", []), "iterations": int(tr.get("iterations", 0)),
+                   "env_steps": int(tr.get("env_steps", 0)), "wall_s": round(float(tr.get("wall_s", 0.0)), 1)}
+        for k in ("averaged_from", "init_from"):
+            if tr.get(k):
+                lineage[k] = tr[k]
+        return lineage
     path = checkpoint_file(args.init_from)
     if not path.is_file():
         raise FileNotFoundError(f"--init-from {args.init_from}: no distillation checkpoint there")
     ck = torch.load(path, weights_only=False, map_location="cpu")
     if not isinstance(ck, dict) or "student" not in ck:
         raise ValueError(f"--init-from {path}: not a distillation checkpoint (no student in it)")
-
-    def arch(a: dict) -> dict:
-        return {k: tuple(a[k]) if isinstance(a[k], (list, tuple)) else a[k] for k in ARCH_FIELDS}
-
-    src, mine = arch(ck["args"]), arch(asdict(args))
-    if src != mine:
-        raise ValueError(f"--init-from {path}: its student is {src}, this run's is {mine} (pass e.g. --hidden "
-                         f"{src['hidden']})")
+    check_arch(arch(ck["args"]), path)
     student.load_state_dict(ck["student"])
     lineage = {"path": str(path), "teachers": ck.get("teachers", []), "iterations": int(ck["iteration"]),
                "env_steps": int(ck["env_steps"]), "wall_s": round(float(ck["wall_s"]), 1)}
@@ -776,8 +800,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "the steep gaps twice as often (default: the gap set as is)")
     p.add_argument("--init-from", dest="init_from", default=None, metavar="CKPT",
                    help="start the student from a distillation checkpoint (run directory, snapshot or "
-                        "`gaprt-train average` output) instead of a fresh network, e.g. to re-distil the shipped "
-                        "student from a better teacher (ignored on resume)")
+                        "`gaprt-train average` output) or an exported pixel policy (.onnx, e.g. models/pixel.onnx) "
+                        "instead of a fresh network, e.g. to re-distil the shipped student from a better teacher "
+                        "(ignored on resume)")
     p.add_argument("--teacher-lookahead", dest="teacher_lookahead", type=int, default=d.teacher_lookahead,
                    metavar="K",
                    help="label the states within 1.5 m of the wall with a one-step lookahead search around the "

@@ -1,9 +1,11 @@
-"""Read a shipped point policy back from its ONNX file into a torch actor.
+"""Read a shipped policy back from its ONNX file into torch: a point actor or a pixel student.
 
 A run directory is training output and stays out of git, so it can be gone when the next
 session starts; the shipped ONNX models are what is always there. This module inverts
 :func:`training.export.export_point_policy`, so a fine-tune can start from
-``models/point_hard.onnx`` itself (``gaprt-train teacher --init-from models/point_hard.onnx``).
+``models/point_hard.onnx`` itself (``gaprt-train teacher --init-from models/point_hard.onnx``);
+:func:`pixel_student_from_onnx` inverts :func:`training.export.export_pixel_policy`, so a
+distillation can start from ``models/pixel.onnx`` (``gaprt-train distill --init-from``).
 
 What the graph does not hold, and so cannot come back: the exploration std (the graph is
 the deterministic policy), the critic, the optimizer and the sample counts of the
@@ -39,6 +41,31 @@ def _var_from_scale(scale: np.ndarray) -> np.ndarray:
     return var.astype(np.float32)
 
 
+def _load_graph(path: Path, kind: str) -> tuple[dict, dict, list]:
+    """(metadata, initializers by name, nodes) of a gaprt ONNX file of ``kind``; ValueError otherwise."""
+    import onnx
+    from onnx import numpy_helper
+
+    m = onnx.load(str(path))
+    props = {p.key: p.value for p in m.metadata_props}
+    if ONNX_METADATA_KEY not in props:
+        raise ValueError(f"{path}: no gaprt metadata; not a model from `gaprt-train export`")
+    meta = json.loads(props[ONNX_METADATA_KEY])
+    if meta.get("kind") != kind:
+        raise ValueError(f"{path} is a {meta.get('kind')} policy; a {kind} policy is needed here")
+    problems = validate_metadata(meta)
+    if problems:
+        raise ValueError(f"{path} does not follow this contract: " + "; ".join(problems))
+    return meta, {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}, list(m.graph.node)
+
+
+def _norm_scale(nodes: list, init: dict, mean_name: str) -> np.ndarray:
+    """The folded rsqrt(var) of a RunningNorm: the constant of the Mul after Sub(x, mean)."""
+    sub = next(n for n in nodes if n.op_type == "Sub" and mean_name in n.input)
+    mul = next(n for n in nodes if n.op_type == "Mul" and sub.output[0] in n.input)
+    return init[next(i for i in mul.input if i != sub.output[0])]
+
+
 def point_actor_from_onnx(path: str | Path, log_std: float | tuple = -2.3, check: bool = True) -> tuple[PointPolicy, dict]:
     """The point actor an ONNX file (from ``gaprt-train export``) was exported from.
 
@@ -46,28 +73,11 @@ def point_actor_from_onnx(path: str | Path, log_std: float | tuple = -2.3, check
     (one value or four). Raises ValueError for a file that is not a gaprt point policy, or
     whose graph this version does not know how to read.
     """
-    import onnx
-    from onnx import numpy_helper
-
     path = Path(path)
-    m = onnx.load(str(path))
-    props = {p.key: p.value for p in m.metadata_props}
-    if ONNX_METADATA_KEY not in props:
-        raise ValueError(f"{path}: no gaprt metadata; not a model from `gaprt-train export`")
-    meta = json.loads(props[ONNX_METADATA_KEY])
-    if meta.get("kind") != "point":
-        raise ValueError(f"{path} is a {meta.get('kind')} policy; only a point policy can start a teacher run")
-    problems = validate_metadata(meta)
-    if problems:
-        raise ValueError(f"{path} does not follow this contract: " + "; ".join(problems))
-    init = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}
-    nodes = list(m.graph.node)
+    meta, init, nodes = _load_graph(path, "point")
 
     def scale_after(mean_name: str) -> np.ndarray:
-        # Sub(x, mean) -> Mul(., scale): the folded rsqrt(var) of a RunningNorm
-        sub = next(n for n in nodes if n.op_type == "Sub" and mean_name in n.input)
-        mul = next(n for n in nodes if n.op_type == "Mul" and sub.output[0] in n.input)
-        return init[next(i for i in mul.input if i != sub.output[0])]
+        return _norm_scale(nodes, init, mean_name)
 
     try:
         point_mm = [init[n.input[1]] for n in nodes if n.op_type == "MatMul" and "/encoder/" in n.output[0]]
@@ -120,3 +130,71 @@ def _check_against_graph(actor: PointPolicy, path: Path, n: int = 256, tol: floa
 def is_onnx(path: str | Path) -> bool:
     """Whether a run argument names an ONNX file (rather than a run or a checkpoint)."""
     return Path(path).suffix == ".onnx"
+
+
+def pixel_student_from_onnx(path: str | Path, check: bool = True):
+    """The pixel student (:class:`training.student.PixelPolicy`) an ONNX file was exported from.
+
+    Returns (student, metadata["training"]). The GRU comes back from the graph's GRU node (ONNX
+    gate order z, r, h; torch's r, z, n); the proprioception statistics from the folded
+    normalisation, with a sample count of :data:`OBS_COUNT` (not in the graph). Raises
+    ValueError for a file that is not a gaprt pixel policy or a graph of another layout; with
+    ``check`` also unless the student reproduces the graph's action and GRU state.
+    """
+    from .student import PixelPolicy
+
+    path = Path(path)
+    meta, init, nodes = _load_graph(path, "pixel")
+    try:
+        gru = next(n for n in nodes if n.op_type == "GRU")
+        attrs = {a.name: a for a in gru.attribute}
+        if int(getattr(attrs.get("linear_before_reset"), "i", 0)) != 1:
+            raise ValueError(f"{path}: a GRU without linear_before_reset is not torch's GRU")
+        W, R, B = (init[gru.input[i]] for i in (1, 2, 3))
+        hidden = int(R.shape[-1])
+        order = np.concatenate([np.arange(hidden) + g * hidden for g in (1, 0, 2)])  # (z, r, h) -> (r, z, n)
+        convs = sorted({int(k.split(".")[2]) for k in init if k.startswith("encoder.conv.")})
+        heads = sorted({int(k.split(".")[1]) for k in init if k.startswith("head.")})
+        sd = {k: init[k] for k in init if k.startswith(("encoder.", "head."))}
+        sd.update({"gru.weight_ih_l0": W[0][order], "gru.weight_hh_l0": R[0][order],
+                   "gru.bias_ih_l0": B[0, :3 * hidden][order], "gru.bias_hh_l0": B[0, 3 * hidden:][order],
+                   "proprio_norm.mean": init["proprio_norm.mean"],
+                   "proprio_norm.var": _var_from_scale(_norm_scale(nodes, init, "proprio_norm.mean"))})
+        for k in ("image_scale", "mean_bias", "cmd_mid", "cmd_half"):
+            sd[k] = init[k]
+        channels = tuple(int(init[f"encoder.conv.{i}.weight"].shape[0]) for i in convs)
+        feature_dim = int(init["encoder.fc.weight"].shape[0])
+        head = tuple(int(init[f"head.{i}.weight"].shape[0]) for i in heads[:-1])
+    except (KeyError, StopIteration, IndexError) as e:
+        raise ValueError(f"{path}: the graph does not have the layout `gaprt-train export` writes ({e!r})") from e
+    student = PixelPolicy(hidden, channels, feature_dim, head)
+    state = {k: torch.from_numpy(np.array(v, dtype=np.float32)) for k, v in sd.items()}
+    state["proprio_norm.count"] = torch.tensor(OBS_COUNT, dtype=torch.float64)
+    student.load_state_dict(state)
+    student.eval()
+    if check:
+        _check_pixel_against_graph(student, path)
+    return student, dict(meta.get("training") or {})
+
+
+def _check_pixel_against_graph(student, path: Path, n: int = 8, tol: float = 1e-4) -> None:
+    """Raise unless the torch student's (action, h_out) over a few steps match the graph's."""
+    import onnxruntime as ort
+
+    from gaprt.contract import IMAGE_SHAPE
+
+    from .export import torch_pixel_reference
+
+    rng = np.random.default_rng(0)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    h_t = h_o = np.zeros((1, n, student.hidden), np.float32)
+    err = 0.0
+    for _ in range(3):
+        img = np.concatenate([rng.uniform(0.2, 8.0, (n, 1, *IMAGE_SHAPE[1:])),
+                              rng.random((n, 1, *IMAGE_SHAPE[1:])) < 0.2], axis=1).astype(np.float32)
+        pro = (rng.normal(size=(n, PROPRIO_DIM)) * 0.5).astype(np.float32)
+        a_o, _, h_o = sess.run(["action", "command", "h_out"], {"image": img, "proprio": pro, "h_in": h_o})
+        a_t, _, h_t = torch_pixel_reference(student, img, pro, h_t)
+        err = max(err, float(np.max(np.abs(a_t - a_o))), float(np.max(np.abs(h_t - h_o))))
+    if not err <= tol:
+        raise ValueError(f"{path}: the imported student differs from the graph by {err:.2e} (tolerance {tol})")
