@@ -36,6 +36,18 @@ class LookaheadConfig:
     seed: int = 0
 
 
+def settle_episodes(env: GapVecEnv, term: np.ndarray, trunc: np.ndarray, info: dict, ok: np.ndarray,
+                    done: np.ndarray) -> bool:
+    """After a step: mark the episodes that just ended in ``done`` (their success in ``ok``, both
+    updated in place) and freeze them; True once every episode has ended."""
+    new = (term | trunc) & ~done
+    if new.any():
+        ok[new] = info["outcome"][new] == SUCCESS
+        done |= new
+        env.freeze(new)
+    return bool(done.all())
+
+
 def flight_scores(env: GapVecEnv, obs: dict, base, offsets: np.ndarray, hold: int, horizon: int,
                   w_margin: float, scale: float) -> np.ndarray:
     """Fly every copy in ``env`` (a ghost-wall env) with the base policy's action plus ``offsets``
@@ -50,12 +62,7 @@ def flight_scores(env: GapVecEnv, obs: dict, base, offsets: np.ndarray, hold: in
         if t < hold:
             act = np.clip(act + offsets, -1.0, 1.0)
         obs, _, term, trunc, info = env.step(act)
-        new = (term | trunc) & ~done
-        if new.any():
-            ok[new] = info["outcome"][new] == SUCCESS
-            done |= new
-            env.freeze(new)
-        if done.all():
+        if settle_episodes(env, term, trunc, info, ok, done):
             break
     c = env.min_clearance
     ok &= c > 0.0

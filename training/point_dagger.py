@@ -27,7 +27,7 @@ from sim_bridge.gapset import load_gapset
 
 from .es import actor_arch
 from .evaluate import evaluate
-from .lookahead import LookaheadConfig, LookaheadPolicy
+from .lookahead import LookaheadConfig, LookaheadPolicy, settle_episodes
 from .ppo import TorchEvalPolicy, load_point_actor
 
 
@@ -67,8 +67,6 @@ def collect(learner_policy, expert: LookaheadPolicy, env: GapVecEnv, tasks, expe
     by_expert = rng.random(n) < expert_share
     P, R, Y, NR = [], [], [], []
     done = np.zeros(n, dtype=bool)
-    from sim_bridge.env import SUCCESS
-
     ok = np.zeros(n, dtype=bool)
     for _ in range(horizon):
         alive = np.flatnonzero(env._active)
@@ -79,12 +77,7 @@ def collect(learner_policy, expert: LookaheadPolicy, env: GapVecEnv, tasks, expe
         NR.append(env.xg[alive] >= -expert.cfg.near_m)
         act = np.where(by_expert[:, None], best, learner_policy(obs, env))
         obs, _, term, trunc, info = env.step(act)
-        new = (term | trunc) & ~done
-        if new.any():
-            ok[new] = info["outcome"][new] == SUCCESS
-            done |= new
-            env.freeze(new)
-        if done.all():
+        if settle_episodes(env, term, trunc, info, ok, done):
             break
     return (np.concatenate(P), np.concatenate(R), np.concatenate(Y), np.concatenate(NR), ok, by_expert)
 
