@@ -802,7 +802,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="start the student from a distillation checkpoint (run directory, snapshot or "
                         "`gaprt-train average` output) or an exported pixel policy (.onnx, e.g. models/pixel.onnx) "
                         "instead of a fresh network, e.g. to re-distil the shipped student from a better teacher "
-                        "(ignored on resume)")
+                        "(ignored on resume; with a converged student pass --lr 1.5e-4: at the default 5e-4 it first "
+                        "loses ground, docs/teacher-experiments.md, session 15)")
     p.add_argument("--teacher-lookahead", dest="teacher_lookahead", type=int, default=d.teacher_lookahead,
                    metavar="K",
                    help="label the states within 1.5 m of the wall with a one-step lookahead search around the "
