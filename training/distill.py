@@ -112,8 +112,8 @@ class DistillArgs:
     """weights of the six bank-angle bins (0-15 ... 75-90 deg) in the episodes' task draw
     (GapVecEnv.set_tilt_weights); None: the gap set's distribution as is"""
     init_from: str | None = None
-    """a distillation checkpoint (run directory, RUN/snapshots/iter_NN.pt or an averaged .pt)
-    whose student (weights and norm statistics) starts this run instead of a fresh network,
+    """a distillation checkpoint (run directory, RUN/snapshots/iter_NN.pt or an averaged .pt) or an
+    exported pixel policy (.onnx) whose student (weights and norm statistics) starts this run instead of a fresh network,
     e.g. to re-distil the shipped student from a better teacher; its architecture must match.
     Ignored on resume (the run's own checkpoint holds the student)"""
 
