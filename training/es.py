@@ -23,9 +23,9 @@ import torch
 
 from sim_bridge.env import EnvConfig, GapVecEnv
 from sim_bridge.gapset import load_gapset
-from sim_bridge.kernels import NO_SECTION
 
 from .evaluate import evaluate
+from .lookahead import clearance_margin
 from .networks import PointPolicy
 from .perturb_search import fly
 from .ppo import TorchEvalPolicy, load_point_actor
@@ -122,8 +122,7 @@ def fly_groups(head: PerturbedHead, env: GapVecEnv, tasks, flat: torch.Tensor, h
             raise ValueError("a margin fitness needs an env with ghost_wall=True")
         c = env.min_clearance
         ok = ok & (c > 0.0)
-        margin = np.where(c >= NO_SECTION, -1.0, np.clip(c / margin_scale_m, -1.0, 1.0))
-        fit = ok * (1.0 + w_return * nret) + w_margin * margin
+        fit = ok * (1.0 + w_return * nret) + w_margin * clearance_margin(c, margin_scale_m)
     else:
         fit = ok + w_return * nret
     return fit.reshape(G, -1), ok.reshape(G, -1)

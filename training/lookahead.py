@@ -36,6 +36,12 @@ class LookaheadConfig:
     seed: int = 0
 
 
+def clearance_margin(clearance: np.ndarray, scale: float) -> np.ndarray:
+    """clip(clearance / scale, -1, 1) per episode (``GapVecEnv.min_clearance``, m, through a ghost
+    wall); -1 for an episode that never reached the wall (``NO_SECTION``)."""
+    return np.where(clearance >= NO_SECTION, -1.0, np.clip(clearance / scale, -1.0, 1.0))
+
+
 def settle_episodes(env: GapVecEnv, term: np.ndarray, trunc: np.ndarray, info: dict, ok: np.ndarray,
                     done: np.ndarray) -> bool:
     """After a step: mark the episodes that just ended in ``done`` (their success in ``ok``, both
@@ -66,8 +72,7 @@ def flight_scores(env: GapVecEnv, obs: dict, base, offsets: np.ndarray, hold: in
             break
     c = env.min_clearance
     ok &= c > 0.0
-    margin = np.where(c >= NO_SECTION, -1.0, np.clip(c / scale, -1.0, 1.0))
-    return ok + w_margin * margin
+    return ok + w_margin * clearance_margin(c, scale)
 
 
 class LookaheadPolicy:
