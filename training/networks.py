@@ -95,7 +95,9 @@ class PointEncoder(nn.Module):
         return torch.cat([mean, mom, orient], dim=-1)
 
     def forward(self, pts_norm: torch.Tensor, pts_m: torch.Tensor) -> torch.Tensor:
-        return torch.cat([self.act(self.net(pts_norm)).amax(dim=1), self.summaries(pts_m)], dim=-1)
+        # ELU is increasing, so max over points of ELU(h) == ELU(max over points of h): taking
+        # the max first runs the last activation on [B, 64] instead of [B, 32, 64] (the same values)
+        return torch.cat([self.act(self.net(pts_norm).amax(dim=1)), self.summaries(pts_m)], dim=-1)
 
 
 class PointPolicy(nn.Module):
