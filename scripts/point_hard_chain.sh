@@ -7,13 +7,14 @@
 # 2 cores, ~8 h with a second run on the machine. Stage 8's average (PREFIX.pt) is session 9's teacher,
 # the one pixel.onnx was distilled from; stages 9-10 (session 12, ~1 h) fine-tune it by evolution
 # strategies into session 12's point_hard.onnx (PREFIX-es.pt); stage 11 (session 15, ~40 min on one core)
-# distils the one-step lookahead search around it back into it (`gaprt-train point-dagger`): the shipped
-# point_hard.onnx (PREFIX-pd.pt).
+# distils the one-step lookahead search around it back into it (`gaprt-train point-dagger`): session 15's
+# point_hard.onnx (PREFIX-pd.pt); stage 12 (sessions 15-16, ~50 min on one core) does it again with the
+# search's base re-set every 6 iterations: the shipped point_hard.onnx (PREFIX-pd2.pt).
 #
 # usage: scripts/point_hard_chain.sh PREFIX [TEACHER_ARGS...]
-#   PREFIX        run directories PREFIX-1 .. PREFIX-11, the stage averages PREFIX-4.pt .. PREFIX-7.pt
-#                 (PREFIX-6.pt: session 8's teacher), PREFIX.pt (session 9's, pixel.onnx's teacher) and
-#                 PREFIX-es.pt (session 12's point_hard.onnx), PREFIX-pd.pt (the shipped one)
+#   PREFIX        run directories PREFIX-1 .. PREFIX-12, the stage averages PREFIX-4.pt .. PREFIX-7.pt
+#                 (PREFIX-6.pt: session 8's teacher), PREFIX.pt (session 9's), PREFIX-es.pt (session 12's
+#                 point_hard.onnx), PREFIX-pd.pt (session 15's) and PREFIX-pd2.pt (the shipped one)
 #   TEACHER_ARGS  added to every stage, e.g. --no-awareness (the paper's w/o-DA ablation);
 #                 not --reward, which the stages set themselves
 #
@@ -23,7 +24,7 @@
 # 150 iterations (stages 1-2 of the shipped chain predate that).
 set -euo pipefail
 if [ $# -lt 1 ] || [[ $1 == -* ]]; then
-    sed -n '2,23p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,24p' "$0" | sed 's/^# \{0,1\}//'
     exit 2
 fi
 prefix=$1
@@ -88,8 +89,17 @@ gaprt-train es --source "$prefix-9/es_00060.pt" --out "$prefix-10" --lr 2e-4 --s
     --out "$prefix-es.pt"
 echo "teacher after ES: $prefix-es.pt (export with: gaprt-train export $prefix-es.pt --out FILE.onnx)"
 # 11 (session 15): DAgger with the lookahead search around the ES teacher as the expert (17 iterations of 512
-# episodes, 32 candidates), and the mean of iterations 10-17: the shipped point_hard.onnx
+# episodes, 32 candidates), and the mean of iterations 10-17: session 15's point_hard.onnx
 gaprt-train point-dagger --source "$prefix-es.pt" --out "$prefix-11" --iterations 17 --episodes 512 --candidates 32 \
     --lr 2e-4 --epochs 4 --eval-episodes 1000 --threads "${THREADS:-1}"
 [ -f "$prefix-pd.pt" ] || gaprt-train average "$prefix-11"/it_0{10..17}.pt --out "$prefix-pd.pt"
 echo "teacher after point-dagger: $prefix-pd.pt (export with: gaprt-train export $prefix-pd.pt --out FILE.onnx)"
+# 12 (sessions 15-16): point-dagger again from that mean, the search's base re-set to the learner every 6 iterations;
+# the shipped run was stopped after iteration 17 and resumed (a resume starts with an empty sample buffer) until
+# it was stopped after 19: two calls replay that. The mean of iterations 12-19: the shipped point_hard.onnx
+for n in 17 19; do
+    gaprt-train point-dagger --source "$prefix-pd.pt" --out "$prefix-12" --iterations $n --episodes 512 --candidates 32 \
+        --lr 2e-4 --epochs 4 --eval-episodes 1000 --rebase-every 6 --threads "${THREADS:-1}"
+done
+[ -f "$prefix-pd2.pt" ] || gaprt-train average "$prefix-12"/it_0{12..19}.pt --out "$prefix-pd2.pt"
+echo "teacher after point-dagger 2: $prefix-pd2.pt (export with: gaprt-train export $prefix-pd2.pt --out FILE.onnx)"
