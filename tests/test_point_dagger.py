@@ -42,6 +42,13 @@ def test_a_tiny_run_moves_the_learner_snapshots_and_resumes(tmp_path):
     res3 = train(PointDaggerArgs(**{**args.__dict__, "iterations": 3}), log=lambda *_: None)
     assert [h["iteration"] for h in res3["history"]] == [0, 1, 2, 3]
     assert len((tmp_path / "pd" / "progress.csv").read_text().splitlines()) == 4
+    # the resumed iteration 3 is the one an uninterrupted run flies: same samples, same weights
+    whole = train(PointDaggerArgs(**{**args.__dict__, "iterations": 3, "out": str(tmp_path / "whole")}),
+                  log=lambda *_: None)
+    assert whole["history"][-1]["samples"] == res3["history"][-1]["samples"]
+    a = torch.load(tmp_path / "pd" / "it_003.pt", weights_only=False)["actor"]
+    b = torch.load(tmp_path / "whole" / "it_003.pt", weights_only=False)["actor"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
     with pytest.raises(ValueError, match="other settings"):
         train(PointDaggerArgs(**{**args.__dict__, "sigma": 0.3}), log=lambda *_: None)
 

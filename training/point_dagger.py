@@ -82,6 +82,29 @@ def collect(learner_policy, expert: LookaheadPolicy, env: GapVecEnv, tasks, expe
     return (np.concatenate(P), np.concatenate(R), np.concatenate(Y), np.concatenate(NR), ok, by_expert)
 
 
+BUFFER_FILE = "buffer.npz"
+
+
+def save_buffer(path: Path, buf: dict, iteration: int) -> None:
+    """Write the sample buffer (one array per iteration's collection and key) after ``iteration``,
+    replacing the previous one (a resume then trains on the same samples as an uninterrupted run)."""
+    tmp = path.with_name(path.name + ".tmp.npz")
+    arrays = {f"{k}_{i}": v for k, vs in buf.items() for i, v in enumerate(vs)}
+    np.savez(tmp, iteration=np.int64(iteration), chunks=np.int64(len(buf["y"])), **arrays)
+    tmp.rename(path)
+
+
+def load_buffer(path: Path, iteration: int) -> dict | None:
+    """The buffer :func:`save_buffer` wrote after ``iteration``, or None (no file, or another iteration's)."""
+    if not path.exists():
+        return None
+    with np.load(path) as z:
+        if int(z["iteration"]) != iteration:
+            return None
+        n = int(z["chunks"])
+        return {k: [z[f"{k}_{i}"] for i in range(n)] for k in ("pts", "pro", "y", "w")}
+
+
 def train(args: PointDaggerArgs, log=print) -> dict:
     """Run the expert iteration; per iteration write ``it_NNN.onnx`` and a row of ``progress.csv``."""
     from .export import export_point_policy
@@ -111,15 +134,20 @@ def train(args: PointDaggerArgs, log=print) -> dict:
     buf = {k: [] for k in ("pts", "pro", "y", "w")}
     fields = ["iteration", "success_rate", "collect_success_learner", "collect_success_expert", "samples",
               "changed_share", "loss", "collect_s", "train_s", "wall_s"]
-    if ck is not None:  # resume: the learner, its optimiser, the base and the rng; the buffer starts empty
+    if ck is not None:  # resume: the learner, its optimiser, the base, the rngs and the sample buffer
         learner.load_state_dict(ck["actor"])
         base.load_state_dict(ck["base"])
         opt.load_state_dict(ck["opt"])
         rng.bit_generator.state = ck["rng"]
         expert.rng.bit_generator.state = ck["expert_rng"]
+        if "torch_rng" in ck:
+            torch.set_rng_state(ck["torch_rng"])
         history, start = ck["history"], ck["iteration"]
         t0 = time.perf_counter() - history[-1]["wall_s"]
-        log(f"resuming {out} at iteration {start} (the sample buffer starts empty)")
+        buf = load_buffer(out / BUFFER_FILE, start)
+        kept = "the sample buffer as it was" if buf else "the sample buffer starts empty (no buffer.npz of this iteration)"
+        buf = buf or {k: [] for k in ("pts", "pro", "y", "w")}
+        log(f"resuming {out} at iteration {start} ({kept})")
     else:
         history, start = [], 0
         t0 = time.perf_counter()
@@ -186,7 +214,10 @@ def train(args: PointDaggerArgs, log=print) -> dict:
         torch.save({"kind": "point_dagger", "arch": actor_arch(learner), "actor": learner.state_dict(),
                     "base": base.state_dict(),
                     "opt": opt.state_dict(), "rng": rng.bit_generator.state,
-                    "expert_rng": expert.rng.bit_generator.state, "args": asdict(args), "iteration": it,
+                    "expert_rng": expert.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                    "args": asdict(args), "iteration": it,
                     "history": history, "training": meta}, tmp)
         tmp.rename(out / f"it_{it:03d}.pt")
+        save_buffer(out / BUFFER_FILE, buf, it)
     return {"history": history}
+
