@@ -411,3 +411,13 @@ def test_cli_help_json_and_bad_inputs(teacher, tmp_path, capsys):
     _, ns = _cli(["distill", "--teacher", teacher, "--noise", "colour=1", "--out", str(out)])
     with pytest.raises(ValueError, match="unknown noise"):
         run(ns)
+
+
+def test_the_model_card_says_where_the_labels_came_from():
+    from training.distill import training_metadata
+
+    ck = {"args": {"gaps": "hard", "seed": 0, "teacher_lookahead": 0}, "iteration": 3, "env_steps": 10,
+          "samples_trained": 5, "wall_s": 1.0}
+    assert training_metadata(ck, "runs/x")["algorithm"].endswith("(teacher-labelled)")
+    ck["args"]["teacher_lookahead"] = 32
+    assert "32-candidate lookahead search" in training_metadata(ck, "runs/x")["algorithm"]

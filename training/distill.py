@@ -573,7 +573,10 @@ def init_student(student: PixelPolicy, args: DistillArgs) -> dict:
 def training_metadata(ck: dict, run_dir: str | Path) -> dict:
     """The ``training`` entry of the exported model's metadata."""
     a = ck["args"]
-    return {"algorithm": "online distillation: behaviour cloning + DAgger (teacher-labelled)",
+    k = int(a.get("teacher_lookahead") or 0)
+    labels = (f"labels within 1.5 m of the wall from a {k}-candidate lookahead search around the teacher"
+              if k > 1 else "teacher-labelled")
+    return {"algorithm": f"online distillation: behaviour cloning + DAgger ({labels})",
             "teachers": ck.get("teachers", []),
             "gaps": [a["gaps"]] + ([a["gaps2"]] if a.get("gaps2") else []),
             "iterations": int(ck["iteration"]), "env_steps": int(ck["env_steps"]),
