@@ -145,7 +145,8 @@ def train(args: PointDaggerArgs, log=print) -> dict:
         history, start = ck["history"], ck["iteration"]
         t0 = time.perf_counter() - history[-1]["wall_s"]
         buf = load_buffer(out / BUFFER_FILE, start)
-        kept = "the sample buffer as it was" if buf else "the sample buffer starts empty (no buffer.npz of this iteration)"
+        kept = ("the sample buffer as it was" if buf
+                else f"the sample buffer starts empty: no {BUFFER_FILE} of this iteration")
         buf = buf or {k: [] for k in ("pts", "pro", "y", "w")}
         log(f"resuming {out} at iteration {start} ({kept})")
     else:
