@@ -94,12 +94,12 @@ gaprt-train point-dagger --source "$prefix-es.pt" --out "$prefix-11" --iteration
     --lr 2e-4 --epochs 4 --eval-episodes 1000 --threads "${THREADS:-1}"
 [ -f "$prefix-pd.pt" ] || gaprt-train average "$prefix-11"/it_0{10..17}.pt --out "$prefix-pd.pt"
 echo "teacher after point-dagger: $prefix-pd.pt (export with: gaprt-train export $prefix-pd.pt --out FILE.onnx)"
-# 12 (sessions 15-16): point-dagger again from that mean, the search's base re-set to the learner every 6 iterations;
-# the shipped run was stopped after iteration 17 and resumed (a resume starts with an empty sample buffer) until
-# it was stopped after 19: two calls replay that. The mean of iterations 12-19: the shipped point_hard.onnx
-for n in 17 19; do
-    gaprt-train point-dagger --source "$prefix-pd.pt" --out "$prefix-12" --iterations $n --episodes 512 --candidates 32 \
-        --lr 2e-4 --epochs 4 --eval-episodes 1000 --rebase-every 6 --threads "${THREADS:-1}"
-done
+# 12 (sessions 15-16): point-dagger again from that mean, the search's base re-set to the learner every 6 iterations,
+# and the mean of iterations 12-19: the shipped point_hard.onnx. The shipped run was stopped after iteration 17 and
+# resumed with an empty sample buffer (point-dagger did not keep it then) and iterations 1-17 ran before the
+# encoder's ELU moved after the max (same values, gradients differ on rounding ties): this call, uninterrupted,
+# replays the method, not the shipped weights.
+gaprt-train point-dagger --source "$prefix-pd.pt" --out "$prefix-12" --iterations 19 --episodes 512 --candidates 32 \
+    --lr 2e-4 --epochs 4 --eval-episodes 1000 --rebase-every 6 --threads "${THREADS:-1}"
 [ -f "$prefix-pd2.pt" ] || gaprt-train average "$prefix-12"/it_0{12..19}.pt --out "$prefix-pd2.pt"
 echo "teacher after point-dagger 2: $prefix-pd2.pt (export with: gaprt-train export $prefix-pd2.pt --out FILE.onnx)"

@@ -420,4 +420,4 @@ def test_the_model_card_says_where_the_labels_came_from():
           "samples_trained": 5, "wall_s": 1.0}
     assert training_metadata(ck, "runs/x")["algorithm"].endswith("(teacher-labelled)")
     ck["args"]["teacher_lookahead"] = 32
-    assert "32-candidate lookahead search" in training_metadata(ck, "runs/x")["algorithm"]
+    assert "from 1.5 m before the wall on, by a 32-candidate lookahead search" in training_metadata(ck, "runs/x")["algorithm"]

@@ -49,6 +49,7 @@ def test_a_tiny_run_moves_the_learner_snapshots_and_resumes(tmp_path):
     a = torch.load(tmp_path / "pd" / "it_003.pt", weights_only=False)["actor"]
     b = torch.load(tmp_path / "whole" / "it_003.pt", weights_only=False)["actor"]
     assert all(torch.equal(a[k], b[k]) for k in a)
+    assert sorted(p.name for p in (tmp_path / "pd").glob("buffer_*.npz")) == ["buffer_003.npz"]  # the last one only
     with pytest.raises(ValueError, match="other settings"):
         train(PointDaggerArgs(**{**args.__dict__, "sigma": 0.3}), log=lambda *_: None)
 

@@ -707,7 +707,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "squashed action), from the source's weights with its normalisation fixed. Writes "
                                    "it_NNN.onnx / .pt and progress.csv per iteration and evaluates on --eval-episodes "
                                    "seeded episodes; run the same command again to resume (the sample buffer is kept in "
-                                   "OUT/buffer.npz, ~120 MB at the default capacity, so a resumed run trains on what an "
+                                   "OUT/buffer_NNN.npz, ~120 MB at the default capacity, so a resumed run trains on what an "
                                    "uninterrupted one would). With --rebase-every N the search's base becomes the learner every N "
                                    "iterations. Measured: docs/teacher-experiments.md, session 14.")
     p.add_argument("--source", required=True, help="point policy to start from (.onnx, teacher run or checkpoint, es snapshot)")

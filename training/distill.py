@@ -574,8 +574,11 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
     """The ``training`` entry of the exported model's metadata."""
     a = ck["args"]
     k = int(a.get("teacher_lookahead") or 0)
-    labels = (f"labels within 1.5 m of the wall from a {k}-candidate lookahead search around the teacher"
-              if k > 1 else "teacher-labelled")
+    from .lookahead import LookaheadConfig
+
+    near = LookaheadConfig().near_m  # what make_groups gives the search
+    labels = (f"teacher-labelled; from {near:g} m before the wall on, by a {k}-candidate lookahead search "
+              "around the teacher" if k > 1 else "teacher-labelled")
     return {"algorithm": f"online distillation: behaviour cloning + DAgger ({labels})",
             "teachers": ck.get("teachers", []),
             "gaps": [a["gaps"]] + ([a["gaps2"]] if a.get("gaps2") else []),

@@ -96,7 +96,8 @@ class PointEncoder(nn.Module):
 
     def forward(self, pts_norm: torch.Tensor, pts_m: torch.Tensor) -> torch.Tensor:
         # ELU is increasing, so max over points of ELU(h) == ELU(max over points of h): taking
-        # the max first runs the last activation on [B, 64] instead of [B, 32, 64] (the same values)
+        # the max first runs the last activation on [B, 64] instead of [B, 32, 64]. The same values;
+        # the gradient differs only where ELU rounds distinct h < 0 to one value (it now goes to the largest)
         return torch.cat([self.act(self.net(pts_norm).amax(dim=1)), self.summaries(pts_m)], dim=-1)
 
 

@@ -82,28 +82,27 @@ def collect(learner_policy, expert: LookaheadPolicy, env: GapVecEnv, tasks, expe
     return (np.concatenate(P), np.concatenate(R), np.concatenate(Y), np.concatenate(NR), ok, by_expert)
 
 
-BUFFER_FILE = "buffer.npz"
+def buffer_path(out: Path, iteration: int) -> Path:
+    """Where the sample buffer after ``iteration`` is kept (beside ``it_NNN.pt``)."""
+    return out / f"buffer_{iteration:03d}.npz"
 
 
-def save_buffer(path: Path, buf: dict, iteration: int) -> None:
-    """Write the sample buffer (one array per iteration's collection and key) after ``iteration``,
-    replacing the previous one (a resume then trains on the same samples as an uninterrupted run)."""
-    tmp = path.with_name(path.name + ".tmp.npz")
+def save_buffer(path: Path, buf: dict) -> None:
+    """Write the sample buffer (one array per iteration's collection and key), atomically (a resume
+    then trains on the same samples as an uninterrupted run)."""
+    tmp = path.with_name(path.stem + ".tmp.npz")
     arrays = {f"{k}_{i}": v for k, vs in buf.items() for i, v in enumerate(vs)}
-    np.savez(tmp, iteration=np.int64(iteration), chunks=np.int64(len(buf["y"])), **arrays)
+    np.savez(tmp, chunks=np.int64(len(buf["y"])), **arrays)
     tmp.rename(path)
 
 
-def load_buffer(path: Path, iteration: int) -> dict | None:
-    """The buffer :func:`save_buffer` wrote after ``iteration``, or None (no file, or another iteration's)."""
+def load_buffer(path: Path) -> dict | None:
+    """The buffer :func:`save_buffer` wrote, or None where there is no such file."""
     if not path.exists():
         return None
     with np.load(path) as z:
-        if int(z["iteration"]) != iteration:
-            return None
         n = int(z["chunks"])
         return {k: [z[f"{k}_{i}"] for i in range(n)] for k in ("pts", "pro", "y", "w")}
-
 
 def train(args: PointDaggerArgs, log=print) -> dict:
     """Run the expert iteration; per iteration write ``it_NNN.onnx`` and a row of ``progress.csv``."""
@@ -144,9 +143,9 @@ def train(args: PointDaggerArgs, log=print) -> dict:
             torch.set_rng_state(ck["torch_rng"])
         history, start = ck["history"], ck["iteration"]
         t0 = time.perf_counter() - history[-1]["wall_s"]
-        buf = load_buffer(out / BUFFER_FILE, start)
+        buf = load_buffer(buffer_path(out, start))
         kept = ("the sample buffer as it was" if buf
-                else f"the sample buffer starts empty: no {BUFFER_FILE} of this iteration")
+                else f"the sample buffer starts empty: no {buffer_path(out, start).name}")
         buf = buf or {k: [] for k in ("pts", "pro", "y", "w")}
         log(f"resuming {out} at iteration {start} ({kept})")
     else:
@@ -218,7 +217,8 @@ def train(args: PointDaggerArgs, log=print) -> dict:
                     "expert_rng": expert.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
                     "args": asdict(args), "iteration": it,
                     "history": history, "training": meta}, tmp)
+        save_buffer(buffer_path(out, it), buf)  # before the snapshot: a snapshot always has its buffer
         tmp.rename(out / f"it_{it:03d}.pt")
-        save_buffer(out / BUFFER_FILE, buf, it)
+        buffer_path(out, it - 1).unlink(missing_ok=True)
     return {"history": history}
 
