@@ -82,6 +82,9 @@ def collect(learner_policy, expert: LookaheadPolicy, env: GapVecEnv, tasks, expe
     return (np.concatenate(P), np.concatenate(R), np.concatenate(Y), np.concatenate(NR), ok, by_expert)
 
 
+BUFFER_KEYS = ("pts", "pro", "y", "w")  # gap points, proprioception, labels, loss weights
+
+
 def buffer_path(out: Path, iteration: int) -> Path:
     """Where the sample buffer after ``iteration`` is kept (beside ``it_NNN.pt``)."""
     return out / f"buffer_{iteration:03d}.npz"
@@ -102,7 +105,8 @@ def load_buffer(path: Path) -> dict | None:
         return None
     with np.load(path) as z:
         n = int(z["chunks"])
-        return {k: [z[f"{k}_{i}"] for i in range(n)] for k in ("pts", "pro", "y", "w")}
+        return {k: [z[f"{k}_{i}"] for i in range(n)] for k in BUFFER_KEYS}
+
 
 def train(args: PointDaggerArgs, log=print) -> dict:
     """Run the expert iteration; per iteration write ``it_NNN.onnx`` and a row of ``progress.csv``."""
@@ -130,7 +134,7 @@ def train(args: PointDaggerArgs, log=print) -> dict:
     expert = LookaheadPolicy(TorchEvalPolicy(base), gapset, la_cfg)
     env = GapVecEnv(args.episodes, gapset, config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
     opt = torch.optim.Adam([p for n, p in learner.named_parameters() if n != "log_std"], lr=args.lr)
-    buf = {k: [] for k in ("pts", "pro", "y", "w")}
+    buf = {k: [] for k in BUFFER_KEYS}
     fields = ["iteration", "success_rate", "collect_success_learner", "collect_success_expert", "samples",
               "changed_share", "loss", "collect_s", "train_s", "wall_s"]
     if ck is not None:  # resume: the learner, its optimiser, the base, the rngs and the sample buffer
@@ -146,7 +150,7 @@ def train(args: PointDaggerArgs, log=print) -> dict:
         buf = load_buffer(buffer_path(out, start))
         kept = ("the sample buffer as it was" if buf
                 else f"the sample buffer starts empty: no {buffer_path(out, start).name}")
-        buf = buf or {k: [] for k in ("pts", "pro", "y", "w")}
+        buf = buf or {k: [] for k in BUFFER_KEYS}
         log(f"resuming {out} at iteration {start} ({kept})")
     else:
         history, start = [], 0
@@ -173,7 +177,7 @@ def train(args: PointDaggerArgs, log=print) -> dict:
             size -= len(buf["y"][0])
             for k in buf:
                 buf[k].pop(0)
-        P, R, Y, W = (torch.from_numpy(np.concatenate(buf[k])) for k in ("pts", "pro", "y", "w"))
+        P, R, Y, W = (torch.from_numpy(np.concatenate(buf[k])) for k in BUFFER_KEYS)
         tt = time.perf_counter()
         learner.train()
         losses = []
@@ -221,4 +225,3 @@ def train(args: PointDaggerArgs, log=print) -> dict:
         tmp.rename(out / f"it_{it:03d}.pt")
         buffer_path(out, it - 1).unlink(missing_ok=True)
     return {"history": history}
-
