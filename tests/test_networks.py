@@ -63,3 +63,13 @@ def test_a_feature_constant_in_training_is_ignored():
     assert torch.all(out[:, 1] == 0.0)
     want = (x[:5, [0, 2]] - norm.mean[[0, 2]]) / norm.var[[0, 2]].sqrt()
     torch.testing.assert_close(out[:, [0, 2]], want, rtol=1e-4, atol=1e-4)
+
+
+def test_point_encoder_max_before_its_last_activation_is_the_activation_before_the_max():
+    # the encoder applies ELU after the max over points (cheaper); that is only right for an increasing
+    # activation, and must give what the per-point activation followed by the max gives
+    enc = _trained_like(PointPolicy()).encoder
+    pts = torch.randn(256, 32, 3) * 2.0
+    with torch.no_grad():
+        reference = torch.cat([enc.act(enc.net(pts)).amax(dim=1), enc.summaries(pts)], dim=-1)
+        assert torch.equal(enc(pts, pts), reference)

@@ -572,10 +572,10 @@ def init_student(student: PixelPolicy, args: DistillArgs) -> dict:
 
 def training_metadata(ck: dict, run_dir: str | Path) -> dict:
     """The ``training`` entry of the exported model's metadata."""
-    a = ck["args"]
-    k = int(a.get("teacher_lookahead") or 0)
     from .lookahead import LookaheadConfig
 
+    a = ck["args"]
+    k = int(a.get("teacher_lookahead") or 0)
     near = LookaheadConfig().near_m  # what make_groups gives the search
     labels = (f"teacher-labelled; from {near:g} m before the wall on, by a {k}-candidate lookahead search "
               "around the teacher" if k > 1 else "teacher-labelled")
