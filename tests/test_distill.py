@@ -421,3 +421,16 @@ def test_the_model_card_says_where_the_labels_came_from():
     assert training_metadata(ck, "runs/x")["algorithm"].endswith("(teacher-labelled)")
     ck["args"]["teacher_lookahead"] = 32
     assert "from 1.5 m before the wall on, by a 32-candidate lookahead search" in training_metadata(ck, "runs/x")["algorithm"]
+    ck["args"]["lookahead_near_m"] = 3.0
+    assert "from 3 m before the wall on" in training_metadata(ck, "runs/x")["algorithm"]
+
+
+def test_the_lookahead_searches_from_the_distance_asked(teacher):
+    from training.lookahead import LookaheadTeacher
+
+    groups = make_groups(DistillArgs(teacher=teacher, num_envs=2, teacher_lookahead=4, lookahead_near_m=3.0))
+    assert isinstance(groups[0].teacher, LookaheadTeacher)
+    assert groups[0].teacher.search.cfg.near_m == 3.0 and groups[0].teacher.search.cfg.candidates == 4
+    assert make_groups(DistillArgs(teacher=teacher, num_envs=2, teacher_lookahead=4))[0].teacher.search.cfg.near_m == 1.5
+    with pytest.raises(ValueError, match="lookahead-near-m"):
+        make_groups(DistillArgs(teacher=teacher, num_envs=2, teacher_lookahead=4, lookahead_near_m=0.0))

@@ -124,9 +124,12 @@ class DistillArgs:
         d = np.maximum(-np.asarray(xg, dtype=np.float64), 0.0)
         return (1.0 + self.near_gap_weight * np.exp(-d / self.near_gap_scale_m)).astype(np.float32)
     teacher_lookahead: int = 0
-    """> 1: near the wall (1.5 m) the labels come from a one-step lookahead search around the teacher
-    with this many candidate actions (training.lookahead: 71% -> 86-88% of `hard` for the point
-    teacher); 0: the teacher's own action everywhere. Not with noise"""
+    """> 1: near the wall (``lookahead_near_m``) the labels come from a one-step lookahead search around
+    the teacher with this many candidate actions (training.lookahead: 77.7% -> 89% of `hard` for the
+    shipped point teacher); 0: the teacher's own action everywhere. Not with noise"""
+    lookahead_near_m: float = 1.5
+    """with ``teacher_lookahead``: the search labels the states at most this far in front of the
+    wall's centre plane, m (1.5: 89.3%, 3.0: 91.0% of 300 seed-1 `hard` episodes, ~3x the search)"""
     max_episode_steps: int = 250
     noise: dict = field(default_factory=dict)
     """sensor noise (sim_bridge.env.NoiseConfig fields), e.g. {"depth_m": 0.02, "latency_steps": [0, 2]}"""
@@ -213,7 +216,11 @@ def make_groups(args: DistillArgs) -> list[Group]:
         if args.teacher_lookahead > 1:
             from .lookahead import LookaheadConfig, LookaheadTeacher
 
+            if not args.lookahead_near_m > 0:
+                raise ValueError(f"--lookahead-near-m must be > 0 m, got {args.lookahead_near_m}")
+
             teacher = LookaheadTeacher(teacher, env, LookaheadConfig(candidates=args.teacher_lookahead,
+                                                                     near_m=args.lookahead_near_m,
                                                                      seed=args.seed + start))
         groups.append(Group(gap_label(gaps), env, teacher, slice(start, start + n)))
         start += n
@@ -576,7 +583,7 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
 
     a = ck["args"]
     k = int(a.get("teacher_lookahead") or 0)
-    near = LookaheadConfig().near_m  # what make_groups gives the search
+    near = float(a.get("lookahead_near_m") or LookaheadConfig().near_m)  # older runs: the default
     labels = (f"teacher-labelled; from {near:g} m before the wall on, by a {k}-candidate lookahead search "
               "around the teacher" if k > 1 else "teacher-labelled")
     return {"algorithm": f"online distillation: behaviour cloning + DAgger ({labels})",
@@ -812,10 +819,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "loses ground, docs/teacher-experiments.md, session 15)")
     p.add_argument("--teacher-lookahead", dest="teacher_lookahead", type=int, default=d.teacher_lookahead,
                    metavar="K",
-                   help="label the states within 1.5 m of the wall with a one-step lookahead search around the "
-                        "teacher, K candidate actions each flown ahead in copies of the env (training/lookahead.py; "
-                        "the shipped point teacher: 71%% -> 86-88%% of hard). Costs collection time; not with "
-                        "--noise (default 0: the teacher's own action)")
+                   help="label the states within --lookahead-near-m of the wall with a one-step lookahead search "
+                        "around the teacher, K candidate actions each flown ahead in copies of the env "
+                        "(training/lookahead.py; the shipped point teacher: 77.7%% -> 89%% of hard). Costs collection "
+                        "time (~2x at K = 32); not with --noise (default 0: the teacher's own action)")
+    p.add_argument("--lookahead-near-m", dest="lookahead_near_m", type=float, default=d.lookahead_near_m,
+                   metavar="M",
+                   help=f"with --teacher-lookahead: search the states at most M metres in front of the wall "
+                        f"(default {d.lookahead_near_m:g}; 3.0 searches earlier, 89 -> 91%% of hard, ~3x the search)")
     p.add_argument("--noise", nargs="*", metavar="KEY=VALUE",
                    help="sensor noise for robustness runs (NoiseConfig fields), e.g. depth_m=0.02 "
                         "velocity_m_s=0.05 latency_steps=0,2")
