@@ -434,3 +434,42 @@ def test_the_lookahead_searches_from_the_distance_asked(teacher):
     assert make_groups(DistillArgs(teacher=teacher, num_envs=2, teacher_lookahead=4))[0].teacher.search.cfg.near_m == 1.5
     with pytest.raises(ValueError, match="lookahead-near-m"):
         make_groups(DistillArgs(teacher=teacher, num_envs=2, teacher_lookahead=4, lookahead_near_m=0.0))
+
+
+def test_the_student_driven_episodes_can_be_flown_by_the_mean_of_the_last_snapshots(teacher, tmp_path, monkeypatch,
+                                                                                   capsys):
+    from training.distill import driving_student
+
+    flown = []
+    collect = Collector.collect
+
+    def recording(self, student, buffer, steps_per_env, beta):
+        flown.append({k: v.clone() for k, v in student.state_dict().items()})
+        return collect(self, student, buffer, steps_per_env, beta)
+
+    monkeypatch.setattr(Collector, "collect", recording)
+    out = tmp_path / "dm"
+    kw = dict(teacher=teacher, num_envs=2, chunk_len=8, bc_steps=16, bc_epochs=1, steps_per_iter=16, capacity=64,
+              epochs=1, batch=2, max_episode_steps=12, out=str(out), **SMALL)
+    distill(DistillArgs(dagger_iterations=2, drive_mean=2, **kw), log=lambda m: None)
+    snap = [torch.load(out / "snapshots" / f"iter_0{i}.pt", weights_only=False)["student"] for i in (1, 2, 3)]
+    assert len(flown) == 3  # behaviour cloning, DAgger 1 (one snapshot: the iterate), DAgger 2 (the mean of 1-2)
+    for k, v in flown[1].items():
+        assert torch.equal(v, snap[0][k]), k
+    floats = [k for k, v in snap[0].items() if torch.is_floating_point(v)]
+    for k in floats:
+        assert torch.allclose(flown[2][k], (snap[0][k] + snap[1][k]) / 2, atol=1e-6), k
+    assert any(not torch.equal(flown[2][k], snap[1][k]) for k in floats)  # not the latest iterate
+
+    student = make_student(DistillArgs(**kw))
+    student.load_state_dict(snap[2])
+    assert driving_student(student, out, 3, 1) is student and driving_student(student, out, 1, 4) is student
+    before = {k: v.clone() for k, v in student.state_dict().items()}
+    driver = driving_student(student, out, 3, 2)  # the mean of 2-3
+    for k in floats:
+        assert torch.allclose(driver.state_dict()[k], (snap[1][k] + snap[2][k]) / 2, atol=1e-6), k
+        assert torch.equal(student.state_dict()[k], before[k])  # the iterate trains on, untouched
+    with pytest.raises(ValueError, match="drive-mean"):
+        distill(DistillArgs(drive_mean=0, **{**kw, "out": str(tmp_path / "bad")}), log=lambda m: None)
+    _, ns = _cli(["distill", "--teacher", teacher, "--drive-mean", "0", "--out", str(tmp_path / "bad")])
+    assert run(ns) == 2 and "--drive-mean must be >= 1" in capsys.readouterr().err

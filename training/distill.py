@@ -41,6 +41,7 @@ loop (log / checkpoint / resume) -> CLI.
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import hashlib
 import json
@@ -59,6 +60,7 @@ from gaprt.contract import ACTION_DIM, CAMERA, HOVER_ACTION, IMAGE_SHAPE, PROPRI
 from sim_bridge.env import COLLISION, SUCCESS, TIMEOUT, EnvConfig, GapVecEnv, NoiseConfig
 from sim_bridge.rewards import RewardConfig
 
+from .averaging import average_checkpoints, snapshot_files
 from .onnx_import import is_onnx, pixel_student_from_onnx
 from .runlog import checkpoint_file
 from .student import PixelPolicy, chunk_loss
@@ -130,6 +132,10 @@ class DistillArgs:
     lookahead_near_m: float = 1.5
     """with ``teacher_lookahead``: the search labels the states at most this far in front of the
     wall's centre plane, m (1.5: 89.3%, 3.0: 91.0% of 300 seed-1 `hard` episodes, ~3x the search)"""
+    drive_mean: int = 1
+    """the student-driven episodes of a DAgger iteration are flown by the mean of the weights of the
+    run's last ``drive_mean`` snapshots (:func:`driving_student`), the kind of policy that ships
+    (`gaprt-train average`), instead of the latest iterate (1). Training goes on from the iterate"""
     max_episode_steps: int = 250
     noise: dict = field(default_factory=dict)
     """sensor noise (sim_bridge.env.NoiseConfig fields), e.g. {"depth_m": 0.02, "latency_steps": [0, 2]}"""
@@ -513,6 +519,25 @@ def save_checkpoint(path: Path, student, opt, args: DistillArgs, iteration: int,
         os.replace(tmp, target)  # never leave a half-written checkpoint
 
 
+def driving_student(student: PixelPolicy, run_dir: str | Path, iteration: int, k: int) -> PixelPolicy:
+    """The network that flies the student-driven episodes of the iteration after ``iteration`` done
+    (0: behaviour cloning; the run's snapshots ``iter_01`` ... ``iter_NN``, NN = ``iteration``, are on disk).
+
+    ``k`` <= 1, or fewer than two snapshots yet: ``student`` itself. Otherwise a copy whose weights
+    and norm statistics are the mean of the last ``k`` of those snapshots (the iterates a DAgger student is shipped as the mean of move from one
+    iteration to the next by more than they improve: session 18, single iterates 64-68% of `hard`
+    where the mean of eight passes 81.5%)."""
+    if k <= 1 or iteration < 2:
+        return student
+    files = snapshot_files(run_dir, first=max(1, iteration - k + 1), last=iteration)
+    if len(files) < 2:
+        return student
+    driver = copy.deepcopy(student)
+    driver.load_state_dict(average_checkpoints(files)["student"])
+    driver.eval()
+    return driver
+
+
 def load_student(run_dir: str | Path) -> tuple[PixelPolicy, dict]:
     """The student of a distillation run's checkpoint, with the checkpoint."""
     ck = torch.load(checkpoint_file(run_dir), weights_only=False, map_location="cpu")
@@ -620,6 +645,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(args.torch_threads)
     torch.manual_seed(args.seed)
+    if args.drive_mean < 1:
+        raise ValueError(f"--drive-mean must be >= 1 snapshot, got {args.drive_mean}")
     groups = make_groups(args)
     N, L = args.num_envs, args.chunk_len
     bc_T, it_T = args.steps_per_env(args.bc_steps), args.steps_per_env(args.steps_per_iter)
@@ -676,7 +703,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
         refill = args.refill_steps if args.refill_steps is not None else args.bc_steps
         T = min(args.steps_per_env(refill), (buffer.capacity // N) * L)
         if T > 0:
-            st = collector.collect(student, buffer, T, args.beta(start_iter))
+            st = collector.collect(driving_student(student, out, start_iter, args.drive_mean), buffer, T,
+                                   args.beta(start_iter))
             counters["env_steps"] += st["samples"]
             student.update_norms(torch.from_numpy(buffer.proprio[st["slots"]]))
             log(f"refilled the buffer with {st['samples']:,} samples in {st['wall_s']:.1f} s "
@@ -685,7 +713,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
         beta = args.beta(it)
         phase = "bc" if it == 0 else "dagger"
         # ---- collect: drive (teacher with probability beta, else the student), label with the teacher ----
-        st = collector.collect(student, buffer, bc_T if it == 0 else it_T, beta)
+        st = collector.collect(driving_student(student, out, it, args.drive_mean), buffer,
+                               bc_T if it == 0 else it_T, beta)
         counters["env_steps"] += st["samples"]
         student.update_norms(torch.from_numpy(buffer.proprio[st["slots"]]))
         # ---- train on the aggregated buffer ----
@@ -827,6 +856,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    metavar="M",
                    help=f"with --teacher-lookahead: search the states at most M metres in front of the wall "
                         f"(default {d.lookahead_near_m:g}; 3.0 searches earlier, 89 -> 91%% of hard, ~3x the search)")
+    p.add_argument("--drive-mean", dest="drive_mean", type=int, default=d.drive_mean, metavar="K",
+                   help="the student-driven episodes are flown by the mean of the run's last K snapshots, the kind "
+                        "of policy that ships (`gaprt-train average`), not the latest iterate; training goes on "
+                        f"from the iterate (default {d.drive_mean}: the iterate)")
     p.add_argument("--noise", nargs="*", metavar="KEY=VALUE",
                    help="sensor noise for robustness runs (NoiseConfig fields), e.g. depth_m=0.02 "
                         "velocity_m_s=0.05 latency_steps=0,2")
@@ -856,6 +889,9 @@ def run(ns: argparse.Namespace) -> int:
     if args.teacher_sees_noise and not args.noise:
         print("error: --teacher-sees-noise needs --noise (without noise the teacher sees what the student sees)",
               file=sys.stderr)
+        return 2
+    if args.drive_mean < 1:
+        print(f"error: --drive-mean must be >= 1 snapshot, got {args.drive_mean}", file=sys.stderr)
         return 2
     if args.teacher_lookahead > 1 and args.noise:
         print("error: --teacher-lookahead needs clean sensors (the search flies copies of the env, which do not "
