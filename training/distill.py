@@ -135,7 +135,8 @@ class DistillArgs:
     drive_mean: int = 1
     """the student-driven episodes of a DAgger iteration are flown by the mean of the weights of the
     run's last ``drive_mean`` snapshots (:func:`driving_student`), the kind of policy that ships
-    (`gaprt-train average`), instead of the latest iterate (1). Training goes on from the iterate"""
+    (`gaprt-train average`), instead of the latest iterate (1). Training goes on from the iterate.
+    Session 18: 8 did not help (docs/teacher-experiments.md)"""
     max_episode_steps: int = 250
     noise: dict = field(default_factory=dict)
     """sensor noise (sim_bridge.env.NoiseConfig fields), e.g. {"depth_m": 0.02, "latency_steps": [0, 2]}"""
@@ -859,7 +860,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--drive-mean", dest="drive_mean", type=int, default=d.drive_mean, metavar="K",
                    help="the student-driven episodes are flown by the mean of the run's last K snapshots, the kind "
                         "of policy that ships (`gaprt-train average`), not the latest iterate; training goes on "
-                        f"from the iterate (default {d.drive_mean}: the iterate)")
+                        f"from the iterate (default {d.drive_mean}: the iterate; session 18: K 8 did not help, the means of "
+                        "its iterates flew no better than those of the plain run's, docs/teacher-experiments.md)")
     p.add_argument("--noise", nargs="*", metavar="KEY=VALUE",
                    help="sensor noise for robustness runs (NoiseConfig fields), e.g. depth_m=0.02 "
                         "velocity_m_s=0.05 latency_steps=0,2")
