@@ -525,9 +525,8 @@ def driving_student(student: PixelPolicy, run_dir: str | Path, iteration: int, k
     (0: behaviour cloning; the run's snapshots ``iter_01`` ... ``iter_NN``, NN = ``iteration``, are on disk).
 
     ``k`` <= 1, or fewer than two snapshots yet: ``student`` itself. Otherwise a copy whose weights
-    and norm statistics are the mean of the last ``k`` of those snapshots (the iterates a DAgger student is shipped as the mean of move from one
-    iteration to the next by more than they improve: session 18, single iterates 64-68% of `hard`
-    where the mean of eight passes 81.5%)."""
+    and norm statistics are the mean of the last ``k`` of those snapshots, the kind of policy that
+    ships (single iterates fly 64-73% of `hard` where the mean of eight passes 81.5%, session 18)."""
     if k <= 1 or iteration < 2:
         return student
     files = snapshot_files(run_dir, first=max(1, iteration - k + 1), last=iteration)
