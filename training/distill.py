@@ -527,7 +527,7 @@ def driving_student(student: PixelPolicy, run_dir: str | Path, iteration: int, k
     ``k`` <= 1, or fewer than two snapshots yet: ``student`` itself. Otherwise a copy whose weights
     and norm statistics are the mean of the last ``k`` of those snapshots, the kind of policy that
     ships (single iterates fly 64-73% of `hard` where the mean of eight passes 81.5%, session 18)."""
-    if k <= 1 or iteration < 2:
+    if k <= 1:
         return student
     files = snapshot_files(run_dir, first=max(1, iteration - k + 1), last=iteration)
     if len(files) < 2:
