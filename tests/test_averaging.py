@@ -90,3 +90,39 @@ def test_average_refuses_what_does_not_match(tmp_path, capsys):
     (tmp_path / "empty_run").mkdir()
     assert main(["average", str(tmp_path / "empty_run"), "--out", str(tmp_path / "o.pt")]) == 2
     assert "no snapshots" in capsys.readouterr().err
+
+
+def test_the_weight_ema_follows_every_step_and_keeps_the_modules_buffers():
+    from training.averaging import WeightEMA
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4))
+    start = {k: v.clone() for k, v in net.state_dict().items()}
+    ema = WeightEMA(net, 0.75)
+    history = []
+    for _ in range(3):
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(torch.randn_like(p))
+            net[1].running_mean.add_(1.0)  # a buffer: not averaged, taken from the module
+        ema.update(net)
+        history.append({k: v.clone() for k, v in net.state_dict().items()})
+    state = ema.module_state(net)
+    for name, _ in net.named_parameters():
+        want = start[name]
+        for h in history:
+            want = 0.75 * want + 0.25 * h[name]
+        assert torch.allclose(state[name], want, atol=1e-6), name
+        assert not torch.allclose(state[name], history[-1][name])
+    assert torch.equal(state["1.running_mean"], net[1].running_mean)
+    assert ema.updates == 3
+
+    again = WeightEMA(net, 0.75)  # resuming: the saved average, not the module's weights
+    again.load_state_dict(ema.state_dict())
+    assert again.updates == 3
+    assert all(torch.equal(again.module_state(net)[k], v) for k, v in state.items())
+    with pytest.raises(ValueError, match="different network"):
+        WeightEMA(torch.nn.Linear(2, 2), 0.5).load_state_dict(ema.state_dict())
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="decay"):
+            WeightEMA(net, bad)

@@ -473,3 +473,34 @@ def test_the_student_driven_episodes_can_be_flown_by_the_mean_of_the_last_snapsh
         distill(DistillArgs(drive_mean=0, **{**kw, "out": str(tmp_path / "bad")}), log=lambda m: None)
     _, ns = _cli(["distill", "--teacher", teacher, "--drive-mean", "0", "--out", str(tmp_path / "bad")])
     assert run(ns) == 2 and "--drive-mean must be >= 1" in capsys.readouterr().err
+
+
+def test_an_ema_of_the_weights_is_kept_saved_beside_each_snapshot_and_resumed(teacher, tmp_path, capsys):
+    out = tmp_path / "ema"
+    kw = dict(teacher=teacher, num_envs=2, chunk_len=8, bc_steps=16, bc_epochs=1, steps_per_iter=16, capacity=64,
+              epochs=1, batch=2, max_episode_steps=12, out=str(out), ema_decay=0.5, **SMALL)
+    distill(DistillArgs(dagger_iterations=1, **kw), log=lambda m: None)
+    ck = torch.load(out / "checkpoint.pt", weights_only=False)
+    updates = ck["ema"]["updates"]
+    assert updates > 0
+    snaps = {n: torch.load(out / "snapshots" / f"{n}.pt", weights_only=False) for n in ("iter_02", "ema_02")}
+    ema_student, iterate = snaps["ema_02"]["student"], snaps["iter_02"]["student"]
+    assert ema_student.keys() == iterate.keys() and snaps["ema_02"]["ema_updates"] == updates
+    floats = [k for k, v in iterate.items() if torch.is_floating_point(v)]
+    assert any(not torch.equal(ema_student[k], iterate[k]) for k in floats)  # the average, not the iterate
+    for k, v in ck["ema"]["shadow"].items():
+        assert torch.equal(ema_student[k], v), k
+    student = make_student(DistillArgs(**kw))
+    student.load_state_dict(ema_student)  # loads (and so exports) like a snapshot
+
+    logs = []
+    distill(DistillArgs(dagger_iterations=2, **kw), log=logs.append)  # resumes the EMA, does not restart it
+    assert any(f"EMA of the weights resumed ({updates:,} updates" in m for m in logs), logs
+    ck2 = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert ck2["iteration"] == 3 and (out / "snapshots" / "ema_03.pt").is_file()
+    assert ck2["ema"]["updates"] > updates
+
+    with pytest.raises(ValueError, match="ema-decay"):
+        distill(DistillArgs(**{**kw, "ema_decay": 1.0, "out": str(tmp_path / "bad")}), log=lambda m: None)
+    _, ns = _cli(["distill", "--teacher", teacher, "--ema-decay", "-0.5", "--out", str(tmp_path / "bad")])
+    assert run(ns) == 2 and "--ema-decay must be in [0, 1)" in capsys.readouterr().err

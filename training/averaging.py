@@ -82,3 +82,45 @@ def average_to_file(paths: list[str | Path], out: str | Path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(ck, out)
     return out
+
+
+class WeightEMA:
+    """An exponential moving average of a module's floating-point parameters, updated after every
+    optimizer step (``ema <- decay * ema + (1 - decay) * param``), kept during training where
+    :func:`average_checkpoints` averages snapshots after it. It starts at the module's weights.
+    :meth:`module_state` is the module's ``state_dict`` with the averaged parameters and the
+    module's own buffers (observation statistics), so it loads, averages and exports like a
+    snapshot. ``decay`` in [0, 1): 1 / (1 - decay) optimizer steps is its horizon."""
+
+    def __init__(self, module: torch.nn.Module, decay: float):
+        if not 0.0 <= decay < 1.0:
+            raise ValueError(f"EMA decay must be in [0, 1), got {decay}")
+        self.decay = float(decay)
+        self.names = [n for n, p in module.named_parameters() if torch.is_floating_point(p)]
+        params = dict(module.named_parameters())
+        self.shadow = [params[n].detach().clone() for n in self.names]
+        self.updates = 0
+
+    @torch.no_grad()
+    def update(self, module: torch.nn.Module) -> None:
+        """One step towards ``module``'s current parameters."""
+        params = dict(module.named_parameters())
+        torch._foreach_lerp_(self.shadow, [params[n].detach() for n in self.names], 1.0 - self.decay)
+        self.updates += 1
+
+    def module_state(self, module: torch.nn.Module) -> dict:
+        """``module.state_dict()`` with the averaged parameters in place of its own."""
+        state = {k: v.clone() for k, v in module.state_dict().items()}
+        for n, t in zip(self.names, self.shadow):
+            state[n] = t.clone()
+        return state
+
+    def state_dict(self) -> dict:
+        return {"decay": self.decay, "updates": self.updates, "shadow": dict(zip(self.names, self.shadow))}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict` (same parameter names); the decay stays this object's."""
+        if list(state["shadow"]) != self.names:
+            raise ValueError("the EMA state is of a different network")
+        self.shadow = [state["shadow"][n].detach().clone() for n in self.names]
+        self.updates = int(state["updates"])

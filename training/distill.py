@@ -60,7 +60,7 @@ from gaprt.contract import ACTION_DIM, CAMERA, HOVER_ACTION, IMAGE_SHAPE, PROPRI
 from sim_bridge.env import COLLISION, SUCCESS, TIMEOUT, EnvConfig, GapVecEnv, NoiseConfig
 from sim_bridge.rewards import RewardConfig
 
-from .averaging import average_checkpoints, snapshot_files
+from .averaging import WeightEMA, average_checkpoints, snapshot_files
 from .onnx_import import is_onnx, pixel_student_from_onnx
 from .runlog import checkpoint_file
 from .student import PixelPolicy, chunk_loss
@@ -137,6 +137,13 @@ class DistillArgs:
     run's last ``drive_mean`` snapshots (:func:`driving_student`), the kind of policy that ships
     (`gaprt-train average`), instead of the latest iterate (1). Training goes on from the iterate.
     Session 18: 8 did not help (docs/teacher-experiments.md)"""
+    ema_decay: float = 0.0
+    """> 0: keep an exponential moving average of the student's weights, updated after every
+    optimizer step with this decay (horizon 1 / (1 - decay) steps; an iteration is about
+    epochs x capacity / (batch x chunk_len) steps, 256 by default), saved next to each iteration's
+    snapshot as ``snapshots/ema_NN.pt`` (export / compare it like one) and in the checkpoint (it
+    resumes). It starts at the student's weights when the run starts or resumes without one.
+    Training and driving stay with the iterate. 0: off"""
     max_episode_steps: int = 250
     noise: dict = field(default_factory=dict)
     """sensor noise (sim_bridge.env.NoiseConfig fields), e.g. {"depth_m": 0.02, "latency_steps": [0, 2]}"""
@@ -458,8 +465,10 @@ def batch_loss(student: PixelPolicy, b: dict) -> torch.Tensor:
 
 
 def train_on_buffer(student: PixelPolicy, opt: torch.optim.Optimizer, buffer: ChunkBuffer, epochs: int,
-                    batch: int, rng: np.random.Generator, max_grad_norm: float = 1.0) -> dict:
-    """``epochs`` passes over the buffer's chunks in random batches of ``batch`` chunks."""
+                    batch: int, rng: np.random.Generator, max_grad_norm: float = 1.0,
+                    ema: WeightEMA | None = None) -> dict:
+    """``epochs`` passes over the buffer's chunks in random batches of ``batch`` chunks; ``ema``,
+    if given, is updated after every optimizer step."""
     student.train()
     held = buffer.held()
     losses, samples = [], 0
@@ -474,6 +483,8 @@ def train_on_buffer(student: PixelPolicy, opt: torch.optim.Optimizer, buffer: Ch
             loss.backward()
             torch.nn.utils.clip_grad_norm_(student.parameters(), max_grad_norm)
             opt.step()
+            if ema is not None:
+                ema.update(student)
             losses.append(loss.item())
             samples += int(b["valid"].sum())
     wall = time.perf_counter() - t0
@@ -505,16 +516,23 @@ def make_student(args: DistillArgs | dict) -> PixelPolicy:
 
 
 def save_checkpoint(path: Path, student, opt, args: DistillArgs, iteration: int, counters: dict,
-                    teachers: list[dict], init_from: dict | None = None) -> None:
+                    teachers: list[dict], init_from: dict | None = None, ema: WeightEMA | None = None) -> None:
     """Write the resumable checkpoint ``path`` and, next to it, ``snapshots/iter_NN.pt`` (the
     same without the optimizer): the student changes from one DAgger iteration to the next by
     more than it improves, so every iteration is kept for evaluation and export. ``init_from``:
-    the lineage of the student this run started from (:func:`init_student`), kept in both."""
+    the lineage of the student this run started from (:func:`init_student`), kept in both. With
+    ``ema``, also ``snapshots/ema_NN.pt`` (the same with the averaged weights as ``student``) and the
+    EMA's state in the checkpoint."""
     state = {"student": student.state_dict(), "args": asdict(args), "iteration": iteration,
              "teachers": teachers, **counters, **({"init_from": init_from} if init_from else {})}
     snap = path.parent / "snapshots" / f"iter_{iteration:02d}.pt"
     snap.parent.mkdir(exist_ok=True)
-    for target, extra in ((snap, {}), (path, {"opt": opt.state_dict()})):
+    targets = [(snap, {}), (path, {"opt": opt.state_dict()})]
+    if ema is not None:
+        targets[1][1]["ema"] = ema.state_dict()
+        targets.insert(1, (snap.with_name(f"ema_{iteration:02d}.pt"),
+                           {"student": ema.module_state(student), "ema_decay": ema.decay, "ema_updates": ema.updates}))
+    for target, extra in targets:
         tmp = target.with_suffix(".tmp")
         torch.save({**state, **extra}, tmp)
         os.replace(tmp, target)  # never leave a half-written checkpoint
@@ -647,6 +665,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     torch.manual_seed(args.seed)
     if args.drive_mean < 1:
         raise ValueError(f"--drive-mean must be >= 1 snapshot, got {args.drive_mean}")
+    if not 0.0 <= args.ema_decay < 1.0:
+        raise ValueError(f"--ema-decay must be in [0, 1), got {args.ema_decay}")
     groups = make_groups(args)
     N, L = args.num_envs, args.chunk_len
     bc_T, it_T = args.steps_per_env(args.bc_steps), args.steps_per_env(args.steps_per_iter)
@@ -659,6 +679,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     start_iter = 0
     counters = {"env_steps": 0, "samples_trained": 0, "wall_s": 0.0}
     init_from = None
+    ck: dict = {}
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, weights_only=False, map_location="cpu")
         if "student" not in ck:
@@ -675,6 +696,14 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
             f"{init_from['env_steps']:,} env steps, teachers {[t.get('path') for t in init_from['teachers']]})")
     (out / "args.json").write_text(json.dumps(asdict(args), indent=2))
     teachers = _teacher_info(groups)
+    ema = None
+    if args.ema_decay > 0:
+        ema = WeightEMA(student, args.ema_decay)
+        if "ema" in ck:
+            ema.load_state_dict(ck["ema"])
+            log(f"EMA of the weights resumed ({ema.updates:,} updates, decay {args.ema_decay:g})")
+        else:
+            log(f"EMA of the weights starts at the student's (decay {args.ema_decay:g})")
 
     rng = np.random.default_rng([args.seed, start_iter])
     collector = Collector(groups, args.hidden, rng, label_weight=args.label_weight,
@@ -719,7 +748,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
         student.update_norms(torch.from_numpy(buffer.proprio[st["slots"]]))
         # ---- train on the aggregated buffer ----
         tr = train_on_buffer(student, opt, buffer, args.bc_epochs if it == 0 else args.epochs, args.batch, rng,
-                             args.max_grad_norm)
+                             args.max_grad_norm, ema)
         counters["samples_trained"] += tr["samples"]
         wall = wall_prev + time.perf_counter() - t_start
         counters["wall_s"] = wall
@@ -758,7 +787,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
                 f"(n={row['teacher_episodes']}) | label mse {row['label_mse']:.4f} train loss {tr['loss']:.4f} | "
                 f"{row['env_steps_per_s']:,} steps/s, render {row['render_fps']:,} fps, train "
                 f"{row['train_samples_per_s']:,} samples/s | collect {row['collect_s']}s train {row['train_s']}s")
-        save_checkpoint(ckpt_path, student, opt, args, it + 1, counters, teachers, init_from)
+        save_checkpoint(ckpt_path, student, opt, args, it + 1, counters, teachers, init_from, ema)
     csv_f.close()
     return {"iterations": args.iterations, "env_steps": counters["env_steps"],
             "samples_trained": counters["samples_trained"], "wall_s": round(wall_prev + time.perf_counter() - t_start, 1),
@@ -861,6 +890,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "of policy that ships (`gaprt-train average`), not the latest iterate; training goes on "
                         f"from the iterate (default {d.drive_mean}: the iterate; session 18: K 8 did not help, the means of "
                         "its iterates flew no better than those of the plain run's, docs/teacher-experiments.md)")
+    p.add_argument("--ema-decay", dest="ema_decay", type=float, default=d.ema_decay, metavar="D",
+                   help="keep an exponential moving average of the weights (decay D per optimizer step, horizon "
+                        "1/(1-D) steps; an iteration is ~256 steps by default) and save it as snapshots/ema_NN.pt "
+                        "beside each snapshot, to export or compare like one; training and driving stay with the "
+                        f"iterate (default {d.ema_decay:g}: off)")
     p.add_argument("--noise", nargs="*", metavar="KEY=VALUE",
                    help="sensor noise for robustness runs (NoiseConfig fields), e.g. depth_m=0.02 "
                         "velocity_m_s=0.05 latency_steps=0,2")
@@ -893,6 +927,9 @@ def run(ns: argparse.Namespace) -> int:
         return 2
     if args.drive_mean < 1:
         print(f"error: --drive-mean must be >= 1 snapshot, got {args.drive_mean}", file=sys.stderr)
+        return 2
+    if not 0.0 <= args.ema_decay < 1.0:
+        print(f"error: --ema-decay must be in [0, 1), got {args.ema_decay}", file=sys.stderr)
         return 2
     if args.teacher_lookahead > 1 and args.noise:
         print("error: --teacher-lookahead needs clean sensors (the search flies copies of the env, which do not "
