@@ -499,6 +499,15 @@ def test_an_ema_of_the_weights_is_kept_saved_beside_each_snapshot_and_resumed(te
     ck2 = torch.load(out / "checkpoint.pt", weights_only=False)
     assert ck2["iteration"] == 3 and (out / "snapshots" / "ema_03.pt").is_file()
     assert ck2["ema"]["updates"] > updates
+    from gaprt.policy import OnnxPolicy
+    from training.export import export_run
+
+    path = export_run(out / "snapshots" / "ema_03.pt", tmp_path / "ema.onnx")  # exports like a snapshot
+    meta = OnnxPolicy(str(path), threads=1).meta["training"]
+    assert meta["ema"] == {"decay": 0.5, "updates": ck2["ema"]["updates"]}
+    from training.model_card import write_card
+
+    assert "| weights | the exponential moving average of the weights over" in write_card(str(path), {}, []).read_text()
 
     with pytest.raises(ValueError, match="ema-decay"):
         distill(DistillArgs(**{**kw, "ema_decay": 1.0, "out": str(tmp_path / "bad")}), log=lambda m: None)

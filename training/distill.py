@@ -637,6 +637,8 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
             "seed": a["seed"], "noise": a.get("noise", {}), "run": str(run_dir),
             "args": json.loads(json.dumps(a, default=str)),
             **({"averaged_from": ck["averaged_from"]} if ck.get("averaged_from") else {}),
+            **({"ema": {"decay": float(ck["ema_decay"]), "updates": int(ck["ema_updates"])}}
+               if "ema_decay" in ck else {}),  # snapshots/ema_NN.pt (--ema-decay)
             **({"init_from": ck["init_from"]} if ck.get("init_from") else {})}
 
 

@@ -53,6 +53,9 @@ def write_card(model: str, evals: dict[str, str], commands: list[str], notes: st
     if tr.get("averaged_from"):  # `gaprt-train average`
         src = tr["averaged_from"]
         lines.append(f"| weights | the mean of {len(src)} checkpoints: {', '.join(src)} |")
+    if tr.get("ema"):  # `distill --ema-decay`: snapshots/ema_NN.pt
+        lines.append(f"| weights | the exponential moving average of the weights over {tr['ema']['updates']:,} "
+                     f"optimizer steps (decay {tr['ema']['decay']:g}) |")
     chain, ft = [], tr.get("fine_tune")
     while isinstance(ft, dict):  # `gaprt-train es` / `point-dagger` runs, the latest outermost
         chain.append(ft)
