@@ -139,11 +139,12 @@ class DistillArgs:
     Session 18: 8 did not help (docs/teacher-experiments.md)"""
     ema_decay: float = 0.0
     """> 0: keep an exponential moving average of the student's weights, updated after every
-    optimizer step with this decay (horizon 1 / (1 - decay) steps; an iteration is about
-    epochs x capacity / (batch x chunk_len) steps, 256 by default), saved next to each iteration's
+    optimizer step with this decay (horizon 1 / (1 - decay) steps; an iteration is at most
+    epochs x capacity / (batch x chunk_len) steps, 256 by default, ~241 measured), saved next to each iteration's
     snapshot as ``snapshots/ema_NN.pt`` (export / compare it like one) and in the checkpoint (it
     resumes). It starts at the student's weights when the run starts or resumes without one.
-    Training and driving stay with the iterate. 0: off"""
+    Training and driving stay with the iterate. 0: off. Session 19: 0.9997 over 34 iterations flew
+    within 0.3 points of the uniform mean of the snapshots, not better (docs/teacher-experiments.md)"""
     max_episode_steps: int = 250
     noise: dict = field(default_factory=dict)
     """sensor noise (sim_bridge.env.NoiseConfig fields), e.g. {"depth_m": 0.02, "latency_steps": [0, 2]}"""
@@ -894,9 +895,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "its iterates flew no better than those of the plain run's, docs/teacher-experiments.md)")
     p.add_argument("--ema-decay", dest="ema_decay", type=float, default=d.ema_decay, metavar="D",
                    help="keep an exponential moving average of the weights (decay D per optimizer step, horizon "
-                        "1/(1-D) steps; an iteration is ~256 steps by default) and save it as snapshots/ema_NN.pt "
+                        "1/(1-D) steps; an iteration is ~240-256 steps by default) and save it as snapshots/ema_NN.pt "
                         "beside each snapshot, to export or compare like one; training and driving stay with the "
-                        f"iterate (default {d.ema_decay:g}: off)")
+                        f"iterate (default {d.ema_decay:g}: off; session 19: 0.9997 flew like the mean of the "
+                        "snapshots, not better)")
     p.add_argument("--noise", nargs="*", metavar="KEY=VALUE",
                    help="sensor noise for robustness runs (NoiseConfig fields), e.g. depth_m=0.02 "
                         "velocity_m_s=0.05 latency_steps=0,2")
