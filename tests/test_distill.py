@@ -37,6 +37,12 @@ from training.networks import PointPolicy  # noqa: E402
 SMALL = dict(hidden=16, channels=(8, 16, 16, 16), feature_dim=32, head=(32,), torch_threads=1)
 
 
+def _tiny(teacher: str, out, **extra) -> dict:
+    """DistillArgs fields of a run that takes seconds: 2 envs, 16-sample iterations, the SMALL network."""
+    return dict(teacher=teacher, num_envs=2, chunk_len=8, bc_steps=16, bc_epochs=1, steps_per_iter=16, capacity=64,
+                epochs=1, batch=2, max_episode_steps=12, out=str(out), **SMALL, **extra)
+
+
 @pytest.fixture(scope="module")
 def teacher(tmp_path_factory):
     """A random point policy whose actions vary with the observation (not just hover)."""
@@ -229,8 +235,7 @@ def test_tiny_distill_run_checkpoints_resumes_and_exports(teacher, tmp_path):
     from training.export import export_run, is_distill_run
 
     out = tmp_path / "run"
-    kw = dict(teacher=teacher, num_envs=2, chunk_len=8, bc_steps=16, bc_epochs=1, steps_per_iter=16,
-              capacity=64, epochs=1, batch=2, max_episode_steps=12, out=str(out), **SMALL)
+    kw = _tiny(teacher, out)
     logs = []
     res = distill(DistillArgs(dagger_iterations=1, **kw), log=logs.append)
     assert (out / "checkpoint.pt").exists() and (out / "args.json").exists()
@@ -449,8 +454,7 @@ def test_the_student_driven_episodes_can_be_flown_by_the_mean_of_the_last_snapsh
 
     monkeypatch.setattr(Collector, "collect", recording)
     out = tmp_path / "dm"
-    kw = dict(teacher=teacher, num_envs=2, chunk_len=8, bc_steps=16, bc_epochs=1, steps_per_iter=16, capacity=64,
-              epochs=1, batch=2, max_episode_steps=12, out=str(out), **SMALL)
+    kw = _tiny(teacher, out)
     distill(DistillArgs(dagger_iterations=2, drive_mean=2, **kw), log=lambda m: None)
     snap = [torch.load(out / "snapshots" / f"iter_0{i}.pt", weights_only=False)["student"] for i in (1, 2, 3)]
     assert len(flown) == 3  # behaviour cloning, DAgger 1 (one snapshot: the iterate), DAgger 2 (the mean of 1-2)
@@ -477,8 +481,7 @@ def test_the_student_driven_episodes_can_be_flown_by_the_mean_of_the_last_snapsh
 
 def test_an_ema_of_the_weights_is_kept_saved_beside_each_snapshot_and_resumed(teacher, tmp_path, capsys):
     out = tmp_path / "ema"
-    kw = dict(teacher=teacher, num_envs=2, chunk_len=8, bc_steps=16, bc_epochs=1, steps_per_iter=16, capacity=64,
-              epochs=1, batch=2, max_episode_steps=12, out=str(out), ema_decay=0.5, **SMALL)
+    kw = _tiny(teacher, out, ema_decay=0.5)
     distill(DistillArgs(dagger_iterations=1, **kw), log=lambda m: None)
     ck = torch.load(out / "checkpoint.pt", weights_only=False)
     updates = ck["ema"]["updates"]

@@ -105,7 +105,8 @@ class WeightEMA:
     def update(self, module: torch.nn.Module) -> None:
         """One step towards ``module``'s current parameters."""
         params = dict(module.named_parameters())
-        torch._foreach_lerp_(self.shadow, [params[n].detach() for n in self.names], 1.0 - self.decay)
+        for s, name in zip(self.shadow, self.names):
+            s.lerp_(params[name], 1.0 - self.decay)
         self.updates += 1
 
     def module_state(self, module: torch.nn.Module) -> dict:
