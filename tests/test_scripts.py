@@ -42,3 +42,48 @@ def test_ballistic_entry_room_grows_with_the_gap_and_the_speed():
     assert count[("rhombus", 3.0)] == 0 < count[("rhombus", 6.0)] < count[("rectangle", 6.0)]
     with pytest.raises(SystemExit, match="unknown geometry"):
         be.ballistic_passes("hard", "hexagon", 90.0, 4.0)
+
+
+def _aim_shift():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("aim_shift_search", SCRIPT.parent / "aim_shift_search.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_aim_shift_moves_the_gap_points_as_a_rigid_shift_in_the_gap_frame():
+    import numpy as np
+
+    from sim_bridge.env import EnvConfig, GapVecEnv
+
+    m = _aim_shift()
+    env = GapVecEnv(3, "hard", config=EnvConfig(informed_reset_prob=0.0))
+    obs, _ = env.reset(seed=0)
+    pts = obs["gap_points"]
+    np.testing.assert_allclose(m.shift_points(pts, env, np.zeros((3, 3))), pts, atol=1e-6)
+    A = np.einsum("nji,njk->nik", env.R_wb, env.R_wg)  # gap axes in body coordinates
+    moved = m.shift_points(pts, env, np.tile([0.02, -0.01, 0.0], (3, 1))) - pts
+    np.testing.assert_allclose(np.einsum("npj,nj->np", moved, A[:, :, 1]), 0.02, atol=1e-5)
+    np.testing.assert_allclose(np.einsum("npj,nj->np", moved, A[:, :, 2]), -0.01, atol=1e-5)
+    np.testing.assert_allclose(np.einsum("npj,nj->np", moved, A[:, :, 0]), 0.0, atol=1e-5)
+    c = np.einsum("nji,nj->ni", env.R_wb, env.center - env.p)[:, None]
+    rolled = m.shift_points(pts, env, np.tile([0.0, 0.0, 0.3], (3, 1)))
+    np.testing.assert_allclose(np.linalg.norm(rolled - c, axis=-1), np.linalg.norm(pts - c, axis=-1), atol=1e-5)
+    assert np.abs(rolled - pts).max() > 0.01  # it did rotate
+    o = m.shifted_obs(obs, env, np.tile([0.0, 0.0, 0.0, 0.5], (3, 1)))
+    np.testing.assert_allclose(o["proprio"][:, 2:5], 0.5 * obs["proprio"][:, 2:5], rtol=1e-6)
+    np.testing.assert_array_equal(o["proprio"][:, 5:], obs["proprio"][:, 5:])
+
+
+def test_aim_shift_search_flies_episodes_and_reports_them(capsys):
+    import json
+
+    m = _aim_shift()
+    assert m.main(["--episodes", "3", "--candidates", "4", "--horizon", "15", "--near-m", "3.0", "--mix", "1",
+                   "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert 0.0 <= res["success_rate"] <= 1.0 and res["searched"] > 0
+    with pytest.raises(SystemExit):
+        m.main(["--mix", "31"])  # leaves no room for the current shift and the teacher

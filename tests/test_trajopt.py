@@ -236,3 +236,74 @@ def test_solve_random_hard_tasks(hard):
         res = solve(batch, gap, index=i)
         assert res.converged, (gap.name, np.rad2deg(batch.roll_rad[i]))
         assert replay_ok(res, gap, batch.center_m[i], batch.R_wg[i])
+
+
+# --- re-planning: a moving start, warm starts, the rest of a plan ------------------------------------------
+def test_shift_plan_samples_the_rest_of_the_plan(rolled_rectangle):
+    from training.trajopt import shift_plan
+
+    traj = rolled_rectangle[2].trajectory
+    starts = np.concatenate([[0.0], np.cumsum(traj.durations)])
+    for elapsed in (0.0, 0.5 * traj.durations[0], starts[1] + 0.3 * traj.durations[1]):
+        rest = shift_plan(traj, elapsed)
+        assert rest.n_pieces == traj.n_pieces - int(np.searchsorted(starts, elapsed, side="right") - 1)
+        assert rest.duration == pytest.approx(traj.duration - elapsed, abs=1e-12)
+        ts = np.linspace(0.0, rest.duration, 23)
+        a, b = rest.sample(ts), traj.sample(ts + elapsed)
+        for k in ("p", "v", "a", "j", "omega", "twr"):
+            np.testing.assert_allclose(a[k], b[k], atol=1e-9, err_msg=k)
+    # nearly at a waypoint: that piece is dropped and the next one starts there
+    rest = shift_plan(traj, starts[1] - 0.01, min_piece_s=0.05)
+    assert rest.n_pieces == traj.n_pieces - 1
+    np.testing.assert_allclose(rest.sample(np.array([0.0]))["p"][0], traj.sample(np.array([starts[1]]))["p"][0],
+                               atol=1e-9)
+
+
+def test_replanning_from_a_moving_state_with_a_warm_start(hard, rolled_rectangle):
+    """A start with the acceleration it has (a0) and the rest of the earlier plan as the warm
+    start: the new plan begins exactly in that state, passes the checks, and the warm start
+    needs far fewer iterations than the cold guesses."""
+    from training.trajopt import shift_plan
+
+    task, gap, res = rolled_rectangle
+    t = 0.4
+    s = res.trajectory.sample(np.array([t]))
+    moved = TaskSpec(p0=s["p"][0] + np.array([0.0, 0.02, -0.01]), v0=s["v"][0], center=task.center,
+                     roll_rad=task.roll_rad, yaw_rad=task.yaw_rad, a0=s["a"][0])
+    warm = shift_plan(res.trajectory, t)
+    n_before = warm.n_pieces - 3
+    hot = solve(moved, gap, warm_start=warm, n_before=n_before, nominal_speeds_m_s=())
+    cold = solve(moved, gap, n_before=n_before)
+    assert hot.converged and hot.tries == 1
+    assert hot.iterations < cold.iterations
+    h = hot.trajectory.sample(np.array([0.0]))
+    np.testing.assert_allclose(h["p"][0], moved.p0, atol=1e-9)
+    np.testing.assert_allclose(h["v"][0], moved.v0, atol=1e-9)
+    np.testing.assert_allclose(h["a"][0], moved.a0, atol=1e-9)
+    assert replay_ok(hot, gap, task.center, task.R_wg)
+    with pytest.raises(ValueError, match="pieces"):
+        solve(moved, gap, warm_start=warm, n_before=n_before + 1, nominal_speeds_m_s=())
+
+
+def test_crossing_replan_problem_gradient_and_guess(hard, rolled_rectangle):
+    """n_before = 0 (re-planning inside the crossing: the start is the pre-gap point): the cost's
+    gradient still matches finite differences, and the nominal guess refuses (it needs a q_pre)."""
+    from training.trajopt import shift_plan
+
+    task, gap, res = rolled_rectangle
+    starts = np.concatenate([[0.0], np.cumsum(res.trajectory.durations)])
+    t = starts[2] + 0.3 * res.trajectory.durations[2]  # inside the first crossing piece
+    warm = shift_plan(res.trajectory, t)
+    assert warm.n_pieces == 3
+    s = res.trajectory.sample(np.array([t]))
+    moved = TaskSpec(p0=s["p"][0], v0=s["v"][0], center=task.center, roll_rad=task.roll_rad,
+                     yaw_rad=task.yaw_rad, a0=s["a"][0])
+    prob = _Problem(moved, gap, TrajOptConfig(n_before=0))
+    x = prob.warm_guess(warm) + np.random.default_rng(2).normal(0.0, 0.01, size=prob.warm_guess(warm).shape)
+    f, g = prob.fun(x)
+    num = np.array([(prob.fun(x + e)[0] - prob.fun(x - e)[0]) / 2e-6 for e in np.eye(len(x)) * 1e-6])
+    assert np.max(np.abs(num - g)) / np.max(np.abs(num)) < 1e-4
+    with pytest.raises(ValueError, match="n_before >= 1"):
+        prob.initial_guess(2.0, gap)
+    hot = solve(moved, gap, warm_start=warm, n_before=0, nominal_speeds_m_s=())
+    assert hot.converged and replay_ok(hot, gap, task.center, task.R_wg)

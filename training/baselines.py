@@ -119,7 +119,14 @@ class ToPidPolicy:
         return act
 
 
-BASELINES = {"hover": lambda gaps: HoverPolicy(), "to-pid": lambda gaps: ToPidPolicy(gaps, progress=True)}
+def _to_mpc(gaps):
+    from .replan import ReplanPolicy
+
+    return ReplanPolicy(gaps)
+
+
+BASELINES = {"hover": lambda gaps: HoverPolicy(), "to-pid": lambda gaps: ToPidPolicy(gaps, progress=True),
+             "to-mpc": _to_mpc}
 
 
 def make_baseline(name: str, gaps: str):

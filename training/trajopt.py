@@ -80,6 +80,7 @@ import contextlib
 import ctypes
 import time
 from dataclasses import dataclass, field, replace
+from math import comb
 
 import numpy as np
 from scipy.optimize import minimize
@@ -148,7 +149,7 @@ def blas_threads(n: int = 1):
 class TrajOptConfig:
     """Optimiser settings (SI units). The defaults are tuned for the 'hard' gap set."""
 
-    n_before: int = 2  # approach pieces (start -> the pre-gap waypoint)
+    n_before: int = 2  # approach pieces (start -> the pre-gap waypoint); 0 (warm starts only): the start is it
     n_after: int = 1  # exit pieces (post-gap waypoint -> end); two crossing pieces in between
     samples_far: int = 12  # K of approach / exit pieces: K + 1 samples each (both ends)
     samples_crossing: int = 24  # K of each of the two crossing pieces
@@ -192,6 +193,7 @@ class TaskSpec:
     center: np.ndarray  # gap centre, m
     roll_rad: float  # gap roll about its normal
     yaw_rad: float  # heading of the wall normal
+    a0: np.ndarray | None = None  # start acceleration, m/s^2 (None: zero, a hover start)
 
     @property
     def R_wg(self) -> np.ndarray:
@@ -359,8 +361,8 @@ class _Problem:
 
     def __init__(self, task: TaskSpec, gap: Gap, cfg: TrajOptConfig):
         self.cfg = cfg
-        if cfg.n_before < 1 or cfg.n_after < 1:
-            raise ValueError("need at least one approach and one exit piece")
+        if cfg.n_before < 0 or cfg.n_after < 1:
+            raise ValueError("need n_before >= 0 approach pieces and at least one exit piece")
         self.M = M = cfg.n_before + 2 + cfg.n_after
         self.i_pre = cfg.n_before - 1  # index of q_pre among the M - 1 waypoints
         self.center = np.asarray(task.center, dtype=np.float64)
@@ -368,7 +370,8 @@ class _Problem:
         self.normal = self.R_wg[:, 0]
         self.yaw = float(task.yaw_rad)
         self.h = 0.5 * gap.thickness_m
-        self.head = np.stack([np.asarray(task.p0, float), np.asarray(task.v0, float), np.zeros(3)])
+        a0 = np.zeros(3) if task.a0 is None else np.asarray(task.a0, float)
+        self.head = np.stack([np.asarray(task.p0, float), np.asarray(task.v0, float), a0])
         self.pf0 = self.center + self.R_wg @ np.array([self.h + cfg.end_past_wall_m, 0.0, 0.0])
         self.poly_n, self.poly_d = _halfplanes(_reduced_polygon(gap.polygon_m, cfg.max_polygon_vertices))
         self.body = body_edge_points(spacing=cfg.edge_spacing_m)
@@ -445,14 +448,16 @@ class _Problem:
 
         # structural waypoint / end constraints (directly on the decision variables)
         g_q = np.zeros_like(q)
-        xs = (q[[self.i_pre, self.i_pre + 2]] - self.center) @ self.normal
-        v1, d1 = _cubic(xs[0] + self.x_clear, cfg.end_scale_m)
-        v2, d2 = _cubic(self.x_clear - xs[1], cfg.end_scale_m)
+        # (n_before = 0: the start is the pre-gap point, a re-plan during the crossing; no q_pre term)
+        v1 = 0.0
+        if self.i_pre >= 0:
+            v1, d1 = _cubic((q[self.i_pre] - self.center) @ self.normal + self.x_clear, cfg.end_scale_m)
+            g_q[self.i_pre] += cfg.w_end * d1 * self.normal
+        v2, d2 = _cubic(self.x_clear - (q[self.i_pre + 2] - self.center) @ self.normal, cfg.end_scale_m)
+        g_q[self.i_pre + 2] -= cfg.w_end * d2 * self.normal
         val, d = _cubic(-e[0], cfg.end_scale_m)
         cost_end = cfg.w_end * float(val + v1 + v2)
         g_e = np.array([-cfg.w_end * d, 0.0, 0.0])
-        g_q[self.i_pre] += cfg.w_end * d1 * self.normal
-        g_q[self.i_pre + 2] -= cfg.w_end * d2 * self.normal
 
         # samples -> coefficients and durations (the sample times scale with T)
         g_cs = np.einsum("sdn,sdj->snj", B[:, 0:4], gD)  # [S, 6, 3]
@@ -508,10 +513,22 @@ class _Problem:
         return cost, g_R
 
     # --- initial guess ---------------------------------------------------------------------
+    def warm_guess(self, traj: "Trajectory") -> np.ndarray:
+        """Decision vector of a trajectory with this problem's piece count (its inner waypoints,
+        durations, end offset and end velocity): a warm start from an earlier plan."""
+        if traj.n_pieces != self.M:
+            raise ValueError(f"warm start has {traj.n_pieces} pieces, the problem {self.M}")
+        wp = traj.waypoints
+        end = traj.sample(np.array([traj.duration]))
+        e = self.R_wg.T @ (end["p"][0] - self.pf0)
+        return self.pack(wp[1:-1], T_to_tau(np.maximum(traj.durations, 1e-3)), e, end["v"][0])
+
     def initial_guess(self, v_nom: float, gap: Gap) -> np.ndarray:
         """Straight lines start -> pre-gap waypoint -> the polygon centroid on the wall plane ->
         post-gap waypoint -> end (gap frame), durations from a nominal speed ``v_nom`` (m/s)."""
         cfg = self.cfg
+        if cfg.n_before < 1:
+            raise ValueError("the nominal initial guess needs n_before >= 1 (n_before = 0 takes a warm start)")
         s0 = (self.head[0] - self.center) @ self.R_wg
         yz = self.gap_target_yz
         off = self.x_clear + 0.05
@@ -554,29 +571,58 @@ def _check(traj: Trajectory, gap: Gap, center, R_wg, cfg: TrajOptConfig) -> dict
 
 
 def solve(task: TaskSpec | TaskBatch, gap: Gap, config: TrajOptConfig | None = None, index: int = 0,
-          **overrides) -> SolveResult:
+          warm_start: Trajectory | None = None, **overrides) -> SolveResult:
     """Optimise a whole-body trajectory from the task's start state through ``gap`` into F^1.
 
     task: a :class:`TaskSpec`, or a :class:`~sim_bridge.tasks.TaskBatch` with ``index``;
     gap: its geometry (``gapset.gaps[batch.gap_index[i]]``). ``overrides`` replace fields of
     ``config``. Tries the initial guesses of ``config.nominal_speeds_m_s`` in turn until one
     passes the exact checks; returns that one, else the try with the smallest violation.
+    ``warm_start``: a trajectory with ``n_before + 2 + n_after`` pieces (an earlier plan, see
+    :func:`shift_plan`) tried first; the nominal guesses follow only if it fails.
     """
     if isinstance(task, TaskBatch):
         task = TaskSpec.from_batch(task, index)
     cfg = replace(config or TrajOptConfig(), **overrides)
     with blas_threads(1) if cfg.single_thread_blas else contextlib.nullcontext():
-        return _solve(task, gap, cfg)
+        return _solve(task, gap, cfg, warm_start)
 
 
-def _solve(task: TaskSpec, gap: Gap, cfg: TrajOptConfig) -> SolveResult:
+def shift_plan(traj: Trajectory, elapsed_s: float, min_piece_s: float = 0.05) -> Trajectory:
+    """The rest of ``traj`` after ``elapsed_s`` s, as a warm start for re-planning from there:
+    the pieces already flown dropped, the current one re-expressed from ``elapsed_s`` on (dropped
+    too when under ``min_piece_s`` s are left; its end waypoint then becomes the next start).
+    Sampling the result at ``t`` gives ``traj`` at ``elapsed_s + t`` (when a piece is dropped,
+    the next one is stretched by the < ``min_piece_s`` s that were left of it)."""
+    starts = np.concatenate([[0.0], np.cumsum(traj.durations)])
+    k = int(np.searchsorted(starts, elapsed_s, side="right") - 1)
+    k = min(max(k, 0), traj.n_pieces - 1)
+    left = starts[k + 1] - elapsed_s
+    if left < min_piece_s and k + 1 < traj.n_pieces:
+        k += 1
+        left += traj.durations[k]
+    T = traj.durations[k:].copy()
+    c = traj.coeffs[k:].copy()
+    d = T[0] - left  # local time into piece k where the rest starts
+    if d > 0.0:  # re-express piece k in the shifted local time s = t - d: p(s + d)
+        n = np.arange(6)
+        shift = np.array([[comb(i, j) * d ** (i - j) if i >= j else 0.0 for j in n] for i in n])  # [n, m]
+        c[0] = shift.T @ c[0]
+    T[0] = left
+    if T[0] < min_piece_s:  # the last piece nearly done: stretch it rather than return a degenerate one
+        T[0] = min_piece_s
+    return Trajectory(coeffs=c, durations=T, yaw_rad=traj.yaw_rad)
+
+
+def _solve(task: TaskSpec, gap: Gap, cfg: TrajOptConfig, warm_start: Trajectory | None = None) -> SolveResult:
     t0 = time.perf_counter()
     prob = _Problem(task, gap, cfg)
     lbfgs = dict(maxcor=20, ftol=1e-12, gtol=1e-6)
     best, iters, tries = None, 0, 0
-    for v_nom in cfg.nominal_speeds_m_s:
+    guesses = ([None] if warm_start is not None else []) + list(cfg.nominal_speeds_m_s)
+    for v_nom in guesses:
         tries += 1
-        x = prob.initial_guess(v_nom, gap)
+        x = prob.warm_guess(warm_start) if v_nom is None else prob.initial_guess(v_nom, gap)
         state = dict(nit=0, first_ok=None, best=None)
 
         def monitor(intermediate_result):
