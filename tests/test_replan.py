@@ -36,3 +36,17 @@ def test_replan_policy_plans_from_the_current_state_every_step():
 def test_replan_policy_rejects_a_zero_period():
     with pytest.raises(ValueError, match="every"):
         ReplanPolicy("simple", every=0)
+
+
+def test_to_mpc_is_a_named_baseline_and_solve_needs_a_start():
+    from sim_bridge.gapset import load_gapset
+    from training.baselines import make_baseline
+    from training.trajopt import TaskSpec, solve
+
+    pol = make_baseline("to-mpc", "simple")
+    assert isinstance(pol, ReplanPolicy) and pol.every == 1
+    gap = load_gapset("simple").gaps[0]
+    task = TaskSpec(p0=np.array([-2.0, 0.0, -2.0]), v0=np.zeros(3), center=np.array([0.0, 0.0, -2.0]),
+                    roll_rad=0.0, yaw_rad=0.0)
+    with pytest.raises(ValueError, match="nothing to start from"):
+        solve(task, gap, nominal_speeds_m_s=())

@@ -1,12 +1,15 @@
-"""Receding-horizon "TO-MPC": the whole-body trajectory optimizer re-planned from the current
-state every few control steps, followed by the SE(3) tracking controller in between.
+"""Receding-horizon "TO-MPC" (``gaprt-train evaluate --policy to-mpc``): the whole-body trajectory
+optimizer re-planned from the vehicle's current state every ``every`` control steps (default every
+step), the SE(3) tracking controller following the newest plan in between.
 
 TO+PID (:class:`training.baselines.ToPidPolicy`) plans once per episode and tracks the plan open
-loop: its errors grow until the plan's grazing clearance is gone. Re-planning from where the
-vehicle really is (position, velocity and the acceleration its thrust gives now) removes the
-accumulated error; the tracker only has to hold the plan for ``every`` steps. Re-planning stops
-``replan_until_xg_m`` in front of the wall (the optimizer's pre-gap waypoint must lie in front of
-the start); the last plan is tracked through the crossing.
+loop. Here each re-plan starts where the vehicle is (position, velocity and the acceleration its
+thrust gives now) and is warm-started from the rest of the last plan
+(:func:`training.trajopt.shift_plan`), up to the first crossing piece; from the second crossing
+piece on the last plan is tracked. Measured (docs/teacher-experiments.md, session 20): 14% of 100
+seed-0 `hard` episodes against TO+PID's 36%: the time-optimal plans leave the tracker no
+authority, each new plan starts with body rates the lagging vehicle does not have, and about half
+the re-plans fail the optimizer's checks. Kept as a reproducible baseline, not as an expert.
 """
 from __future__ import annotations
 
@@ -135,11 +138,8 @@ class ReplanPolicy:
         idx = np.flatnonzero(want)
         if idx.size:
             self._replan(env, idx)
-        p_ref, v_ref, a_ref = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
-        R_ref, w_ref = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3))
-        R_ref[:] = env.R_wb
-        p_ref[:], v_ref[:] = env.p, env.v
-        a_ref[:] = 0.0
+        # finished envs (not active) get their own state as the reference: their action is unused
+        p_ref, v_ref, a_ref, R_ref, w_ref = env.p.copy(), env.v.copy(), np.zeros((n, 3)), env.R_wb.copy(), np.zeros((n, 3))
         for i in np.flatnonzero(active):
             traj = self.trajs[i]
             t = self.age[i] * CONTROL_DT_S

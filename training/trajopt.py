@@ -620,6 +620,8 @@ def _solve(task: TaskSpec, gap: Gap, cfg: TrajOptConfig, warm_start: Trajectory 
     lbfgs = dict(maxcor=20, ftol=1e-12, gtol=1e-6)
     best, iters, tries = None, 0, 0
     guesses = ([None] if warm_start is not None else []) + list(cfg.nominal_speeds_m_s)
+    if not guesses:
+        raise ValueError("nothing to start from: no warm_start and no nominal_speeds_m_s")
     for v_nom in guesses:
         tries += 1
         x = prob.warm_guess(warm_start) if v_nom is None else prob.initial_guess(v_nom, gap)
