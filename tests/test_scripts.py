@@ -87,3 +87,22 @@ def test_aim_shift_search_flies_episodes_and_reports_them(capsys):
     assert 0.0 <= res["success_rate"] <= 1.0 and res["searched"] > 0
     with pytest.raises(SystemExit):
         m.main(["--mix", "31"])  # leaves no room for the current shift and the teacher
+
+
+def test_to_ilc_copies_fly_what_the_episode_flies():
+    """Iteration 0 in the ghost-wall copies is TO+PID itself, and the episode then flies the best
+    iteration's reference: its success is exactly the best-so-far of the copies."""
+    import importlib.util
+
+    from training.baselines import ToPidPolicy
+    from training.evaluate import run_episodes
+
+    spec = importlib.util.spec_from_file_location("to_ilc", SCRIPT.parent / "to_ilc.py")
+    m = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(m)
+    pol = m.ToIlc("simple", iters=2, workers=2)
+    ilc = run_episodes(pol, "simple", episodes=8, seed=4, batch=8).summary()["success_rate"]
+    pid = run_episodes(ToPidPolicy("simple", workers=2), "simple", episodes=8, seed=4, batch=8).summary()["success_rate"]
+    assert [r[0] for r in pol.log] == [0, 1, 2]
+    assert pol.log[0][1] == pid
+    assert ilc == pol.log[-1][2] >= pid
