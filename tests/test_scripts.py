@@ -22,10 +22,11 @@ def test_chain_refuses_a_reward_override_before_training():
     assert r.returncode == 2 and "set --reward themselves" in r.stderr
 
 
-def _ballistic():
+def _script(name: str):
+    """scripts/NAME.py imported as a module (the scripts are not a package)."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("ballistic_entry", SCRIPT.parent / "ballistic_entry.py")
+    spec = importlib.util.spec_from_file_location(name, SCRIPT.parent / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -34,7 +35,7 @@ def _ballistic():
 def test_ballistic_entry_room_grows_with_the_gap_and_the_speed():
     import numpy as np
 
-    be = _ballistic()
+    be = _script("ballistic_entry")
     be.GRID = {"across_m": np.linspace(-0.02, 0.02, 5), "across_m_s": np.linspace(0.0, 0.8, 5),
                "along_m": np.zeros(1), "along_m_s": np.linspace(-1.2, 0.0, 5)}  # 125 entries, not 232k
     count = {(g, v): int(be.ballistic_passes("hard", g, 90.0, v)[1].sum())
@@ -44,21 +45,12 @@ def test_ballistic_entry_room_grows_with_the_gap_and_the_speed():
         be.ballistic_passes("hard", "hexagon", 90.0, 4.0)
 
 
-def _aim_shift():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("aim_shift_search", SCRIPT.parent / "aim_shift_search.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_aim_shift_moves_the_gap_points_as_a_rigid_shift_in_the_gap_frame():
     import numpy as np
 
     from sim_bridge.env import EnvConfig, GapVecEnv
 
-    m = _aim_shift()
+    m = _script("aim_shift_search")
     env = GapVecEnv(3, "hard", config=EnvConfig(informed_reset_prob=0.0))
     obs, _ = env.reset(seed=0)
     pts = obs["gap_points"]
@@ -80,7 +72,7 @@ def test_aim_shift_moves_the_gap_points_as_a_rigid_shift_in_the_gap_frame():
 def test_aim_shift_search_flies_episodes_and_reports_them(capsys):
     import json
 
-    m = _aim_shift()
+    m = _script("aim_shift_search")
     assert m.main(["--episodes", "3", "--candidates", "4", "--horizon", "15", "--near-m", "3.0", "--mix", "1",
                    "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
@@ -92,14 +84,10 @@ def test_aim_shift_search_flies_episodes_and_reports_them(capsys):
 def test_to_ilc_copies_fly_what_the_episode_flies():
     """Iteration 0 in the ghost-wall copies is TO+PID itself, and the episode then flies the best
     iteration's reference: its success is exactly the best-so-far of the copies."""
-    import importlib.util
-
     from training.baselines import ToPidPolicy
     from training.evaluate import run_episodes
 
-    spec = importlib.util.spec_from_file_location("to_ilc", SCRIPT.parent / "to_ilc.py")
-    m = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(m)
+    m = _script("to_ilc")
     pol = m.ToIlc("simple", iters=2, workers=2)
     ilc = run_episodes(pol, "simple", episodes=8, seed=4, batch=8).summary()["success_rate"]
     pid = run_episodes(ToPidPolicy("simple", workers=2), "simple", episodes=8, seed=4, batch=8).summary()["success_rate"]
