@@ -92,8 +92,10 @@ class AimShiftSearch(LookaheadPolicy):
     def act_and_label(self, obs: dict, env: GapVecEnv):
         act = np.asarray(self.act(shifted_obs(obs, env, self.shift)), dtype=np.float64)
         near = np.flatnonzero(env._active & (env.xg >= -self.cfg.near_m))
-        if len(near):
-            act[near] = self._search_shift(obs, env, near)
+        per = max(1, self.cfg.max_copies // self.cfg.candidates)  # copies flown at once (memory)
+        for s in range(0, len(near), per):
+            idx = near[s:s + per]
+            act[idx] = self._search_shift(obs, env, idx)
         return act, act.copy()
 
     def _search_shift(self, obs, env, idx):
@@ -170,7 +172,8 @@ def main(argv=None) -> int:
     else:
         bins = " / ".join(f"{100 * v:.0f}" for v in res["per_tilt_deg"].values())
         print(f"aim-shift search on {a.episodes} seed-{a.seed} {a.gaps} episodes: {100 * res['success_rate']:.1f}% "
-              f"(by bank bin {bins}%; a shifted candidate won {pol.changed} of {pol.searched} searches; "
+              f"(by bank bin {bins}%; a candidate other than the current shift won {pol.changed} of {pol.searched} "
+              f"searches; "
               f"{res['wall_s']:.0f} s)")
     return 0
 

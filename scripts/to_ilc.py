@@ -30,6 +30,7 @@ import time
 
 import numpy as np
 
+from gaprt.contract import CONTROL_DT_S
 from sim_bridge.env import EnvConfig, GapVecEnv
 from training.baselines import ToPidPolicy
 from training.evaluate import run_episodes
@@ -42,6 +43,9 @@ class ToIlc(ToPidPolicy):
 
     def __init__(self, gaps, iters: int = 6, gain: float = 0.3, shift: int = 3, **kw):
         super().__init__(gaps, **kw)
+        if abs(self.lookahead_s - CONTROL_DT_S) > 1e-12:
+            raise ValueError("ToIlc reads the plan one control step behind the reference: lookahead_s must be "
+                             f"{CONTROL_DT_S} s")
         self.iters, self.gain, self.shift = iters, gain, shift
         self.log = []  # (iteration, the copies' pass rate, the best-so-far pass rate), per planning
 
@@ -65,15 +69,16 @@ class ToIlc(ToPidPolicy):
             cp.copy_state_from(env, np.arange(n))
             ctl = SE3TrackingController(n, self.gains)
             P, V = np.repeat(env.p[None], S, axis=0), np.repeat(env.v[None], S, axis=0)  # flown states [S, n, 3]
+            flying = np.ones((S, n), bool)  # the copy still flew at that step (no error to learn from after)
             ok, done = np.zeros(n, bool), ~cp._active.copy()
             for k in range(S - 1):
                 act = ctl.action(cp.p, cp.v, cp.R_wb, ref["p"][k], ref["v"][k], ref["a"][k], ref["R"][k], ref["omega"][k])
                 _, _, term, trunc, info = cp.step(act)
                 alive = ~done
                 P[k + 1][alive], V[k + 1][alive] = cp.p[alive], cp.v[alive]
-                P[k + 1][~alive], V[k + 1][~alive] = P[k][~alive], V[k][~alive]  # ended: hold
+                flying[k + 1] = alive
                 if settle_episodes(cp, term, trunc, info, ok, done):
-                    P[k + 2:], V[k + 2:] = P[k + 1], V[k + 1]
+                    flying[k + 2:] = False
                     break
             c = cp.min_clearance
             score = (ok & (c > 0)) + 0.5 * clearance_margin(c, 0.02)
@@ -86,7 +91,7 @@ class ToIlc(ToPidPolicy):
                 break
             # P-type ILC: correct the reference used at step k by the error at step k + shift
             for key, target, flown in (("p", target_p, P), ("v", target_v, V)):
-                e = target - flown
+                e = np.where(flying[..., None], target - flown, 0.0)
                 e = np.concatenate([e[self.shift:], np.repeat(e[-1:], self.shift, axis=0)])
                 ref[key] = ref[key] + self.gain * e
         self._ref = best

@@ -63,7 +63,13 @@ def test_aim_shift_moves_the_gap_points_as_a_rigid_shift_in_the_gap_frame():
     c = np.einsum("nji,nj->ni", env.R_wb, env.center - env.p)[:, None]
     rolled = m.shift_points(pts, env, np.tile([0.0, 0.0, 0.3], (3, 1)))
     np.testing.assert_allclose(np.linalg.norm(rolled - c, axis=-1), np.linalg.norm(pts - c, axis=-1), atol=1e-5)
-    assert np.abs(rolled - pts).max() > 0.01  # it did rotate
+    # about the gap's normal: the normal components stay, the in-plane ones turn by 0.3 rad
+    r0, r1 = pts - c, rolled - c
+    np.testing.assert_allclose(np.einsum("npj,nj->np", r1, A[:, :, 0]), np.einsum("npj,nj->np", r0, A[:, :, 0]),
+                               atol=1e-5)
+    ang0 = np.arctan2(np.einsum("npj,nj->np", r0, A[:, :, 2]), np.einsum("npj,nj->np", r0, A[:, :, 1]))
+    ang1 = np.arctan2(np.einsum("npj,nj->np", r1, A[:, :, 2]), np.einsum("npj,nj->np", r1, A[:, :, 1]))
+    np.testing.assert_allclose(np.angle(np.exp(1j * (ang1 - ang0))), 0.3, atol=1e-4)
     o = m.shifted_obs(obs, env, np.tile([0.0, 0.0, 0.0, 0.5], (3, 1)))
     np.testing.assert_allclose(o["proprio"][:, 2:5], 0.5 * obs["proprio"][:, 2:5], rtol=1e-6)
     np.testing.assert_array_equal(o["proprio"][:, 5:], obs["proprio"][:, 5:])
@@ -72,11 +78,27 @@ def test_aim_shift_moves_the_gap_points_as_a_rigid_shift_in_the_gap_frame():
 def test_aim_shift_search_flies_episodes_and_reports_them(capsys):
     import json
 
+    import numpy as np
+
     m = _script("aim_shift_search")
     assert m.main(["--episodes", "3", "--candidates", "4", "--horizon", "15", "--near-m", "3.0", "--mix", "1",
                    "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert 0.0 <= res["success_rate"] <= 1.0 and res["searched"] > 0
+    # the shift is per-episode state: kept between steps, cleared by reset (all, or the envs in a mask)
+    from sim_bridge.env import EnvConfig, GapVecEnv
+    from training.lookahead import LookaheadConfig
+
+    env = GapVecEnv(2, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    obs, _ = env.reset(seed=5)
+    pol = m.AimShiftSearch(lambda o: np.zeros((len(o["proprio"]), 4)), env.gapset,
+                           LookaheadConfig(candidates=4, near_m=10.0, horizon=5))
+    pol.reset(2)
+    pol.act_and_label(obs, env)
+    assert pol.searched == 2
+    pol.shift[:] = 0.01
+    pol.reset(2, mask=np.array([True, False]))
+    np.testing.assert_array_equal(pol.shift, [[0.0] * 4, [0.01] * 4])
     with pytest.raises(SystemExit):
         m.main(["--mix", "31"])  # leaves no room for the current shift and the teacher
 

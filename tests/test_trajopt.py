@@ -252,11 +252,14 @@ def test_shift_plan_samples_the_rest_of_the_plan(rolled_rectangle):
         a, b = rest.sample(ts), traj.sample(ts + elapsed)
         for k in ("p", "v", "a", "j", "omega", "twr"):
             np.testing.assert_allclose(a[k], b[k], atol=1e-9, err_msg=k)
-    # nearly at a waypoint: that piece is dropped and the next one starts there
+    # nearly at a waypoint: that piece is dropped, the next one extended back over the 10 ms left;
+    # the waypoints, the end and the remaining duration stay exact
     rest = shift_plan(traj, starts[1] - 0.01, min_piece_s=0.05)
     assert rest.n_pieces == traj.n_pieces - 1
-    np.testing.assert_allclose(rest.sample(np.array([0.0]))["p"][0], traj.sample(np.array([starts[1]]))["p"][0],
-                               atol=1e-9)
+    assert rest.duration == pytest.approx(traj.duration - starts[1] + 0.01, abs=1e-12)
+    np.testing.assert_allclose(rest.waypoints[1:], traj.waypoints[2:], atol=1e-9)
+    ts = np.linspace(0.01, rest.duration, 9)
+    np.testing.assert_allclose(rest.sample(ts)["p"], traj.sample(ts + starts[1] - 0.01)["p"], atol=1e-9)
 
 
 def test_replanning_from_a_moving_state_with_a_warm_start(hard, rolled_rectangle):
@@ -300,7 +303,11 @@ def test_crossing_replan_problem_gradient_and_guess(hard, rolled_rectangle):
                      yaw_rad=task.yaw_rad, a0=s["a"][0])
     prob = _Problem(moved, gap, TrajOptConfig(n_before=0))
     x = prob.warm_guess(warm) + np.random.default_rng(2).normal(0.0, 0.01, size=prob.warm_guess(warm).shape)
-    f, g = prob.fun(x)
+    q = x[:3 * (prob.M - 1)].reshape(prob.M - 1, 3)  # a view: move q_post to 5 cm short of x_clear
+    q[1] += (prob.x_clear - 0.05 - (q[1] - prob.center) @ prob.normal) * prob.normal
+    terms: dict = {}
+    f, g = prob.fun(x, terms)
+    assert terms["end"] > 0  # the q_post penalty is active
     num = np.array([(prob.fun(x + e)[0] - prob.fun(x - e)[0]) / 2e-6 for e in np.eye(len(x)) * 1e-6])
     assert np.max(np.abs(num - g)) / np.max(np.abs(num)) < 1e-4
     with pytest.raises(ValueError, match="n_before >= 1"):

@@ -348,8 +348,12 @@ def cmd_evaluate(args) -> int:
     from sim_bridge.env import EnvConfig, NoiseConfig
 
     noise = NoiseConfig.parse_items(args.noise)
-    res = evaluate(policy, args.gaps, episodes=args.episodes, seed=args.seed, batch=args.batch, progress=progress,
-                   config=EnvConfig(noise=NoiseConfig.from_dict(noise)))
+    try:
+        res = evaluate(policy, args.gaps, episodes=args.episodes, seed=args.seed, batch=args.batch, progress=progress,
+                       config=EnvConfig(noise=NoiseConfig.from_dict(noise)))
+    finally:
+        if hasattr(policy, "close"):  # a baseline with solver processes (to-mpc)
+            policy.close()
     res = {"policy": label, "gaps": args.gaps, "seed": args.seed, "noise": noise, **res,
            "wall_s": round(time.perf_counter() - t0, 2)}
     if args.json:

@@ -3,8 +3,8 @@ optimizer re-planned from the vehicle's current state every ``every`` control st
 step), the SE(3) tracking controller following the newest plan in between.
 
 TO+PID (:class:`training.baselines.ToPidPolicy`) plans once per episode and tracks the plan open
-loop. Here each re-plan starts where the vehicle is (position, velocity and the acceleration its
-thrust gives now) and is warm-started from the rest of the last plan
+loop. Here each re-plan starts where the vehicle is (position, velocity and the acceleration it
+has now: thrust, drag and gravity) and is warm-started from the rest of the last plan
 (:func:`training.trajopt.shift_plan`), up to the first crossing piece; from the second crossing
 piece on the last plan is tracked. Measured (docs/teacher-experiments.md, session 20): 14% of 100
 seed-0 `hard` episodes against TO+PID's 36%: the time-optimal plans leave the tracker no
@@ -56,6 +56,9 @@ class ReplanPolicy:
         self.lookahead_s = float(lookahead_s)
         self.rate_lookahead_s = float(rate_lookahead_s)
         self.overrides = dict(margin_m=float(margin_m), **(solver or {}))
+        from .trajopt import TrajOptConfig
+
+        self.n_after = int(self.overrides.get("n_after", TrajOptConfig.n_after))  # exit pieces of every plan
         # re-plans: the vehicle may already fly a little faster than the planning speed limit
         self.warm_overrides = dict(max_iter=100, speed_max_m_s=4.5) if warm_solver is None else dict(warm_solver)
         self.gains = gains or TrackingGains()
@@ -108,11 +111,11 @@ class ReplanPolicy:
             warm = None
             if self.trajs[i] is not None:
                 warm = shift_plan(self.trajs[i], self.age[i] * CONTROL_DT_S)
-                n_before = warm.n_pieces - 2 - 1
+                n_before = warm.n_pieces - 2 - self.n_after
                 if n_before < 0:  # into the second crossing piece: keep tracking the plan
                     self.since[i] = 0
                     continue
-                over.update(n_before=n_before, n_after=1, nominal_speeds_m_s=(), **self.warm_overrides)
+                over.update(n_before=n_before, nominal_speeds_m_s=(), **self.warm_overrides)
             jobs.append((spec, self.gapset.gaps[int(env.gap_index[i])], warm, over))
             keep.append(i)
         idx = np.asarray(keep, dtype=np.int64)

@@ -592,8 +592,9 @@ def shift_plan(traj: Trajectory, elapsed_s: float, min_piece_s: float = 0.05) ->
     """The rest of ``traj`` after ``elapsed_s`` s, as a warm start for re-planning from there:
     the pieces already flown dropped, the current one re-expressed from ``elapsed_s`` on (dropped
     too when under ``min_piece_s`` s are left; its end waypoint then becomes the next start).
-    Sampling the result at ``t`` gives ``traj`` at ``elapsed_s + t`` (when a piece is dropped,
-    the next one is stretched by the < ``min_piece_s`` s that were left of it)."""
+    Sampling the result at ``t`` gives ``traj`` at ``elapsed_s + t``; when a piece is dropped, the
+    next one's polynomial is extended back over the < ``min_piece_s`` s that were left of it (its
+    start is then extrapolated; the waypoints and the end stay exact)."""
     starts = np.concatenate([[0.0], np.cumsum(traj.durations)])
     k = int(np.searchsorted(starts, elapsed_s, side="right") - 1)
     k = min(max(k, 0), traj.n_pieces - 1)
@@ -603,8 +604,8 @@ def shift_plan(traj: Trajectory, elapsed_s: float, min_piece_s: float = 0.05) ->
         left += traj.durations[k]
     T = traj.durations[k:].copy()
     c = traj.coeffs[k:].copy()
-    d = T[0] - left  # local time into piece k where the rest starts
-    if d > 0.0:  # re-express piece k in the shifted local time s = t - d: p(s + d)
+    d = T[0] - left  # local time into piece k where the rest starts (< 0: before it, a dropped piece's rest)
+    if d != 0.0:  # re-express piece k in the shifted local time s = t - d: p(s + d)
         n = np.arange(6)
         shift = np.array([[comb(i, j) * d ** (i - j) if i >= j else 0.0 for j in n] for i in n])  # [n, m]
         c[0] = shift.T @ c[0]
