@@ -17,8 +17,8 @@ iterations) 56%; shift 1 / 0: 50% / 46%; gain 0.7, shift 1, 8 iterations: 42%; g
 iterations: 57% (by bank bin 55 / 71 / 75 / 77 / 88 / 12%), ~35 s each. The iterations diverge
 after the first one to three (the copies' pass rate falls to 0-17% by the last), so the gain is
 the best-of; the 22% that leave the box never improve and the 75-90 deg bin stays at 0-12%. On
-1000 seed-0 episodes (gain 0.15, 10 iterations, 335 s): 62.1% against TO+PID's 32.0%, 75-90 deg
-20% (TO+PID 3%). Not the expert the student needs (the one-step search around the teacher passes
+1000 seed-0 episodes (gain 0.15, 10 iterations, 321 s): 62.3% against TO+PID's 32.0%, 75-90 deg
+21% (TO+PID 3%). Not the expert the student needs (the one-step search around the teacher passes
 89-91%).
 """
 from __future__ import annotations
