@@ -50,3 +50,10 @@ def test_to_mpc_is_a_named_baseline_and_solve_needs_a_start():
                     roll_rad=0.0, yaw_rad=0.0)
     with pytest.raises(ValueError, match="nothing to start from"):
         solve(task, gap, nominal_speeds_m_s=())
+
+
+def test_to_pid_box_plans_inside_the_world_box():
+    from training.baselines import make_baseline
+
+    pol = make_baseline("to-pid-box", "simple")
+    assert pol.stay_in_box and not make_baseline("to-pid", "simple").stay_in_box

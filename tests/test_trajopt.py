@@ -314,3 +314,24 @@ def test_crossing_replan_problem_gradient_and_guess(hard, rolled_rectangle):
         prob.initial_guess(2.0, gap)
     hot = solve(moved, gap, warm_start=warm, n_before=0, nominal_speeds_m_s=())
     assert hot.converged and replay_ok(hot, gap, task.center, task.R_wg)
+
+
+def test_world_box_penalty_gradient_and_check(hard, rolled_rectangle):
+    """box_m: sample positions near the world's bounds are penalised (gradient checked) and a plan
+    that leaves the bounds fails the exact checks."""
+    from training.trajopt import _check
+
+    task, gap, res = rolled_rectangle
+    tight = (1.0, 1.5, 0.15, 0.1)  # behind, past, lateral, vertical (m): the start lies 2 m behind
+    near = (2.1, 1.5, 0.4, 0.5)  # the start inside, within the 0.25 m margin behind: a mild penalty
+    prob = _Problem(task, gap, TrajOptConfig(box_m=near))
+    x = prob.initial_guess(2.0, gap)
+    terms: dict = {}
+    f, g = prob.fun(x, terms)
+    assert terms["box"] > 0
+    num = np.array([(prob.fun(x + e)[0] - prob.fun(x - e)[0]) / 2e-6 for e in np.eye(len(x)) * 1e-6])
+    assert np.max(np.abs(num - g)) / np.max(np.abs(num)) < 1e-4
+    assert _check(res.trajectory, gap, task.center, task.R_wg, TrajOptConfig())["ok"]
+    out = _check(res.trajectory, gap, task.center, task.R_wg, TrajOptConfig(box_m=tight))
+    assert not out["in_box"] and not out["ok"]
+    assert _check(res.trajectory, gap, task.center, task.R_wg, TrajOptConfig(box_m=(4.5, 1.5, 2.5, 2.0)))["in_box"]

@@ -27,8 +27,8 @@ def _solve_one(args):
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from .trajopt import solve
 
-    spec, gap, margin_m = args
-    res = solve(spec, gap, margin_m=margin_m)
+    spec, gap, overrides = args
+    res = solve(spec, gap, **overrides)
     return res.trajectory, res.converged
 
 
@@ -43,6 +43,9 @@ class ToPidPolicy:
     episodes over lookaheads {0.02, 0.04} x {0.05, 0.07} s and gains kr {5, 8, 12},
     kp {4, 8}, kv/kp {0.6, 0.9}: the defaults were best (19.5% success there).
 
+    ``stay_in_box``: plan inside the env's world box (``TrajOptConfig.box_m``); measured on 100
+    seed-0 'hard' episodes: 34% against 36%, none out of the box against 22% (they collide instead).
+
     ``margin_m``: the planner's clearance inside every gap edge. The optimizer minimises
     time, so its plans graze the edge by exactly this much and the tracker's error decides
     the outcome: on 200 seeded episodes, 'simple' succeeded 30% / 52% / 55% with 0.5 / 2 /
@@ -52,7 +55,7 @@ class ToPidPolicy:
     pixels = False
 
     def __init__(self, gaps, workers: int | None = None, lookahead_s: float = 0.02, rate_lookahead_s: float = 0.07,
-                 gains=None, progress: bool = False, margin_m: float = 0.015):
+                 gains=None, progress: bool = False, margin_m: float = 0.015, stay_in_box: bool = False):
         import os
 
         from sim_bridge.gapset import load_gapset
@@ -63,6 +66,7 @@ class ToPidPolicy:
         self.rate_lookahead_s = rate_lookahead_s
         self.progress = progress
         self.margin_m = float(margin_m)
+        self.stay_in_box = bool(stay_in_box)
         from .tracking import TrackingGains
 
         self.gains = gains or TrackingGains()
@@ -81,9 +85,13 @@ class ToPidPolicy:
         from .trajopt import TaskSpec
 
         n = env.num_envs
+        over = dict(margin_m=self.margin_m)
+        if self.stay_in_box:  # plan inside the env's world box (an episode whose centre leaves it ends)
+            b = env.cfg.box
+            over["box_m"] = (b.behind_m, b.past_m, b.lateral_m, b.vertical_m)
         jobs = [(TaskSpec(p0=env.p[i].copy(), v0=env.v[i].copy(), center=env.center[i].copy(),
                           roll_rad=float(env.roll[i]), yaw_rad=float(env.yaw[i])),
-                 self.gapset.gaps[int(env.gap_index[i])], self.margin_m) for i in range(n)]
+                 self.gapset.gaps[int(env.gap_index[i])], over) for i in range(n)]
         out = []
         t0 = time.perf_counter()
         with mp.get_context("fork").Pool(self.workers) as pool:
@@ -126,7 +134,7 @@ def _to_mpc(gaps):
 
 
 BASELINES = {"hover": lambda gaps: HoverPolicy(), "to-pid": lambda gaps: ToPidPolicy(gaps, progress=True),
-             "to-mpc": _to_mpc}
+             "to-pid-box": lambda gaps: ToPidPolicy(gaps, progress=True, stay_in_box=True), "to-mpc": _to_mpc}
 
 
 def make_baseline(name: str, gaps: str):

@@ -644,7 +644,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "seed gives the same tasks) and print success, collision and timeout rates and "
                                    "the normalized return, overall and per geometry.")
     p.add_argument("--model", default=None, help="ONNX policy to evaluate")
-    p.add_argument("--policy", default=None, help="built-in baseline instead of a model: to-pid (plan once, track), to-mpc (re-plan every step, track), hover")
+    p.add_argument("--policy", default=None, help="built-in baseline instead of a model: to-pid (plan once, track), to-pid-box (plans kept inside the world box), to-mpc (re-plan every step, track), hover")
     _add_episode_args(p)
     p.set_defaults(func=cmd_evaluate)
 

@@ -173,6 +173,12 @@ class TrajOptConfig:
     twr_margin: float = 0.03  # keep twr within [TWR_MIN + m, TWR_MAX - m]
     rate_margin_rad_s: float = 0.15  # keep |omega_i| <= BODY_RATE_MAX - m
     speed_max_m_s: float = 4.0
+    # the world's bounds around the gap centre in the un-rolled wall frame, m: (behind, past, lateral,
+    # vertical) as sim_bridge.env.WorldBox (an episode whose centre leaves them ends); None: unbounded
+    box_m: tuple[float, float, float, float] | None = None
+    box_margin_m: float = 0.25  # penalised inside the bounds by this much; the exact check uses the bounds
+    w_box: float = 100.0
+    box_scale_m: float = 0.05
     end_past_wall_m: float = 0.6  # end position at least this far past the wall's far face
     max_polygon_vertices: int = 32
     max_iter: int = 400  # L-BFGS iterations per try
@@ -430,6 +436,10 @@ class _Problem:
         val, d = _cubic(sp - cfg.speed_max_m_s, cfg.speed_scale_m_s)
         cost_speed = cfg.w_speed * float(val.sum())
         gD[:, 1] += (cfg.w_speed * d / sp)[:, None] * v
+        # world box
+        cost_box = 0.0
+        if cfg.box_m is not None:
+            cost_box = self._box(p, gD)
         # thrust-to-weight
         vlo, dlo = _cubic(TWR_MIN + cfg.twr_margin - twr, cfg.twr_scale)
         vhi, dhi = _cubic(twr - (TWR_MAX - cfg.twr_margin), cfg.twr_scale)
@@ -466,13 +476,32 @@ class _Problem:
         g_qm, g_Tt, _, g_tail = self.minco.backward(g_c, g_T)
         g_e = g_e + self.R_wg.T @ g_tail[0]
         grad = self.pack(g_q + g_qm, g_Tt * dT, g_e, g_tail[1])
-        cost = cost_jerk + cost_time + cost_speed + cost_twr + cost_rate + cost_coll + cost_end
+        cost = cost_jerk + cost_time + cost_speed + cost_twr + cost_rate + cost_coll + cost_end + cost_box
         self.last_x = x
-        self.last_penalty = cost_speed + cost_twr + cost_rate + cost_coll + cost_end
+        self.last_penalty = cost_speed + cost_twr + cost_rate + cost_coll + cost_end + cost_box
         if terms is not None:
             terms.update(jerk=cost_jerk, time=cost_time, speed=cost_speed, twr=cost_twr, rate=cost_rate,
-                         collision=cost_coll, end=cost_end)
+                         collision=cost_coll, end=cost_end, box=cost_box)
         return cost, grad
+
+    def _box(self, p, gD) -> float:
+        """Penalty on sample positions within ``box_margin_m`` of the world's bounds (or past them);
+        adds dJ/dp into gD[:, 0]."""
+        cfg = self.cfg
+        behind, past, lateral, vertical = cfg.box_m
+        m = cfg.box_margin_m
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        u_along, u_lat = np.array([c, s, 0.0]), np.array([-s, c, 0.0])
+        d = p - self.center
+        along, lat, vert = d @ u_along, d @ u_lat, d[:, 2]
+        cost = 0.0
+        for x, bound, sign, axis in ((-along, behind, -1.0, u_along), (along, past, 1.0, u_along),
+                                     (np.abs(lat), lateral, np.sign(lat), u_lat),
+                                     (np.abs(vert), vertical, np.sign(vert), np.array([0.0, 0.0, 1.0]))):
+            val, dv = _cubic(x - (bound - m), cfg.box_scale_m)
+            cost += cfg.w_box * float(val.sum())
+            gD[:, 0] += (cfg.w_box * dv * sign)[:, None] * axis
+        return cost
 
     def _collision(self, p, R, gD):
         """Sampled whole-body penalty; adds dJ/dp into gD[:, 0], returns (cost, dJ/dR)."""
@@ -564,9 +593,18 @@ def _check(traj: Trajectory, gap: Gap, center, R_wg, cfg: TrajOptConfig) -> dict
                twr_range=(float(twr.min()), float(twr.max())),
                max_rate=float(np.max(np.abs(s["omega"]))),
                max_speed=float(np.max(np.linalg.norm(s["v"], axis=1))), end_region=end_region)
+    out["in_box"] = True
+    if cfg.box_m is not None:
+        behind, past, lateral, vertical = cfg.box_m
+        yaw = float(np.arctan2(R_wg[1, 0], R_wg[0, 0]))  # the wall normal's heading
+        d = s["p"] - np.asarray(center, dtype=np.float64)
+        along = np.cos(yaw) * d[:, 0] + np.sin(yaw) * d[:, 1]
+        lat = -np.sin(yaw) * d[:, 0] + np.cos(yaw) * d[:, 1]
+        out["in_box"] = bool(np.all((along >= -behind) & (along <= past) & (np.abs(lat) <= lateral)
+                                    & (np.abs(d[:, 2]) <= vertical)))
     out["ok"] = bool(worst < 0.0 and end_region == 2 and out["twr_range"][0] >= TWR_MIN
                      and out["twr_range"][1] <= TWR_MAX and out["max_rate"] <= BODY_RATE_MAX_RAD_S
-                     and out["max_speed"] <= cfg.speed_max_m_s + 0.05)
+                     and out["max_speed"] <= cfg.speed_max_m_s + 0.05 and out["in_box"])
     return out
 
 
