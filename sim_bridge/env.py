@@ -43,7 +43,7 @@ from .gapset import GapSet, load_gapset
 from .informed_reset import StateBank
 from .rewards import TERMS, RewardConfig, compute_terms, ideal_task_return, task_progress
 from .rotations import quat_to_rotmat
-from .tasks import TaskBatch, TaskDistribution, gap_rotation
+from .tasks import TaskBatch, TaskDistribution, gap_rotation, wall_frame_offsets
 from .vehicle import DEFAULT_PARAMS, QuadrotorParams
 
 try:  # Gymnasium is optional: spaces are exposed when it is installed
@@ -509,10 +509,8 @@ class GapVecEnv:
 
     def _out_of_box(self, d: np.ndarray) -> np.ndarray:
         b = self.cfg.box
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
-        along = c * d[:, 0] + s * d[:, 1]
-        lateral = -s * d[:, 0] + c * d[:, 1]
-        return (along < -b.behind_m) | (along > b.past_m) | (np.abs(lateral) > b.lateral_m) | (np.abs(d[:, 2]) > b.vertical_m)
+        along, lateral, vertical = wall_frame_offsets(d, self.yaw)
+        return (along < -b.behind_m) | (along > b.past_m) | (np.abs(lateral) > b.lateral_m) | (np.abs(vertical) > b.vertical_m)
 
     def _episode_stats(self, done: np.ndarray, outcome: np.ndarray) -> dict:
         rc = self.cfg.reward

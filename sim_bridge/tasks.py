@@ -46,6 +46,13 @@ def gap_rotation(yaw_rad: np.ndarray, roll_rad: np.ndarray) -> np.ndarray:
     return rot_z(yaw_rad) @ rot_x(roll_rad)
 
 
+def wall_frame_offsets(d: np.ndarray, yaw_rad) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Offsets ``d`` [N, 3] (world NED, m) from a gap centre in the un-rolled wall frame: (along the
+    wall normal, lateral, vertical down) [N] each, m; ``yaw_rad`` the normal's heading ([N] or scalar)."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]
+
+
 def _prime_factors(n: int) -> list[int]:
     out, f = [], 2
     while n > 1:

@@ -21,15 +21,15 @@ class HoverPolicy:
         return np.tile(HOVER_ACTION, (len(obs["proprio"]), 1))
 
 
-def _solve_one(args):
-    import os
-
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+def solve_job(args):
+    """One plan in a worker process: ``(TaskSpec, Gap, overrides[, warm_start])`` ->
+    ``(trajectory, converged, solve seconds)`` (the optimizer limits its BLAS to one thread)."""
     from .trajopt import solve
 
-    spec, gap, overrides = args
-    res = solve(spec, gap, **overrides)
-    return res.trajectory, res.converged
+    spec, gap, overrides, *warm = args
+    t0 = time.perf_counter()
+    res = solve(spec, gap, warm_start=warm[0] if warm else None, **overrides)
+    return res.trajectory, bool(res.converged), time.perf_counter() - t0
 
 
 class ToPidPolicy:
@@ -95,17 +95,17 @@ class ToPidPolicy:
         out = []
         t0 = time.perf_counter()
         with mp.get_context("fork").Pool(self.workers) as pool:
-            for res in pool.imap(_solve_one, jobs, chunksize=4):
+            for res in pool.imap(solve_job, jobs, chunksize=4):
                 out.append(res)
                 if self.progress and (len(out) % max(n // 10, 1) == 0 or len(out) == n):
                     print(f"  TO+PID: planned {len(out)}/{n} trajectories ({time.perf_counter() - t0:.0f} s)",
                           file=sys.stderr, flush=True)
-        self.converged = np.array([c for _, c in out])
+        self.converged = np.array([c for _, c, _ in out])
         S = env.cfg.max_episode_steps + 1
         ts = np.arange(S) * CONTROL_DT_S + self.lookahead_s
         keys = ("p", "v", "a", "R", "omega")
         ref = {k: np.zeros((S, n) + ((3, 3) if k == "R" else (3,))) for k in keys}
-        for i, (traj, _) in enumerate(out):
+        for i, (traj, _, _) in enumerate(out):
             smp = traj.sample(ts)
             smp["omega"] = traj.sample(ts - self.lookahead_s + self.rate_lookahead_s)["omega"]
             past = ts > traj.duration  # after the plan ends: coast along its final velocity

@@ -15,21 +15,10 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import time
 
 import numpy as np
 
 from gaprt.contract import CONTROL_DT_S, GRAVITY_NED
-
-
-def _solve_job(args):
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    from .trajopt import solve
-
-    spec, gap, warm, overrides = args
-    t0 = time.perf_counter()
-    res = solve(spec, gap, warm_start=warm, **overrides)
-    return res.trajectory, bool(res.converged), time.perf_counter() - t0
 
 
 class ReplanPolicy:
@@ -116,14 +105,16 @@ class ReplanPolicy:
                     self.since[i] = 0
                     continue
                 over.update(n_before=n_before, nominal_speeds_m_s=(), **self.warm_overrides)
-            jobs.append((spec, self.gapset.gaps[int(env.gap_index[i])], warm, over))
+            jobs.append((spec, self.gapset.gaps[int(env.gap_index[i])], over, warm))
             keep.append(i)
         idx = np.asarray(keep, dtype=np.int64)
         if not jobs:
             return
+        from .baselines import solve_job
+
         pool = self._ensure_pool()
-        out = pool.map(_solve_job, jobs, chunksize=max(1, len(jobs) // (4 * self.workers))) if pool else \
-            [_solve_job(j) for j in jobs]
+        out = pool.map(solve_job, jobs, chunksize=max(1, len(jobs) // (4 * self.workers))) if pool else \
+            [solve_job(j) for j in jobs]
         for i, (traj, ok, dt) in zip(idx, out):
             self.stats["solves"] += 1
             self.stats["converged"] += ok

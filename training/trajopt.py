@@ -89,7 +89,7 @@ from gaprt.contract import BODY_RATE_MAX_RAD_S, COLLIDER_SIZE_M, TWR_MAX, TWR_MI
 from sim_bridge import reference
 from sim_bridge.gapset import Gap
 from sim_bridge.rotations import rotmat_to_quat
-from sim_bridge.tasks import TaskBatch, gap_rotation
+from sim_bridge.tasks import TaskBatch, gap_rotation, wall_frame_offsets
 
 from .flatness import flat_backward, flat_forward
 from .minco import Minco, T_to_tau, basis, jerk_energy, tau_to_T
@@ -491,9 +491,8 @@ class _Problem:
         behind, past, lateral, vertical = cfg.box_m
         m = cfg.box_margin_m
         c, s = np.cos(self.yaw), np.sin(self.yaw)
-        u_along, u_lat = np.array([c, s, 0.0]), np.array([-s, c, 0.0])
-        d = p - self.center
-        along, lat, vert = d @ u_along, d @ u_lat, d[:, 2]
+        u_along, u_lat = np.array([c, s, 0.0]), np.array([-s, c, 0.0])  # d(along)/dp, d(lat)/dp
+        along, lat, vert = wall_frame_offsets(p - self.center, self.yaw)
         cost = 0.0
         for x, bound, sign, axis in ((-along, behind, -1.0, u_along), (along, past, 1.0, u_along),
                                      (np.abs(lat), lateral, np.sign(lat), u_lat),
@@ -597,11 +596,9 @@ def _check(traj: Trajectory, gap: Gap, center, R_wg, cfg: TrajOptConfig) -> dict
     if cfg.box_m is not None:
         behind, past, lateral, vertical = cfg.box_m
         yaw = float(np.arctan2(R_wg[1, 0], R_wg[0, 0]))  # the wall normal's heading
-        d = s["p"] - np.asarray(center, dtype=np.float64)
-        along = np.cos(yaw) * d[:, 0] + np.sin(yaw) * d[:, 1]
-        lat = -np.sin(yaw) * d[:, 0] + np.cos(yaw) * d[:, 1]
+        along, lat, vert = wall_frame_offsets(s["p"] - np.asarray(center, dtype=np.float64), yaw)
         out["in_box"] = bool(np.all((along >= -behind) & (along <= past) & (np.abs(lat) <= lateral)
-                                    & (np.abs(d[:, 2]) <= vertical)))
+                                    & (np.abs(vert) <= vertical)))
     out["ok"] = bool(worst < 0.0 and end_region == 2 and out["twr_range"][0] >= TWR_MIN
                      and out["twr_range"][1] <= TWR_MAX and out["max_rate"] <= BODY_RATE_MAX_RAD_S
                      and out["max_speed"] <= cfg.speed_max_m_s + 0.05 and out["in_box"])
