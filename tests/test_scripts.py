@@ -25,9 +25,11 @@ def test_chain_refuses_a_reward_override_before_training():
 def _script(name: str):
     """scripts/NAME.py imported as a module (the scripts are not a package)."""
     import importlib.util
+    import sys
 
     spec = importlib.util.spec_from_file_location(name, SCRIPT.parent / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # dataclasses look their module up there
     spec.loader.exec_module(mod)
     return mod
 
@@ -116,3 +118,52 @@ def test_to_ilc_copies_fly_what_the_episode_flies():
     assert [r[0] for r in pol.log] == [0, 1, 2]
     assert pol.log[0][1] == pid
     assert ilc == pol.log[-1][2] >= pid
+
+
+def test_sequence_cem_holds_each_knot_and_then_flies_the_teacher_alone():
+    import numpy as np
+
+    m = _script("sequence_cem")
+    pol = m.SequenceCEM(lambda o: np.zeros((len(o["proprio"]), 4)), m.CEMConfig(knots=3, knot_steps=2))
+    plan = np.arange(2 * 3 * 4, dtype=float).reshape(2, 3, 4)
+    off = pol.offsets_at(plan, np.array([0, 5]))
+    np.testing.assert_array_equal(off, [plan[0, 0], plan[1, 2]])
+    np.testing.assert_array_equal(pol.offsets_at(plan, np.array([1, 6])), [plan[0, 0], np.zeros(4)])
+    pol.reset(2)
+    pol.planned[:] = True
+    pol.reset(2, mask=np.array([False, True]))
+    np.testing.assert_array_equal(pol.planned, [True, False])
+    with pytest.raises(ValueError):
+        m.SequenceCEM(lambda o: o, m.CEMConfig(population=8, elites=9))
+
+
+def test_sequence_cem_replays_its_plans_and_passes_what_the_teacher_passes(capsys):
+    """The teacher alone is in the first round's population, so the planned flights pass at least
+    the episodes the teacher passes; the real episodes fly exactly what the copies flew."""
+    import json
+
+    from gaprt.policy import OnnxPolicy
+    from training.evaluate import run_episodes
+
+    m = _script("sequence_cem")
+    assert m.main(["--episodes", "6", "--seed", "3", "--population", "4", "--elites", "2", "--iterations", "2",
+                   "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["replay_mismatches"] == 0 and res["planned_pass_rate"] == res["success_rate"]
+    teacher = OnnxPolicy("models/point_hard.onnx")
+
+    class Teacher:
+        pixels = False
+
+        def reset(self, n, mask=None):
+            pass
+
+        def __call__(self, obs, env):
+            return teacher(obs)[0]
+
+    alone = run_episodes(Teacher(), "hard", episodes=6, seed=3, batch=6).summary()["success_rate"]
+    assert res["success_rate"] >= alone
+    assert m.main(["--episodes", "2", "--min-tilt-deg", "75", "--population", "3", "--elites", "1",
+                   "--iterations", "1", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["episodes"] == 2 and list(res["per_tilt_deg"]) == ["75-90"]

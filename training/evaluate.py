@@ -82,12 +82,16 @@ def evaluate(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int
 
 def run_episodes(policy: Policy, gaps: str | GapSet, episodes: int = 1000, seed: int = 0, batch: int = 1000,
                  config: EnvConfig | None = None,
-                 progress: Callable[[int, int], None] | None = None) -> EpisodeRecord:
-    """Fly ``episodes`` seeded episodes (``batch`` at a time) and return what each one did."""
+                 progress: Callable[[int, int], None] | None = None,
+                 tasks: TaskBatch | None = None) -> EpisodeRecord:
+    """Fly ``episodes`` seeded episodes (``batch`` at a time) and return what each one did; with
+    ``tasks`` given, fly those instead (``episodes`` is then their number)."""
     gapset = load_gapset(gaps) if isinstance(gaps, str) else gaps
     cfg = config or EnvConfig()
     cfg = EnvConfig(**{**cfg.__dict__, "informed_reset_prob": 0.0})
-    tasks = sample_episodes(gapset, episodes, seed)
+    if tasks is None:
+        tasks = sample_episodes(gapset, episodes, seed)
+    episodes = len(tasks)
     outcome = np.zeros(episodes, dtype=np.int64)
     nret = np.zeros(episodes)
     length = np.zeros(episodes, dtype=np.int64)
