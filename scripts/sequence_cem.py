@@ -22,7 +22,8 @@ It uses the simulator as a model, so it is an existence test and an upper refere
 that ships; its passing flights are candidates for informed-reset data and demonstrations.
 
 usage: scripts/sequence_cem.py [--episodes 300] [--seed 1] [--population 128] [--iterations 8]
-           [--knots 16] [--knot-steps 5] [--sigma 0.1] [--json]
+           [--knots 16] [--knot-steps 5] [--sigma 0.1] [--min-tilt-deg DEG]
+           [--replan-every N --replan-iterations R --replan-sigma S] [--json]
 """
 from __future__ import annotations
 
@@ -30,121 +31,11 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
-from sim_bridge.env import SUCCESS, EnvConfig, GapVecEnv
-from training.lookahead import flight_scores
-
-
-@dataclass
-class CEMConfig:
-    population: int = 128  # offset sequences flown per episode and round (the teacher's and the best included)
-    iterations: int = 8  # rounds
-    elites: int = 16  # sequences the Gaussian is refitted to
-    knots: int = 16  # offset values per sequence (4 each, normalised action units)
-    knot_steps: int = 5  # control steps each value is held
-    sigma: float = 0.1  # the Gaussian's initial std (normalised action units; the action is in [-1, 1])
-    sigma_min: float = 0.01  # floor of the refitted std
-    smoothing: float = 0.2  # new = (1 - smoothing) x refit + smoothing x old, for mean and std
-    horizon: int = 200  # control steps a copy flies at most
-    w_margin: float = 0.5
-    margin_scale_m: float = 0.02
-    stop_clearance_m: float = 0.01  # an episode whose best flight passes with this clearance is done
-    max_copies: int = 16384  # copies flown at once (memory)
-    seed: int = 0
-
-
-class SequenceCEM:
-    """A point teacher ``act(obs) -> actions [n, 4]`` (normalised) plus, per episode, the offset
-    sequence the cross-entropy method found from its first step; for ``training.evaluate.run_episodes``.
-    ``scores`` holds each planned episode's best score (``flight_scores``: > 1 is a pass),
-    ``rounds`` the rounds it was optimised."""
-
-    pixels = False
-
-    def __init__(self, act, config: CEMConfig | None = None, env_config: EnvConfig | None = None):
-        self.act = act
-        self.cfg = config or CEMConfig()
-        c = self.cfg
-        if c.population < 3 or not 1 <= c.elites <= c.population or c.knots < 1 or c.knot_steps < 1 or c.sigma <= 0:
-            raise ValueError("CEM needs population >= 3, 1 <= elites <= population, knots >= 1, "
-                             "knot_steps >= 1 and sigma > 0")
-        self.env_config = env_config or EnvConfig()
-        self.rng = np.random.default_rng(c.seed)
-        self.plan = np.zeros((0, c.knots, 4))
-        self.planned = np.zeros(0, dtype=bool)
-        self.scores = np.zeros(0)
-        self.rounds = np.zeros(0, dtype=np.int64)
-
-    def reset(self, n: int, mask=None) -> None:
-        if mask is None or len(self.planned) != n:
-            self.plan = np.zeros((n, self.cfg.knots, 4))
-            self.planned = np.zeros(n, dtype=bool)
-            self.scores = np.full(n, np.nan)
-            self.rounds = np.zeros(n, dtype=np.int64)
-        else:
-            self.plan[mask], self.planned[mask], self.scores[mask], self.rounds[mask] = 0.0, False, np.nan, 0
-
-    def offsets_at(self, plan: np.ndarray, steps: np.ndarray) -> np.ndarray:
-        """The offsets [n, 4] that ``plan`` [n, knots, 4] holds at episode step ``steps`` [n] (zero after it)."""
-        k = steps // self.cfg.knot_steps
-        inside = k < self.cfg.knots
-        out = np.zeros((len(steps), 4))
-        out[inside] = plan[np.flatnonzero(inside), k[inside]]
-        return out
-
-    def __call__(self, obs: dict, env: GapVecEnv) -> np.ndarray:
-        todo = np.flatnonzero(env._active & ~self.planned)
-        per = max(1, self.cfg.max_copies // self.cfg.population)
-        for s in range(0, len(todo), per):
-            self._optimise(env, todo[s:s + per])
-        act = np.asarray(self.act(obs), dtype=np.float64)
-        return np.clip(act + self.offsets_at(self.plan, env.steps), -1.0, 1.0)
-
-    def _optimise(self, env: GapVecEnv, idx: np.ndarray) -> None:
-        c, m, P = self.cfg, len(idx), self.cfg.population
-        cfg = EnvConfig(**{**self.env_config.__dict__, "ghost_wall": True, "informed_reset_prob": 0.0,
-                           "max_episode_steps": env.cfg.max_episode_steps})
-        copies = GapVecEnv(m * P, env.gapset, config=cfg, params=env.params, autoreset=False)
-        src = np.repeat(idx, P)
-        mean = np.zeros((m, c.knots, 4))
-        std = np.full((m, c.knots, 4), c.sigma)
-        best = np.zeros((m, c.knots, 4))
-        best_score = np.full(m, -np.inf)
-        live = np.ones(m, dtype=bool)
-        rounds = np.zeros(m, dtype=np.int64)
-        stop = 1.0 + c.w_margin * min(1.0, c.stop_clearance_m / c.margin_scale_m)
-        for it in range(c.iterations):
-            seq = mean[:, None] + std[:, None] * self.rng.normal(size=(m, P, c.knots, 4))
-            seq[:, 0] = 0.0 if it == 0 else mean  # the teacher alone first, then the mean
-            seq[:, 1] = best
-            seq = np.clip(seq, -2.0, 2.0)
-            flat = seq.reshape(m * P, c.knots, 4)
-            cobs = copies.copy_state_from(env, src)
-            copies.freeze(np.repeat(~live, P))
-
-            def base(o, e, flat=flat):
-                a = np.asarray(self.act(o), dtype=np.float64)
-                return np.clip(a + self.offsets_at(flat, e.steps), -1.0, 1.0)
-
-            score = flight_scores(copies, cobs, base, np.zeros((m * P, 4)), 0, c.horizon,
-                                  c.w_margin, c.margin_scale_m).reshape(m, P)
-            rounds[live] += 1
-            top = np.argsort(-score, axis=1)[:, :c.elites]
-            b = top[:, 0]
-            better = live & (score[np.arange(m), b] > best_score)
-            best[better] = seq[better, b[better]]
-            best_score[better] = score[better, b[better]]
-            el = np.take_along_axis(seq, top[:, :, None, None], axis=1)
-            mean = np.where(live[:, None, None], (1 - c.smoothing) * el.mean(1) + c.smoothing * mean, mean)
-            std = np.where(live[:, None, None], np.maximum((1 - c.smoothing) * el.std(1) + c.smoothing * std,
-                                                           c.sigma_min), std)
-            live &= best_score < stop
-            if not live.any():
-                break
-        self.plan[idx], self.scores[idx], self.rounds[idx], self.planned[idx] = best, best_score, rounds, True
+from sim_bridge.env import SUCCESS, GapVecEnv
+from training.sequence_cem import CEMConfig, SequenceCEM
 
 
 def main(argv=None) -> int:
@@ -164,6 +55,10 @@ def main(argv=None) -> int:
     p.add_argument("--min-tilt-deg", type=float, default=0.0,
                    help="fly only the seed's episodes whose gap needs at least this bank angle (deg)")
     p.add_argument("--smoothing", type=float, default=d.smoothing)
+    p.add_argument("--replan-every", type=int, default=d.replan_every,
+                   help="re-plan every this many control steps from the current state (0: plan once)")
+    p.add_argument("--replan-iterations", type=int, default=d.replan_iterations)
+    p.add_argument("--replan-sigma", type=float, default=d.replan_sigma)
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if a.episodes < 1 or a.batch < 1:
@@ -176,7 +71,8 @@ def main(argv=None) -> int:
     teacher = OnnxPolicy(a.model)
     gs = load_gapset(a.gaps)
     cfg = CEMConfig(population=a.population, iterations=a.iterations, elites=a.elites, knots=a.knots,
-                    knot_steps=a.knot_steps, sigma=a.sigma, smoothing=a.smoothing)
+                    knot_steps=a.knot_steps, sigma=a.sigma, smoothing=a.smoothing,
+                    replan_every=a.replan_every, replan_iterations=a.replan_iterations, replan_sigma=a.replan_sigma)
     try:
         pol = SequenceCEM(lambda obs: teacher(obs)[0], cfg)
     except ValueError as e:

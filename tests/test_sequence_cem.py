@@ -1,0 +1,57 @@
+"""training.sequence_cem: the CEM over action-offset sequences around a point teacher."""
+import numpy as np
+import pytest
+
+from gaprt.policy import OnnxPolicy
+from sim_bridge.env import EnvConfig, GapVecEnv
+from training.sequence_cem import CEMConfig, SequenceCEM, SequenceCEMTeacher
+
+MODEL = "models/point_hard.onnx"
+
+
+@pytest.fixture(scope="module")
+def teacher():
+    return OnnxPolicy(MODEL)
+
+
+def test_a_self_driven_replan_never_scores_worse_than_the_plan_it_continues(teacher):
+    """Flown by its own actions, the copies of a warm re-plan fly the rest of the last plan exactly
+    (a candidate of every re-plan), so an episode's best score cannot fall from one re-plan to the next."""
+    cfg = CEMConfig(population=6, elites=2, iterations=2, knots=6, knot_steps=2, replan_every=2,
+                    replan_iterations=1, horizon=120, stop_clearance_m=1.0)  # never stop early
+    pol = SequenceCEM(lambda o: teacher(o)[0], cfg)
+    env = GapVecEnv(3, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    obs, _ = env.reset(seed=11)
+    pol.reset(3)
+    last = np.full(3, -np.inf)
+    for _ in range(8):
+        live = env._active.copy()
+        act = pol(obs, env)
+        np.testing.assert_array_equal(pol.t0[live], env.steps[live])  # re-planned from now, every 2 steps...
+        assert np.all(pol.scores[live] >= last[live] - 1e-12)
+        last = pol.scores.copy()
+        obs, _, term, trunc, _ = env.step(act)
+        env.freeze(term | trunc)
+        obs, _, term, trunc, _ = env.step(pol(obs, env))  # ... and not in between
+        env.freeze(term | trunc)
+
+
+def test_the_teacher_labels_every_env_and_plans_an_episode_afresh_after_its_reset(teacher):
+    env = GapVecEnv(2, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=True)
+    obs, _ = env.reset(seed=2)
+    cem = SequenceCEMTeacher(teacher, env, CEMConfig(population=3, elites=1, iterations=1, knots=2, knot_steps=1,
+                                                     replan_every=1, replan_iterations=1, horizon=5))
+    label, _ = cem(obs)
+    assert label.shape == (2, 4) and label.dtype == np.float32 and np.all(np.abs(label) <= 1.0)
+    assert cem.search.planned.all() and np.all(cem.search.t0 == 0)
+    for _ in range(3):
+        obs, *_ = env.step(label)
+        label, _ = cem(obs)
+    np.testing.assert_array_equal(cem.search.t0, env.steps)
+    obs, _ = env.reset(seed=3)  # both episodes start again at step 0: planned afresh
+    cem(obs)
+    np.testing.assert_array_equal(cem.search.t0, [0, 0])
+    with pytest.raises(ValueError):
+        SequenceCEMTeacher(teacher, env, CEMConfig(replan_every=0))
+    with pytest.raises(ValueError):
+        SequenceCEM(lambda o: o, CEMConfig(knot_steps=5, replan_every=3))

@@ -1,0 +1,185 @@
+"""The cross-entropy method over a flight's action offsets around a point teacher (session 21).
+
+A search through the simulator, like ``training.lookahead``: the teacher flies copies of an
+episode (``GapVecEnv.copy_state_from``, a ghost wall) with its action plus a piecewise-constant
+offset sequence (``knots`` values of 4 normalised offsets, each held ``knot_steps`` control steps;
+the teacher alone after them), and the cross-entropy method picks the sequence whose flight scores
+best (``training.lookahead.flight_scores``: pass + w_margin x clip(clearance / 2 cm, -1, 1)). The
+teacher alone and the best sequence so far are always candidates, so in the deterministic
+simulator it passes every episode the teacher passes. Planned once at an episode's start it is an
+existence test (scripts/sequence_cem.py); re-planned every few steps from the current state,
+warm-started from the rest of the last plan, it is an MPC that can label the states another policy
+flew into (``SequenceCEMTeacher``, ``gaprt-train distill --teacher-cem``).
+
+It uses the simulator as a model, so it is a teacher for distillation and an upper reference, not
+something that ships.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_bridge.env import EnvConfig, GapVecEnv
+
+from .lookahead import flight_scores
+
+
+@dataclass
+class CEMConfig:
+    population: int = 128  # offset sequences flown per episode and round (the teacher's and the best included)
+    iterations: int = 8  # rounds
+    elites: int = 16  # sequences the Gaussian is refitted to
+    knots: int = 16  # offset values per sequence (4 each, normalised action units)
+    knot_steps: int = 5  # control steps each value is held
+    sigma: float = 0.1  # the Gaussian's initial std (normalised action units; the action is in [-1, 1])
+    sigma_min: float = 0.01  # floor of the refitted std
+    smoothing: float = 0.2  # new = (1 - smoothing) x refit + smoothing x old, for mean and std
+    horizon: int = 200  # control steps a copy flies at most
+    w_margin: float = 0.5
+    margin_scale_m: float = 0.02
+    stop_clearance_m: float = 0.01  # an episode whose best flight passes with this clearance is done
+    max_copies: int = 16384  # copies flown at once (memory)
+    replan_every: int = 0  # control steps between re-plans from the current state (0: plan once, at the start)
+    replan_iterations: int = 2  # rounds of a re-plan, started from the rest of the last plan
+    replan_sigma: float = 0.05  # the std a re-plan's Gaussian starts from
+    seed: int = 0
+
+
+class SequenceCEM:
+    """A point teacher ``act(obs) -> actions [n, 4]`` (normalised) plus, per episode, the offset
+    sequence the cross-entropy method found from its first step; for ``training.evaluate.run_episodes``.
+    With ``replan_every`` > 0 it is an MPC: every that many steps the rest of an episode's plan
+    (shifted to start now) seeds ``replan_iterations`` more rounds from the current state, so it
+    can label states that another policy flew into. ``scores`` holds each episode's last best
+    score (``flight_scores``: > 1 is a pass), ``rounds`` the rounds it was optimised in all."""
+
+    pixels = False
+
+    def __init__(self, act, config: CEMConfig | None = None, env_config: EnvConfig | None = None):
+        self.act = act
+        self.cfg = config or CEMConfig()
+        c = self.cfg
+        if c.population < 3 or not 1 <= c.elites <= c.population or c.knots < 1 or c.knot_steps < 1 or c.sigma <= 0:
+            raise ValueError("CEM needs population >= 3, 1 <= elites <= population, knots >= 1, "
+                             "knot_steps >= 1 and sigma > 0")
+        if c.replan_every < 0 or c.replan_every % c.knot_steps or (c.replan_every and c.replan_iterations < 1):
+            raise ValueError("replan_every must be 0 (plan once) or a multiple of knot_steps, with "
+                             "replan_iterations >= 1")
+        self.env_config = env_config or EnvConfig()
+        self.rng = np.random.default_rng(c.seed)
+        self.reset(0)
+
+    def reset(self, n: int, mask=None) -> None:
+        if mask is None or len(self.planned) != n:
+            self.plan = np.zeros((n, self.cfg.knots, 4))
+            self.t0 = np.zeros(n, dtype=np.int64)  # the episode step each plan starts at
+            self.planned = np.zeros(n, dtype=bool)
+            self.scores = np.full(n, np.nan)
+            self.rounds = np.zeros(n, dtype=np.int64)
+        else:
+            self.plan[mask], self.t0[mask], self.planned[mask] = 0.0, 0, False
+            self.scores[mask], self.rounds[mask] = np.nan, 0
+
+    def offsets_at(self, plan: np.ndarray, steps: np.ndarray) -> np.ndarray:
+        """The offsets [n, 4] that ``plan`` [n, knots, 4] holds ``steps`` [n] control steps after it
+        starts (zero after its last knot)."""
+        k = steps // self.cfg.knot_steps
+        inside = (k >= 0) & (k < self.cfg.knots)
+        out = np.zeros((len(steps), 4))
+        out[inside] = plan[np.flatnonzero(inside), k[inside]]
+        return out
+
+    def __call__(self, obs: dict, env: GapVecEnv) -> np.ndarray:
+        return self.act_and_label(obs, env)[0]
+
+    def act_and_label(self, obs: dict, env: GapVecEnv) -> tuple[np.ndarray, np.ndarray]:
+        """(the action, the same as a label for imitation) [N, 4]: the teacher's plus the offset
+        its episode's plan holds now, planned or re-planned first where it is due."""
+        c = self.cfg
+        cold = np.flatnonzero(env._active & (~self.planned | (env.steps < self.t0) | (env.steps == 0)))
+        fresh = np.zeros(len(self.planned), dtype=bool)
+        fresh[cold] = True
+        warm = (np.flatnonzero(env._active & ~fresh & (env.steps - self.t0 >= c.replan_every))
+                if c.replan_every else np.zeros(0, dtype=np.int64))
+        per = max(1, c.max_copies // c.population)
+        for idx, warm_start in ((cold, False), (warm, True)):
+            for s in range(0, len(idx), per):
+                self._optimise(env, idx[s:s + per], warm_start)
+        act = np.asarray(self.act(obs), dtype=np.float64)
+        act = np.clip(act + self.offsets_at(self.plan, env.steps - self.t0), -1.0, 1.0)
+        return act, act.copy()
+
+    def _optimise(self, env: GapVecEnv, idx: np.ndarray, warm_start: bool) -> None:
+        c, m, P = self.cfg, len(idx), self.cfg.population
+        cfg = EnvConfig(**{**self.env_config.__dict__, "ghost_wall": True, "informed_reset_prob": 0.0,
+                           "max_episode_steps": env.cfg.max_episode_steps})
+        copies = GapVecEnv(m * P, env.gapset, config=cfg, params=env.params, autoreset=False)
+        src = np.repeat(idx, P)
+        t0 = env.steps[idx].copy()
+        if warm_start:  # the rest of the plan, shifted to start now (an exact continuation)
+            shift = (t0 - self.t0[idx]) // c.knot_steps
+            k = np.arange(c.knots)[None] + shift[:, None]
+            mean = np.where((k < c.knots)[..., None], self.plan[idx[:, None], np.minimum(k, c.knots - 1)], 0.0)
+            iterations, sigma = c.replan_iterations, c.replan_sigma
+        else:
+            mean, iterations, sigma = np.zeros((m, c.knots, 4)), c.iterations, c.sigma
+        std = np.full((m, c.knots, 4), sigma)
+        best = mean.copy()
+        best_score = np.full(m, -np.inf)
+        live = np.ones(m, dtype=bool)
+        rounds = np.zeros(m, dtype=np.int64)
+        stop = 1.0 + c.w_margin * min(1.0, c.stop_clearance_m / c.margin_scale_m)
+        rel0 = np.repeat(t0, P)
+        for it in range(iterations):
+            seq = mean[:, None] + std[:, None] * self.rng.normal(size=(m, P, c.knots, 4))
+            seq[:, 0] = 0.0 if it == 0 else mean  # the teacher alone first, then the mean
+            seq[:, 1] = best
+            seq = np.clip(seq, -2.0, 2.0)
+            flat = seq.reshape(m * P, c.knots, 4)
+            cobs = copies.copy_state_from(env, src)
+            copies.freeze(np.repeat(~live, P))
+
+            def base(o, e, flat=flat):
+                a = np.asarray(self.act(o), dtype=np.float64)
+                return np.clip(a + self.offsets_at(flat, e.steps - rel0), -1.0, 1.0)
+
+            score = flight_scores(copies, cobs, base, np.zeros((m * P, 4)), 0, c.horizon,
+                                  c.w_margin, c.margin_scale_m).reshape(m, P)
+            rounds[live] += 1
+            top = np.argsort(-score, axis=1)[:, :c.elites]
+            b = top[:, 0]
+            better = live & (score[np.arange(m), b] > best_score)
+            best[better] = seq[better, b[better]]
+            best_score[better] = score[better, b[better]]
+            el = np.take_along_axis(seq, top[:, :, None, None], axis=1)
+            mean = np.where(live[:, None, None], (1 - c.smoothing) * el.mean(1) + c.smoothing * mean, mean)
+            std = np.where(live[:, None, None], np.maximum((1 - c.smoothing) * el.std(1) + c.smoothing * std,
+                                                           c.sigma_min), std)
+            live &= best_score < stop
+            if not live.any():
+                break
+        self.plan[idx], self.t0[idx], self.planned[idx] = best, t0, True
+        self.scores[idx] = best_score
+        self.rounds[idx] += rounds
+
+
+class SequenceCEMTeacher:
+    """A point teacher (``gaprt.policy.OnnxPolicy``: obs -> (action, command)) whose labels come from
+    the CEM-MPC around it on the env it labels (an env with autoreset: an episode that restarts is
+    planned afresh). ``path`` and ``meta`` are the teacher's, for the run's records."""
+
+    def __init__(self, policy, env: GapVecEnv, config: CEMConfig | None = None):
+        if env.cfg.noise.any:
+            raise ValueError("a CEM teacher needs an env without sensor noise or latency "
+                             "(its copies of the env would not see what the student sees)")
+        cfg = config or CEMConfig(replan_every=5)
+        if cfg.replan_every < 1:
+            raise ValueError("a CEM teacher labels states another policy flew into: it needs replan_every >= 1")
+        self.policy, self.env = policy, env
+        self.path, self.meta = policy.path, policy.meta
+        self.search = SequenceCEM(lambda obs: np.asarray(policy(obs)[0], dtype=np.float64), cfg)
+        self.search.reset(env.num_envs)
+
+    def __call__(self, obs: dict) -> tuple[np.ndarray, None]:
+        return self.search.act_and_label(obs, self.env)[1].astype(np.float32), None
