@@ -428,6 +428,21 @@ def test_the_model_card_says_where_the_labels_came_from():
     assert "from 1.5 m before the wall on, by a 32-candidate lookahead search" in training_metadata(ck, "runs/x")["algorithm"]
     ck["args"]["lookahead_near_m"] = 3.0
     assert "from 3 m before the wall on" in training_metadata(ck, "runs/x")["algorithm"]
+    ck["args"].update(teacher_lookahead=0, teacher_cem=64, cem_replan_every=5)
+    assert "by a CEM-MPC around the teacher (64 offset sequences per round, re-planned every 5 steps)" in \
+        training_metadata(ck, "runs/x")["algorithm"]
+
+
+def test_the_cem_teacher_labels_with_the_settings_asked(teacher, tmp_path, capsys):
+    from training.sequence_cem import SequenceCEMTeacher
+
+    g = make_groups(DistillArgs(teacher=teacher, num_envs=2, teacher_cem=16, cem_replan_every=10))[0]
+    assert isinstance(g.teacher, SequenceCEMTeacher)
+    assert (g.teacher.search.cfg.population, g.teacher.search.cfg.elites, g.teacher.search.cfg.replan_every) == (16, 2, 10)
+    for bad in (["--teacher-cem", "2"], ["--teacher-cem", "16", "--cem-replan-every", "7"],
+                ["--teacher-cem", "16", "--teacher-lookahead", "8"]):
+        _, ns = _cli(["distill", "--teacher", teacher, "--out", str(tmp_path / "x"), *bad])
+        assert run(ns) == 2 and "--teacher-cem needs" in capsys.readouterr().err
 
 
 def test_the_lookahead_searches_from_the_distance_asked(teacher):

@@ -129,6 +129,13 @@ class DistillArgs:
     """> 1: near the wall (``lookahead_near_m``) the labels come from a one-step lookahead search around
     the teacher with this many candidate actions (training.lookahead: 77.7% -> 89% of `hard` for the
     shipped point teacher); 0: the teacher's own action everywhere. Not with noise"""
+    teacher_cem: int = 0
+    """> 2: every label comes from the CEM-MPC around the teacher (training.sequence_cem) with this many
+    offset sequences per episode and round: planned at an episode's start, re-planned every
+    ``cem_replan_every`` steps from the state the student flew into. Not with ``teacher_lookahead``
+    or noise"""
+    cem_replan_every: int = 5
+    """with ``teacher_cem``: control steps between re-plans (a multiple of the plan's 5-step knots)"""
     lookahead_near_m: float = 1.5
     """with ``teacher_lookahead``: the search labels the states at most this far in front of the
     wall's centre plane, m (1.5: 89.3%, 3.0: 91.0% of 300 seed-1 `hard` episodes, ~3x the search)"""
@@ -237,6 +244,12 @@ def make_groups(args: DistillArgs) -> list[Group]:
             teacher = LookaheadTeacher(teacher, env, LookaheadConfig(candidates=args.teacher_lookahead,
                                                                      near_m=args.lookahead_near_m,
                                                                      seed=args.seed + start))
+        elif args.teacher_cem > 2:
+            from .sequence_cem import CEMConfig, SequenceCEMTeacher
+
+            teacher = SequenceCEMTeacher(teacher, env, CEMConfig(
+                population=args.teacher_cem, elites=max(1, args.teacher_cem // 8), sigma=0.05,
+                replan_every=args.cem_replan_every, seed=args.seed + start))
         groups.append(Group(gap_label(gaps), env, teacher, slice(start, start + n)))
         start += n
     if len(groups) == 2 and groups[0].label == groups[1].label:
@@ -628,8 +641,11 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
     a = ck["args"]
     k = int(a.get("teacher_lookahead") or 0)
     near = float(a.get("lookahead_near_m") or LookaheadConfig().near_m)  # older runs: the default
+    cem = int(a.get("teacher_cem") or 0)
     labels = (f"teacher-labelled; from {near:g} m before the wall on, by a {k}-candidate lookahead search "
-              "around the teacher" if k > 1 else "teacher-labelled")
+              "around the teacher" if k > 1 else
+              f"teacher-labelled, by a CEM-MPC around the teacher ({cem} offset sequences per round, re-planned "
+              f"every {a.get('cem_replan_every')} steps)" if cem > 2 else "teacher-labelled")
     return {"algorithm": f"online distillation: behaviour cloning + DAgger ({labels})",
             "teachers": ck.get("teachers", []),
             "gaps": [a["gaps"]] + ([a["gaps2"]] if a.get("gaps2") else []),
@@ -884,6 +900,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "around the teacher, K candidate actions each flown ahead in copies of the env "
                         "(training/lookahead.py; the shipped point teacher: 77.7%% -> 89%% of hard). Costs collection "
                         "time (~2x at K = 32); not with --noise (default 0: the teacher's own action)")
+    p.add_argument("--teacher-cem", dest="teacher_cem", type=int, default=d.teacher_cem, metavar="P",
+                   help="label every state with the CEM-MPC around the teacher, P offset sequences per episode and "
+                        "round flown in copies of the env (training/sequence_cem.py: planned at an episode's start, "
+                        "re-planned every --cem-replan-every steps from the student's state); not with "
+                        "--teacher-lookahead or --noise (default 0: off)")
+    p.add_argument("--cem-replan-every", dest="cem_replan_every", type=int, default=d.cem_replan_every, metavar="N",
+                   help=f"with --teacher-cem: control steps between re-plans, a multiple of 5 (default {d.cem_replan_every})")
     p.add_argument("--lookahead-near-m", dest="lookahead_near_m", type=float, default=d.lookahead_near_m,
                    metavar="M",
                    help=f"with --teacher-lookahead: search the states at most M metres in front of the wall "
@@ -934,6 +957,11 @@ def run(ns: argparse.Namespace) -> int:
         return 2
     if not 0.0 <= args.ema_decay < 1.0:
         print(f"error: --ema-decay must be in [0, 1), got {args.ema_decay}", file=sys.stderr)
+        return 2
+    if args.teacher_cem and (args.teacher_cem < 3 or args.teacher_lookahead > 1 or args.noise
+                             or args.cem_replan_every < 5 or args.cem_replan_every % 5):
+        print("error: --teacher-cem needs P >= 3, a --cem-replan-every that is a multiple of 5, clean sensors "
+              "and no --teacher-lookahead", file=sys.stderr)
         return 2
     if args.teacher_lookahead > 1 and args.noise:
         print("error: --teacher-lookahead needs clean sensors (the search flies copies of the env, which do not "
