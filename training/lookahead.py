@@ -42,6 +42,19 @@ def clearance_margin(clearance: np.ndarray, scale: float) -> np.ndarray:
     return np.where(clearance >= NO_SECTION, -1.0, np.clip(clearance / scale, -1.0, 1.0))
 
 
+def on_active(act, obs: dict, env: GapVecEnv) -> np.ndarray:
+    """``act(obs) -> actions [n, 4]`` evaluated on ``env``'s active rows only, zeros elsewhere: the
+    copies a search flies end at different steps, and a frozen copy's action is never used (the
+    policy's forward pass is most of a search's cost)."""
+    live = np.flatnonzero(env._active)
+    if len(live) == env.num_envs:
+        return np.asarray(act(obs), dtype=np.float64)
+    out = np.zeros((env.num_envs, 4))
+    if len(live):
+        out[live] = act({k: v[live] for k, v in obs.items()})
+    return out
+
+
 def settle_episodes(env: GapVecEnv, term: np.ndarray, trunc: np.ndarray, info: dict, ok: np.ndarray,
                     done: np.ndarray) -> bool:
     """After a step: mark the episodes that just ended in ``done`` (their success in ``ok``, both
@@ -150,7 +163,7 @@ class LookaheadTeacher:
                              "(its copies of the env would not see what the student sees)")
         self.policy, self.env = policy, env
         self.path, self.meta = policy.path, policy.meta
-        self.search = LookaheadPolicy(lambda obs, _env: np.asarray(policy(obs)[0], dtype=np.float64),
+        self.search = LookaheadPolicy(lambda obs, env: on_active(lambda o: policy(o)[0], obs, env),
                                       env.gapset, config)
 
     def __call__(self, obs: dict) -> tuple[np.ndarray, None]:

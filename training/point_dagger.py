@@ -27,7 +27,7 @@ from sim_bridge.gapset import load_gapset
 
 from .es import actor_arch
 from .evaluate import evaluate
-from .lookahead import LookaheadConfig, LookaheadPolicy, settle_episodes
+from .lookahead import LookaheadConfig, LookaheadPolicy, on_active, settle_episodes
 from .ppo import TorchEvalPolicy, load_point_actor
 
 
@@ -131,7 +131,8 @@ def train(args: PointDaggerArgs, log=print) -> dict:
             raise ValueError(f"{out} holds a run with other settings ({', '.join(diff)}); use another --out")
     gapset = load_gapset(args.gaps)
     la_cfg = LookaheadConfig(candidates=args.candidates, sigma=args.sigma, near_m=args.near_m, seed=args.seed)
-    expert = LookaheadPolicy(TorchEvalPolicy(base), gapset, la_cfg)
+    base_policy = TorchEvalPolicy(base)
+    expert = LookaheadPolicy(lambda obs, env: on_active(lambda o: base_policy(o, env), obs, env), gapset, la_cfg)
     env = GapVecEnv(args.episodes, gapset, config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
     opt = torch.optim.Adam([p for n, p in learner.named_parameters() if n != "log_std"], lr=args.lr)
     buf = {k: [] for k in BUFFER_KEYS}

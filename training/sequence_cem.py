@@ -22,7 +22,7 @@ import numpy as np
 
 from sim_bridge.env import EnvConfig, GapVecEnv
 
-from .lookahead import flight_scores
+from .lookahead import flight_scores, on_active
 
 
 @dataclass
@@ -106,16 +106,30 @@ class SequenceCEM:
         for idx, warm_start in ((cold, False), (warm, True)):
             for s in range(0, len(idx), per):
                 self._optimise(env, idx[s:s + per], warm_start)
-        act = np.asarray(self.act(obs), dtype=np.float64)
-        act = np.clip(act + self.offsets_at(self.plan, env.steps - self.t0), -1.0, 1.0)
+        act = np.clip(on_active(self.act, obs, env) + self.offsets_at(self.plan, env.steps - self.t0), -1.0, 1.0)
         return act, act.copy()
 
-    def _optimise(self, env: GapVecEnv, idx: np.ndarray, warm_start: bool) -> None:
-        c, m, P = self.cfg, len(idx), self.cfg.population
+    def _scores(self, env: GapVecEnv, idx: np.ndarray, t0: np.ndarray, seq: np.ndarray) -> np.ndarray:
+        """Scores [m, K] of the offset sequences ``seq`` [m, K, knots, 4] flown from ``env``'s envs
+        ``idx`` [m], whose plans start at step ``t0`` [m], in ghost-wall copies."""
+        c, (m, K) = self.cfg, seq.shape[:2]
         cfg = EnvConfig(**{**self.env_config.__dict__, "ghost_wall": True, "informed_reset_prob": 0.0,
                            "max_episode_steps": env.cfg.max_episode_steps})
-        copies = GapVecEnv(m * P, env.gapset, config=cfg, params=env.params, autoreset=False)
-        src = np.repeat(idx, P)
+        copies = GapVecEnv(m * K, env.gapset, config=cfg, params=env.params, autoreset=False)
+        cobs = copies.copy_state_from(env, np.repeat(idx, K))
+        flat, rel0 = seq.reshape(m * K, c.knots, 4), np.repeat(t0, K)
+
+        def base(o, e):
+            return np.clip(on_active(self.act, o, e) + self.offsets_at(flat, e.steps - rel0), -1.0, 1.0)
+
+        return flight_scores(copies, cobs, base, np.zeros((m * K, 4)), 0, c.horizon,
+                             c.w_margin, c.margin_scale_m).reshape(m, K)
+
+    def _optimise(self, env: GapVecEnv, idx: np.ndarray, warm_start: bool) -> None:
+        """Plan (or, ``warm_start``, re-plan from the rest of their plans) the envs ``idx`` from now.
+        The incumbent (the rest of the plan, or the teacher alone) is flown first, by itself: an
+        episode it already flies through with ``stop_clearance_m`` costs one copy, not a population."""
+        c, m, P = self.cfg, len(idx), self.cfg.population
         t0 = env.steps[idx].copy()
         if warm_start:  # the rest of the plan, shifted to start now (an exact continuation)
             shift = (t0 - self.t0[idx]) // c.knot_steps
@@ -126,39 +140,30 @@ class SequenceCEM:
             mean, iterations, sigma = np.zeros((m, c.knots, 4)), c.iterations, c.sigma
         std = np.full((m, c.knots, 4), sigma)
         best = mean.copy()
-        best_score = np.full(m, -np.inf)
-        live = np.ones(m, dtype=bool)
-        rounds = np.zeros(m, dtype=np.int64)
+        best_score = self._scores(env, idx, t0, best[:, None])[:, 0]
         stop = 1.0 + c.w_margin * min(1.0, c.stop_clearance_m / c.margin_scale_m)
-        rel0 = np.repeat(t0, P)
+        live = best_score < stop
+        rounds = np.zeros(m, dtype=np.int64)
         for it in range(iterations):
-            seq = mean[:, None] + std[:, None] * self.rng.normal(size=(m, P, c.knots, 4))
-            seq[:, 0] = 0.0 if it == 0 else mean  # the teacher alone first, then the mean
-            seq[:, 1] = best
+            L = np.flatnonzero(live)
+            if not len(L):
+                break
+            seq = mean[L, None] + std[L, None] * self.rng.normal(size=(len(L), P, c.knots, 4))
+            seq[:, 0] = 0.0 if it == 0 else mean[L]  # the teacher alone first, then the mean
+            seq[:, 1] = best[L]
             seq = np.clip(seq, -2.0, 2.0)
-            flat = seq.reshape(m * P, c.knots, 4)
-            cobs = copies.copy_state_from(env, src)
-            copies.freeze(np.repeat(~live, P))
-
-            def base(o, e, flat=flat):
-                a = np.asarray(self.act(o), dtype=np.float64)
-                return np.clip(a + self.offsets_at(flat, e.steps - rel0), -1.0, 1.0)
-
-            score = flight_scores(copies, cobs, base, np.zeros((m * P, 4)), 0, c.horizon,
-                                  c.w_margin, c.margin_scale_m).reshape(m, P)
-            rounds[live] += 1
+            score = self._scores(env, idx[L], t0[L], seq)
+            rounds[L] += 1
             top = np.argsort(-score, axis=1)[:, :c.elites]
             b = top[:, 0]
-            better = live & (score[np.arange(m), b] > best_score)
-            best[better] = seq[better, b[better]]
-            best_score[better] = score[better, b[better]]
+            sb = score[np.arange(len(L)), b]
+            better = sb > best_score[L]
+            best[L[better]] = seq[better, b[better]]
+            best_score[L[better]] = sb[better]
             el = np.take_along_axis(seq, top[:, :, None, None], axis=1)
-            mean = np.where(live[:, None, None], (1 - c.smoothing) * el.mean(1) + c.smoothing * mean, mean)
-            std = np.where(live[:, None, None], np.maximum((1 - c.smoothing) * el.std(1) + c.smoothing * std,
-                                                           c.sigma_min), std)
-            live &= best_score < stop
-            if not live.any():
-                break
+            mean[L] = (1 - c.smoothing) * el.mean(1) + c.smoothing * mean[L]
+            std[L] = np.maximum((1 - c.smoothing) * el.std(1) + c.smoothing * std[L], c.sigma_min)
+            live[L] = best_score[L] < stop
         self.plan[idx], self.t0[idx], self.planned[idx] = best, t0, True
         self.scores[idx] = best_score
         self.rounds[idx] += rounds
