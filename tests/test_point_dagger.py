@@ -54,6 +54,16 @@ def test_a_tiny_run_moves_the_learner_snapshots_and_resumes(tmp_path):
         train(PointDaggerArgs(**{**args.__dict__, "sigma": 0.3}), log=lambda *_: None)
 
 
+def test_the_cem_expert_labels_a_tiny_run(tmp_path):
+    args = PointDaggerArgs(source="models/point_hard.onnx", out=str(tmp_path / "pd"), iterations=1, episodes=6,
+                           expert="cem", candidates=4, sigma=0.05, eval_episodes=6, epochs=1, batch=256)
+    row = train(args, log=lambda *_: None)["history"][-1]
+    assert row["iteration"] == 1 and row["samples"] > 6 * 10 and 0.0 <= row["changed_share"] <= 1.0
+    assert json.loads(json.dumps(torch.load(tmp_path / "pd" / "it_001.pt", weights_only=False)["args"]))["expert"] == "cem"
+    with pytest.raises(ValueError, match="unknown expert"):
+        train(PointDaggerArgs(**{**args.__dict__, "expert": "oracle", "out": str(tmp_path / "x")}), log=lambda *_: None)
+
+
 def test_cli_refuses_a_search_without_candidates(capsys):
     from training.cli import main
 

@@ -259,7 +259,8 @@ def cmd_point_dagger(args) -> int:
     from .point_dagger import PointDaggerArgs, train
 
     a = PointDaggerArgs(source=args.source, out=args.out, gaps=args.gaps, iterations=args.iterations,
-                        episodes=args.episodes, expert_share=args.expert_share, candidates=args.candidates,
+                        episodes=args.episodes, expert_share=args.expert_share, expert=args.expert,
+                        candidates=args.candidates,
                         sigma=args.sigma, near_m=args.near_m, rebase_every=args.rebase_every, capacity=args.capacity,
                         epochs=args.epochs, batch=args.batch, lr=args.lr, near_weight=args.near_weight,
                         eval_episodes=args.eval_episodes, eval_seed=args.eval_seed, seed=args.seed,
@@ -269,7 +270,7 @@ def cmd_point_dagger(args) -> int:
         return 2
     if not args.json:
         print(f"point-dagger: {args.source} -> {args.out} ({args.iterations} iterations of {args.episodes} episodes, "
-              f"lookahead {args.candidates} candidates; it_NNN.onnx and progress.csv per iteration)",
+              f"{args.expert} expert, {args.candidates} candidates; it_NNN.onnx and progress.csv per iteration)",
               file=sys.stderr, flush=True)
     res = train(a, log=(lambda m: None) if args.json else (lambda m: print(m, file=sys.stderr, flush=True)))
     best = max(res["history"], key=lambda h: h["success_rate"])
@@ -720,6 +721,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=20, help="iterations in all, counting a resumed run's (default 20)")
     p.add_argument("--episodes", type=int, default=256, help="episodes per iteration (default 256)")
     p.add_argument("--expert-share", type=float, default=0.25, help="share of the episodes the search flies (default 0.25)")
+    p.add_argument("--expert", choices=("lookahead", "cem"), default="lookahead",
+                   help="the search that labels: the one-step lookahead (default), or the CEM-MPC over offset "
+                        "sequences (training/sequence_cem.py: 93%% of hard around point_hard.onnx; --candidates is "
+                        "then its population, --sigma its std, 0.05 measured)")
     p.add_argument("--candidates", type=int, default=32, help="candidate actions per searched step, the base's included (default 32)")
     p.add_argument("--sigma", type=float, default=0.1, help="std of the candidates' offsets, normalised action units (default 0.1)")
     p.add_argument("--near-m", type=float, default=1.5, help="search within this distance in front of the wall, m (default 1.5)")

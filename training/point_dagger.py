@@ -39,7 +39,8 @@ class PointDaggerArgs:
     iterations: int = 20
     episodes: int = 256  # per iteration
     expert_share: float = 0.25  # share of each iteration's episodes the lookahead flies itself
-    candidates: int = 32
+    expert: str = "lookahead"  # or "cem": the CEM-MPC around the base (training.sequence_cem)
+    candidates: int = 32  # the lookahead's candidate actions per step; the CEM's population
     sigma: float = 0.1
     near_m: float = 1.5
     rebase_every: int = 0  # 0: the lookahead's base stays the source
@@ -58,8 +59,8 @@ def _actions(actor, pts, pro):
     return torch.tanh(actor(torch.from_numpy(pts), torch.from_numpy(pro)))
 
 
-def collect(learner_policy, expert: LookaheadPolicy, env: GapVecEnv, tasks, expert_share: float,
-            rng: np.random.Generator, horizon: int):
+def collect(learner_policy, expert, env: GapVecEnv, tasks, expert_share: float,
+            rng: np.random.Generator, horizon: int, near_m: float):
     """Fly ``tasks``: a share by the expert, the rest by the learner; label every visited state with
     the expert's action. Returns (gap_points, proprio, labels, near, passed-per-episode, expert_flown)."""
     n = len(tasks)
@@ -74,7 +75,7 @@ def collect(learner_policy, expert: LookaheadPolicy, env: GapVecEnv, tasks, expe
         P.append(obs["gap_points"][alive].copy())
         R.append(obs["proprio"][alive].copy())
         Y.append(label[alive].astype(np.float32))
-        NR.append(env.xg[alive] >= -expert.cfg.near_m)
+        NR.append(env.xg[alive] >= -near_m)
         act = np.where(by_expert[:, None], best, learner_policy(obs, env))
         obs, _, term, trunc, info = env.step(act)
         if settle_episodes(env, term, trunc, info, ok, done):
@@ -125,14 +126,24 @@ def train(args: PointDaggerArgs, log=print) -> dict:
     ck = torch.load(snaps[-1], weights_only=False) if snaps else None
     if ck is not None:
         mine = {k: v for k, v in asdict(args).items() if k not in ("iterations", "threads")}
-        theirs = {k: v for k, v in ck["args"].items() if k not in ("iterations", "threads")}
+        theirs = {"expert": "lookahead",  # runs from before the CEM expert
+                  **{k: v for k, v in ck["args"].items() if k not in ("iterations", "threads")}}
         if mine != theirs:
             diff = sorted(k for k in mine if mine.get(k) != theirs.get(k))
             raise ValueError(f"{out} holds a run with other settings ({', '.join(diff)}); use another --out")
     gapset = load_gapset(args.gaps)
-    la_cfg = LookaheadConfig(candidates=args.candidates, sigma=args.sigma, near_m=args.near_m, seed=args.seed)
     base_policy = TorchEvalPolicy(base)
-    expert = LookaheadPolicy(lambda obs, env: on_active(lambda o: base_policy(o, env), obs, env), gapset, la_cfg)
+    if args.expert == "cem":  # re-plans every 5 steps from the learner's states; an episode is planned at its start
+        from .sequence_cem import CEMConfig, SequenceCEM
+
+        expert = SequenceCEM(lambda o: base_policy(o, None), CEMConfig(
+            population=args.candidates, elites=max(1, args.candidates // 8), sigma=args.sigma, replan_every=5,
+            seed=args.seed))
+    elif args.expert == "lookahead":
+        la_cfg = LookaheadConfig(candidates=args.candidates, sigma=args.sigma, near_m=args.near_m, seed=args.seed)
+        expert = LookaheadPolicy(lambda obs, env: on_active(lambda o: base_policy(o, env), obs, env), gapset, la_cfg)
+    else:
+        raise ValueError(f"unknown expert {args.expert!r} (lookahead or cem)")
     env = GapVecEnv(args.episodes, gapset, config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
     opt = torch.optim.Adam([p for n, p in learner.named_parameters() if n != "log_std"], lr=args.lr)
     buf = {k: [] for k in BUFFER_KEYS}
@@ -168,7 +179,7 @@ def train(args: PointDaggerArgs, log=print) -> dict:
         ch0, se0 = expert.changed, expert.searched
         learner.eval()
         pts, pro, y, near, ok, by_exp = collect(TorchEvalPolicy(learner), expert, env, tasks, args.expert_share,
-                                                rng, env.cfg.max_episode_steps)
+                                                rng, env.cfg.max_episode_steps, args.near_m)
         collect_s = time.perf_counter() - tc
         w = np.where(near, args.near_weight, 1.0).astype(np.float32)
         for k, v in (("pts", pts), ("pro", pro), ("y", y), ("w", w)):

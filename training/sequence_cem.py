@@ -68,6 +68,8 @@ class SequenceCEM:
                              "replan_iterations >= 1")
         self.env_config = env_config or EnvConfig()
         self.rng = np.random.default_rng(c.seed)
+        self.searched = 0  # (re-)plans made
+        self.changed = 0  # of them, those where a sequence other than the incumbent won
         self.reset(0)
 
     def reset(self, n: int, mask=None) -> None:
@@ -97,6 +99,8 @@ class SequenceCEM:
         """(the action, the same as a label for imitation) [N, 4]: the teacher's plus the offset
         its episode's plan holds now, planned or re-planned first where it is due."""
         c = self.cfg
+        if len(self.planned) != env.num_envs:
+            self.reset(env.num_envs)
         cold = np.flatnonzero(env._active & (~self.planned | (env.steps < self.t0) | (env.steps == 0)))
         fresh = np.zeros(len(self.planned), dtype=bool)
         fresh[cold] = True
@@ -139,7 +143,7 @@ class SequenceCEM:
         else:
             mean, iterations, sigma = np.zeros((m, c.knots, 4)), c.iterations, c.sigma
         std = np.full((m, c.knots, 4), sigma)
-        best = mean.copy()
+        best, mean0 = mean.copy(), mean.copy()
         best_score = self._scores(env, idx, t0, best[:, None])[:, 0]
         stop = 1.0 + c.w_margin * min(1.0, c.stop_clearance_m / c.margin_scale_m)
         live = best_score < stop
@@ -164,6 +168,8 @@ class SequenceCEM:
             mean[L] = (1 - c.smoothing) * el.mean(1) + c.smoothing * mean[L]
             std[L] = np.maximum((1 - c.smoothing) * el.std(1) + c.smoothing * std[L], c.sigma_min)
             live[L] = best_score[L] < stop
+        self.searched += m
+        self.changed += int(np.any(best != mean0, axis=(1, 2)).sum())
         self.plan[idx], self.t0[idx], self.planned[idx] = best, t0, True
         self.scores[idx] = best_score
         self.rounds[idx] += rounds
