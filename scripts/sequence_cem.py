@@ -38,6 +38,18 @@ from sim_bridge.env import SUCCESS, GapVecEnv
 from training.sequence_cem import CEMConfig, SequenceCEM
 
 
+class RecordedCEM(SequenceCEM):
+    """SequenceCEM that keeps each batch's per-episode records (scores, rounds) in ``kept`` before
+    the next batch's reset clears them."""
+
+    def reset(self, n: int, mask=None) -> None:
+        if mask is None and len(getattr(self, "planned", ())):
+            self.kept.append((self.scores.copy(), self.rounds.copy()))
+        elif not hasattr(self, "kept"):
+            self.kept = []
+        super().reset(n, mask)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", default="models/point_hard.onnx", help="point teacher (ONNX)")
@@ -74,34 +86,19 @@ def main(argv=None) -> int:
                     knot_steps=a.knot_steps, sigma=a.sigma, smoothing=a.smoothing,
                     replan_every=a.replan_every, replan_iterations=a.replan_iterations, replan_sigma=a.replan_sigma)
     try:
-        pol = SequenceCEM(lambda obs: teacher(obs)[0], cfg)
+        pol = RecordedCEM(lambda obs: teacher(obs)[0], cfg)
     except ValueError as e:
         p.error(str(e))
     t0 = time.perf_counter()
-    scores, rounds = [], []
-
-    def progress(done, total):
-        print(f"  {done}/{total} episodes, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
-
-    orig_reset = pol.reset
-
-    def reset(n, mask=None):  # keep each batch's plan records before the next batch clears them
-        if len(pol.planned):
-            scores.append(pol.scores.copy())
-            rounds.append(pol.rounds.copy())
-        orig_reset(n, mask)
-
-    pol.reset = reset
     tasks = None
     if a.min_tilt_deg > 0:  # the first EPISODES of the seed's tasks that need at least this bank
         pool = sample_episodes(gs, 20 * a.episodes, a.seed)
         tilt = np.degrees(GapVecEnv(1, gs).task_tilt_rad(pool.gap_index, pool.roll_rad))
         tasks = pool.take(np.flatnonzero(tilt >= a.min_tilt_deg)[:a.episodes])
     rec = run_episodes(pol, gs, episodes=a.episodes, seed=a.seed, batch=a.batch, tasks=tasks)
-    scores.append(pol.scores.copy())
-    rounds.append(pol.rounds.copy())
+    pol.reset(0)  # keeps the last batch's records
     s = rec.summary()
-    sc, rd = np.concatenate(scores), np.concatenate(rounds)
+    sc, rd = (np.concatenate(x) for x in zip(*pol.kept))
     ok = rec.outcome == SUCCESS
     planned_pass = sc > 1.0
     res = {"model": a.model, "gaps": a.gaps, "episodes": len(rec.outcome), "seed": a.seed,
