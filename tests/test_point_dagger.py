@@ -60,6 +60,14 @@ def test_the_cem_expert_labels_a_tiny_run(tmp_path):
     row = train(args, log=lambda *_: None)["history"][-1]
     assert row["iteration"] == 1 and row["samples"] > 6 * 10 and 0.0 <= row["changed_share"] <= 1.0
     assert json.loads(json.dumps(torch.load(tmp_path / "pd" / "it_001.pt", weights_only=False)["args"]))["expert"] == "cem"
+    from training.model_card import write_card
+    from training.point_dagger import method_name
+
+    card = write_card(str(tmp_path / "pd" / "it_001.onnx"), {}, []).read_text()
+    assert "DAgger from the CEM-MPC over action-offset sequences" in card and "1 iterations" in card
+    # a record that predates the expert field was the lookahead's; one whose method string lags its expert follows the expert
+    assert "lookahead search" in method_name({"method": "x"})
+    assert "CEM-MPC" in method_name({"method": "expert iteration: DAgger from the lookahead search", "expert": "cem"})
     with pytest.raises(ValueError, match="unknown expert"):
         train(PointDaggerArgs(**{**args.__dict__, "expert": "oracle", "out": str(tmp_path / "x")}), log=lambda *_: None)
 

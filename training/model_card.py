@@ -62,7 +62,9 @@ def write_card(model: str, evals: dict[str, str], commands: list[str], notes: st
         ft = ft.get("source_fine_tune")
     for i, ft in enumerate(reversed(chain), 1):
         if "iterations_done" in ft:  # gaprt-train point-dagger
-            row = f"{ft.get('method', 'fine-tune')}: {ft['iterations_done']} iterations"
+            from .point_dagger import method_name
+
+            row = f"{method_name(ft)}: {ft['iterations_done']} iterations"
         else:  # gaprt-train es
             row = f"{ft.get('method', 'fine-tune')}: {ft.get('updates', '?')} updates"
         if "wall_s" in ft:

@@ -55,6 +55,17 @@ class PointDaggerArgs:
     threads: int = 1
 
 
+EXPERT_METHODS = {"lookahead": "expert iteration: DAgger from the lookahead search (gaprt-train point-dagger)",
+                  "cem": "expert iteration: DAgger from the CEM-MPC over action-offset sequences "
+                         "(gaprt-train point-dagger --expert cem)"}
+
+
+def method_name(fine_tune: dict) -> str:
+    """What a point-dagger run's ``fine_tune`` metadata says it was, from its expert (runs before
+    the CEM expert: the lookahead)."""
+    return EXPERT_METHODS.get(fine_tune.get("expert", "lookahead"), fine_tune.get("method", "fine-tune"))
+
+
 def _actions(actor, pts, pro):
     return torch.tanh(actor(torch.from_numpy(pts), torch.from_numpy(pro)))
 
@@ -217,8 +228,7 @@ def train(args: PointDaggerArgs, log=print) -> dict:
         with open(out / "progress.csv", "a", newline="") as fh:
             csv.writer(fh).writerow([row[f] for f in fields])
         log(json.dumps(row))
-        meta = {**source_training, "fine_tune": {"method": "expert iteration: DAgger from the lookahead search "
-                                                           "(gaprt-train point-dagger)",
+        meta = {**source_training, "fine_tune": {"method": EXPERT_METHODS[args.expert],
                                                  **{k: v for k, v in asdict(args).items() if k not in ("out", "threads")},
                                                  "iterations_done": it, "wall_s": round(wall, 1),
                                                  **({"source_fine_tune": prior} if prior else {})}}
