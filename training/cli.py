@@ -268,6 +268,9 @@ def cmd_point_dagger(args) -> int:
     if args.candidates < 2 or args.iterations < 1 or args.episodes < 1:
         print("error: point-dagger needs --candidates >= 2, --iterations >= 1 and --episodes >= 1", file=sys.stderr)
         return 2
+    if args.expert == "cem" and (args.candidates < 3 or args.sigma <= 0):
+        print("error: point-dagger --expert cem needs --candidates >= 3 (its population) and --sigma > 0", file=sys.stderr)
+        return 2
     if not args.json:
         print(f"point-dagger: {args.source} -> {args.out} ({args.iterations} iterations of {args.episodes} episodes, "
               f"{args.expert} expert, {args.candidates} candidates; it_NNN.onnx and progress.csv per iteration)",
