@@ -76,6 +76,7 @@ def test_cli_refuses_a_search_without_candidates(capsys):
     from training.cli import main
 
     assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", "/tmp/x", "--candidates", "1"]) == 2
-    assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", "/tmp/x", "--expert", "cem",
-                 "--candidates", "2"]) == 2 and "--expert cem needs" in capsys.readouterr().err
     assert "candidates" in capsys.readouterr().err
+    assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", "/tmp/x", "--expert", "cem",
+                 "--candidates", "2"]) == 2
+    assert "--expert cem needs" in capsys.readouterr().err
