@@ -95,6 +95,11 @@ def main(argv=None) -> int:
         pool = sample_episodes(gs, 20 * a.episodes, a.seed)
         tilt = np.degrees(GapVecEnv(1, gs).task_tilt_rad(pool.gap_index, pool.roll_rad))
         tasks = pool.take(np.flatnonzero(tilt >= a.min_tilt_deg)[:a.episodes])
+        if len(tasks) == 0:
+            p.error(f"no episode among the seed's first {len(pool)} needs {a.min_tilt_deg:g} deg of bank or more")
+        if len(tasks) < a.episodes:
+            print(f"note: only {len(tasks)} of the seed's first {len(pool)} episodes need {a.min_tilt_deg:g} deg "
+                  "of bank or more; flying those", file=sys.stderr)
     rec = run_episodes(pol, gs, episodes=a.episodes, seed=a.seed, batch=a.batch, tasks=tasks)
     pol.reset(0)  # keeps the last batch's records
     s = rec.summary()

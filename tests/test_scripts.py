@@ -167,3 +167,5 @@ def test_sequence_cem_replays_its_plans_and_passes_what_the_teacher_passes(capsy
                    "--iterations", "1", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["episodes"] == 2 and list(res["per_tilt_deg"]) == ["75-90"]
+    with pytest.raises(SystemExit):  # no gap needs more than 90 deg of bank
+        m.main(["--episodes", "2", "--min-tilt-deg", "91"])

@@ -17,8 +17,9 @@ def teacher():
 def test_a_self_driven_replan_never_scores_worse_than_the_plan_it_continues(teacher):
     """Flown by its own actions, the copies of a warm re-plan fly the rest of the last plan exactly
     (a candidate of every re-plan), so an episode's best score cannot fall from one re-plan to the next."""
+    # a margin scale of 10 m keeps every score under the stop threshold: no episode stops optimising
     cfg = CEMConfig(population=6, elites=2, iterations=2, knots=6, knot_steps=2, replan_every=2,
-                    replan_iterations=1, horizon=120, stop_clearance_m=1.0)  # never stop early
+                    replan_iterations=1, horizon=120, margin_scale_m=10.0, stop_clearance_m=10.0)
     pol = SequenceCEM(lambda o: teacher(o)[0], cfg)
     env = GapVecEnv(3, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
     obs, _ = env.reset(seed=11)
@@ -32,8 +33,12 @@ def test_a_self_driven_replan_never_scores_worse_than_the_plan_it_continues(teac
         last = pol.scores.copy()
         obs, _, term, trunc, _ = env.step(act)
         env.freeze(term | trunc)
-        obs, _, term, trunc, _ = env.step(pol(obs, env))  # ... and not in between
+        live = env._active.copy()
+        act = pol(obs, env)
+        np.testing.assert_array_equal(pol.t0[live], env.steps[live] - 1)  # ... and not in between
+        obs, _, term, trunc, _ = env.step(act)
         env.freeze(term | trunc)
+    assert pol.rounds.min() > 0 and pol.searched > 3
 
 
 def test_the_teacher_labels_every_env_and_plans_an_episode_afresh_after_its_reset(teacher):

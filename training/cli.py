@@ -730,7 +730,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "then its population, --sigma its std, 0.05 measured)")
     p.add_argument("--candidates", type=int, default=32, help="candidate actions per searched step, the base's included (default 32)")
     p.add_argument("--sigma", type=float, default=0.1, help="std of the candidates' offsets, normalised action units (default 0.1)")
-    p.add_argument("--near-m", type=float, default=1.5, help="search within this distance in front of the wall, m (default 1.5)")
+    p.add_argument("--near-m", type=float, default=1.5,
+                   help="the lookahead searches within this distance in front of the wall, m, and the samples there "
+                        "weigh --near-weight (the CEM expert labels every step; default 1.5)")
     p.add_argument("--rebase-every", type=int, default=0, help="the search's base becomes the learner every N iterations (default 0: never)")
     p.add_argument("--capacity", type=int, default=262144, help="samples kept, oldest dropped (default 262,144)")
     p.add_argument("--epochs", type=int, default=2, help="epochs over the samples per iteration (default 2)")

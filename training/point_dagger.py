@@ -8,7 +8,10 @@ flown by the learner (a share by the lookahead itself), every state is labelled 
 lookahead's action, and the learner is regressed onto the labels (weighted MSE on the squashed
 action, heavier near the wall), starting from the source's weights and normalisation (kept fixed).
 With ``rebase_every`` the lookahead's base policy becomes the latest learner, so the search starts
-from a better policy each time (expert iteration); otherwise it stays the source.
+from a better policy each time (expert iteration); otherwise it stays the source. With ``expert =
+"cem"`` the expert is the CEM-MPC over action-offset sequences around the base instead
+(``training.sequence_cem``: planned at each episode's start, re-planned every 5 steps, labelling
+every step, not only those near the wall).
 """
 from __future__ import annotations
 
@@ -38,7 +41,7 @@ class PointDaggerArgs:
     gaps: str = "hard"
     iterations: int = 20
     episodes: int = 256  # per iteration
-    expert_share: float = 0.25  # share of each iteration's episodes the lookahead flies itself
+    expert_share: float = 0.25  # share of each iteration's episodes the expert flies itself
     expert: str = "lookahead"  # or "cem": the CEM-MPC around the base (training.sequence_cem)
     candidates: int = 32  # the lookahead's candidate actions per step; the CEM's population
     sigma: float = 0.1
@@ -234,7 +237,7 @@ def train(args: PointDaggerArgs, log=print) -> dict:
                                                  **({"source_fine_tune": prior} if prior else {})}}
         if args.rebase_every and it % args.rebase_every == 0:
             base.load_state_dict(learner.state_dict())
-            log(f"iteration {it}: the lookahead's base is now the learner")
+            log(f"iteration {it}: the expert's base is now the learner")
         export_point_policy(learner, out / f"it_{it:03d}.onnx", meta)
         tmp = out / f"it_{it:03d}.pt.tmp"
         torch.save({"kind": "point_dagger", "arch": actor_arch(learner), "actor": learner.state_dict(),

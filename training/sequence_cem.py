@@ -136,6 +136,8 @@ class SequenceCEM:
         c, m, P = self.cfg, len(idx), self.cfg.population
         t0 = env.steps[idx].copy()
         if warm_start:  # the rest of the plan, shifted to start now (an exact continuation)
+            if np.any((t0 - self.t0[idx]) % c.knot_steps):
+                raise RuntimeError("a re-plan between two knots: call act_and_label at every control step")
             shift = (t0 - self.t0[idx]) // c.knot_steps
             k = np.arange(c.knots)[None] + shift[:, None]
             mean = np.where((k < c.knots)[..., None], self.plan[idx[:, None], np.minimum(k, c.knots - 1)], 0.0)
