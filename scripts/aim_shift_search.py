@@ -32,8 +32,8 @@ import time
 
 import numpy as np
 
-from sim_bridge.env import EnvConfig, GapVecEnv
-from training.lookahead import LookaheadConfig, LookaheadPolicy, flight_scores
+from sim_bridge.env import GapVecEnv
+from training.lookahead import LookaheadConfig, LookaheadPolicy, flight_scores, ghost_copies
 
 
 def shift_points(pts: np.ndarray, frames, shift: np.ndarray) -> np.ndarray:
@@ -100,10 +100,7 @@ class AimShiftSearch(LookaheadPolicy):
 
     def _search_shift(self, obs, env, idx):
         K, m = self.cfg.candidates, len(idx)
-        cfg = EnvConfig(**{**self.env_config.__dict__, "ghost_wall": True, "informed_reset_prob": 0.0,
-                           "max_episode_steps": env.cfg.max_episode_steps})
-        copies = GapVecEnv(m * K, env.gapset, config=cfg, params=env.params, autoreset=False)
-        cobs = copies.copy_state_from(env, np.repeat(idx, K))
+        copies, cobs = ghost_copies(env, np.repeat(idx, K), self.env_config)
         cur = self.shift[idx]
         sh = cur[:, None] + self.rng.normal(0.0, 1.0, (m, K, 4)) * self.sigma
         sh[:, 0] = cur  # continue the plan chosen at the last step

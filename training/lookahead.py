@@ -55,6 +55,16 @@ def on_active(act, obs: dict, env: GapVecEnv) -> np.ndarray:
     return out
 
 
+def ghost_copies(env: GapVecEnv, src: np.ndarray, env_config: EnvConfig) -> tuple[GapVecEnv, dict]:
+    """Ghost-wall copies of ``env``'s envs ``src`` (one copy per entry; ``env_config`` with the wall
+    made a ghost, no informed reset and ``env``'s episode length) and their observations: what a
+    search flies ahead."""
+    cfg = EnvConfig(**{**env_config.__dict__, "ghost_wall": True, "informed_reset_prob": 0.0,
+                       "max_episode_steps": env.cfg.max_episode_steps})
+    copies = GapVecEnv(len(src), env.gapset, config=cfg, params=env.params, autoreset=False)
+    return copies, copies.copy_state_from(env, src)
+
+
 def settle_episodes(env: GapVecEnv, term: np.ndarray, trunc: np.ndarray, info: dict, ok: np.ndarray,
                     done: np.ndarray) -> bool:
     """After a step: mark the episodes that just ended in ``done`` (their success in ``ok``, both
@@ -133,10 +143,7 @@ class LookaheadPolicy:
 
     def _search(self, obs, env, idx, base_act):
         K, m = self.cfg.candidates, len(idx)
-        cfg = EnvConfig(**{**self.env_config.__dict__, "ghost_wall": True, "informed_reset_prob": 0.0,
-                           "max_episode_steps": env.cfg.max_episode_steps})
-        copies = GapVecEnv(m * K, env.gapset, config=cfg, params=env.params, autoreset=False)
-        cobs = copies.copy_state_from(env, np.repeat(idx, K))
+        copies, cobs = ghost_copies(env, np.repeat(idx, K), self.env_config)
         off = self.rng.normal(0.0, self.cfg.sigma, (m, K, 4))
         off[:, 0] = 0.0  # the base action itself, first: argmax keeps it on a tie
         score = flight_scores(copies, cobs, self.base, off.reshape(m * K, 4), self.cfg.hold_steps,

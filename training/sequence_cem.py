@@ -22,7 +22,7 @@ import numpy as np
 
 from sim_bridge.env import EnvConfig, GapVecEnv
 
-from .lookahead import flight_scores, on_active
+from .lookahead import flight_scores, ghost_copies, on_active
 
 
 @dataclass
@@ -117,10 +117,7 @@ class SequenceCEM:
         """Scores [m, K] of the offset sequences ``seq`` [m, K, knots, 4] flown from ``env``'s envs
         ``idx`` [m], whose plans start at step ``t0`` [m], in ghost-wall copies."""
         c, (m, K) = self.cfg, seq.shape[:2]
-        cfg = EnvConfig(**{**self.env_config.__dict__, "ghost_wall": True, "informed_reset_prob": 0.0,
-                           "max_episode_steps": env.cfg.max_episode_steps})
-        copies = GapVecEnv(m * K, env.gapset, config=cfg, params=env.params, autoreset=False)
-        cobs = copies.copy_state_from(env, np.repeat(idx, K))
+        copies, cobs = ghost_copies(env, np.repeat(idx, K), self.env_config)
         flat, rel0 = seq.reshape(m * K, c.knots, 4), np.repeat(t0, K)
 
         def base(o, e):
