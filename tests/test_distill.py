@@ -93,6 +93,28 @@ def test_buffer_drops_the_oldest_chunks_at_capacity():
         buf.reserve(4)
 
 
+def test_a_kept_buffer_reopens_as_it_was_and_refuses_other_files(tmp_path):
+    rng = np.random.default_rng(2)
+    buf = ChunkBuffer(capacity_samples=3 * 2, chunk_len=2, hidden=4, path=tmp_path / "buf")
+    for i in range(4):  # one more than it holds: the ring has wrapped
+        buf.add(*_chunks(rng, 1, 2, marker0=i), h0=np.full((1, 4), i, np.float32))
+    buf.flush()
+    state = buf.state_dict()
+    again = ChunkBuffer.reopen(tmp_path / "buf", state, hidden=4)
+    assert (again.ptr, again.size, again.added, again.samples) == (buf.ptr, buf.size, buf.added, buf.samples)
+    for name in ChunkBuffer.ARRAYS:
+        np.testing.assert_array_equal(getattr(again, name), getattr(buf, name))
+    assert sorted(int(again.proprio[c, 0, 0]) for c in again.held()) == [1, 2, 3]
+    del buf
+    again.add(*_chunks(rng, 1, 2, marker0=9))  # it goes on where it stopped: the oldest (1) is dropped
+    assert sorted(int(again.proprio[c, 0, 0]) for c in again.held()) == [2, 3, 9]
+    with pytest.raises(ValueError, match="checkpoint's buffer"):
+        ChunkBuffer.reopen(tmp_path / "buf", state, hidden=5)  # h0 of another width
+    (tmp_path / "buf" / "label.npy").unlink()
+    with pytest.raises(FileNotFoundError, match="label.npy"):
+        ChunkBuffer.reopen(tmp_path / "buf", state, hidden=4)
+
+
 def test_beta_schedule():
     a = DistillArgs(beta0=0.5, beta_decay=0.5, beta_min=0.1)
     assert a.beta(0) == 1.0 and a.beta(1) == 0.5 and a.beta(2) == 0.25 and a.beta(5) == 0.1
@@ -230,6 +252,19 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
+def test_a_run_whose_buffer_was_not_kept_refills_it_on_resume(teacher, tmp_path):
+    out = tmp_path / "run"
+    kw = _tiny(teacher, out)
+    distill(DistillArgs(dagger_iterations=0, keep_buffer=False, **kw), log=lambda m: None)
+    assert not (out / "buffer").exists() and "buffer" not in torch.load(out / "checkpoint.pt", weights_only=False)
+    logs = []  # resumed with the default (keep it): there is nothing to reopen, so one refill pass, then kept
+    res = distill(DistillArgs(dagger_iterations=1, **kw), log=logs.append)
+    assert any("refilled: the checkpoint names no kept buffer" in m for m in logs)
+    assert any("refilled the buffer with 16 samples" in m for m in logs)
+    assert res["env_steps"] == 16 + 16 + 16  # BC, the refill pass, iteration 2
+    assert torch.load(out / "checkpoint.pt", weights_only=False)["buffer"]["size"] == 4
+
+
 def test_tiny_distill_run_checkpoints_resumes_and_exports(teacher, tmp_path):
     from gaprt.policy import OnnxPolicy
     from training.export import export_run, is_distill_run
@@ -247,14 +282,21 @@ def test_tiny_distill_run_checkpoints_resumes_and_exports(teacher, tmp_path):
     assert ck["iteration"] == 2 and "opt" in ck and "proprio_norm.mean" in ck["student"]
     assert float(ck["student"]["proprio_norm.count"]) > 30  # norm statistics travel with the student
 
+    kept = {name: np.load(out / "buffer" / f"{name}.npy") for name in ChunkBuffer.ARRAYS}
+    assert ck["buffer"]["size"] * 8 == 32 and int(kept["valid"].sum()) == 32  # the BC and DAgger samples
+
     logs.clear()
     res = distill(DistillArgs(dagger_iterations=2, **kw), log=logs.append)  # one more iteration
     assert any("resumed" in m and "iteration 2" in m for m in logs)
-    assert any("refilled" in m for m in logs)
+    assert any("buffer resumed" in m and "32 samples" in m for m in logs)
+    assert not any("refilled" in m for m in logs)
     rows = _rows(out / "progress.csv")
     assert [r["iteration"] for r in rows] == ["1", "2", "3"]
+    assert int(rows[2]["buffer_samples"]) == 48  # what an uninterrupted run would hold: 32 kept + 16 new
     assert torch.load(out / "checkpoint.pt", weights_only=False)["iteration"] == 3
-    assert res["env_steps"] == 32 + 16 + 16  # + the refill pass + iteration 3
+    assert res["env_steps"] == 32 + 16  # no refill pass, iteration 3 only
+    ring = np.load(out / "buffer" / "proprio.npy")
+    assert np.array_equal(ring[:4], kept["proprio"][:4])  # the old chunks are still there, the new ones after them
 
     assert is_distill_run(out)
     path = export_run(out, tmp_path / "pixel.onnx")

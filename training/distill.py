@@ -33,10 +33,13 @@ loop (log / checkpoint / resume) -> CLI.
 * The proprioception normalisation (a buffer of the student) is updated with each
   iteration's new data before that iteration's training.
 * Checkpoint (``out/checkpoint.pt``, after every iteration): the student (with its norm
-  statistics), the optimizer, the iteration, counters and the arguments. The buffer is
-  NOT checkpointed (at 48 KiB a sample it is GBs); on resume it is refilled by one
-  collection pass (``refill_steps``, teacher-labelled, driven with the resumed iteration's
-  beta) before the interrupted iteration runs again.
+  statistics), the optimizer, the iteration, counters, the arguments and the buffer's ring
+  position. The buffer itself (48 KiB a sample, GBs) lives in ``out/buffer/`` as memory-mapped
+  ``.npy`` files, so a resumed run trains on what an uninterrupted one would, without
+  re-labelling it (with the CEM expert a refill took 5-18 min). With ``keep_buffer`` off, or a
+  checkpoint without a kept buffer, it is in RAM and refilled on resume by one collection pass
+  (``refill_steps``, teacher-labelled, driven with the resumed iteration's beta) before the
+  interrupted iteration runs again.
 """
 from __future__ import annotations
 
@@ -102,8 +105,11 @@ class DistillArgs:
     beta_decay: float = 0.5
     """beta is multiplied by this every DAgger iteration"""
     beta_min: float = 0.0
+    keep_buffer: bool = True
+    """keep the buffer in ``out/buffer/`` (memory-mapped files, capacity x 48 KiB of disk) for resume;
+    False: in RAM, refilled on resume"""
     refill_steps: int | None = None
-    """samples collected to refill the buffer on resume (None: bc_steps)"""
+    """samples collected to refill a buffer that was not kept, on resume (None: bc_steps)"""
     near_gap_weight: float = 0.0
     """extra weight of the labels close to the wall: a sample counts 1 + near_gap_weight *
     exp(-d / near_gap_scale_m) in the loss, d the vehicle's distance in front of the wall's
@@ -267,22 +273,62 @@ class ChunkBuffer:
     [hidden] (the student's GRU state at the chunk's first step, as computed during
     collection). When full, new chunks overwrite the oldest."""
 
-    def __init__(self, capacity_samples: int, chunk_len: int, hidden: int):
+    ARRAYS = ("depth", "mask", "proprio", "label", "weight", "start", "valid", "h0")
+
+    def __init__(self, capacity_samples: int, chunk_len: int, hidden: int, path: str | Path | None = None):
         self.L = int(chunk_len)
         self.capacity = max(1, int(capacity_samples) // self.L)  # chunks
-        C, L = self.capacity, self.L
-        _, H, W = IMAGE_SHAPE
-        self.depth = np.zeros((C, L, H, W), np.uint16)  # zeros: pages are only touched when written
-        self.mask = np.zeros((C, L, H, W), np.uint8)
-        self.proprio = np.zeros((C, L, PROPRIO_DIM), np.float32)
-        self.label = np.zeros((C, L, ACTION_DIM), np.float32)
-        self.weight = np.ones((C, L), np.float32)
-        self.start = np.zeros((C, L), bool)
-        self.valid = np.zeros((C, L), bool)
-        self.h0 = np.zeros((C, hidden), np.float32)
+        self.path = None if path is None else Path(path)
         self.ptr = 0  # next chunk to write
         self.size = 0  # chunks held
         self.added = 0  # chunks ever reserved
+        for name, (shape, dtype) in self._layout(hidden).items():
+            if self.path is None:  # zeros: pages are only touched when written
+                arr = np.zeros(shape, dtype)
+            else:  # a memory-mapped .npy file; a new (sparse) file reads as zeros
+                self.path.mkdir(parents=True, exist_ok=True)
+                arr = np.lib.format.open_memmap(self.path / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
+            setattr(self, name, arr)
+        self.weight[:] = 1.0
+
+    def _layout(self, hidden: int) -> dict:
+        C, L = self.capacity, self.L
+        _, H, W = IMAGE_SHAPE
+        return {"depth": ((C, L, H, W), np.uint16), "mask": ((C, L, H, W), np.uint8),
+                "proprio": ((C, L, PROPRIO_DIM), np.float32), "label": ((C, L, ACTION_DIM), np.float32),
+                "weight": ((C, L), np.float32), "start": ((C, L), bool), "valid": ((C, L), bool),
+                "h0": ((C, hidden), np.float32)}
+
+    def state_dict(self) -> dict:
+        """The ring's position (its contents are the arrays, on disk with ``path``)."""
+        return {"capacity": self.capacity, "chunk_len": self.L, "ptr": self.ptr, "size": self.size,
+                "added": self.added}
+
+    def flush(self) -> None:
+        """Write a disk-backed buffer's changed pages out (before a checkpoint names its state)."""
+        if self.path is not None:
+            for name in self.ARRAYS:
+                getattr(self, name).flush()
+
+    @classmethod
+    def reopen(cls, path: str | Path, state: dict, hidden: int) -> "ChunkBuffer":
+        """The disk-backed buffer at ``path`` as a checkpoint's :meth:`state_dict` left it.
+
+        Chunks written after that checkpoint (a run killed during its next collection) lie in the
+        slots the resumed collection reserves first, so they are overwritten before training
+        reads them. Raises ``FileNotFoundError`` / ``ValueError`` for missing or mismatched files."""
+        buf = cls.__new__(cls)
+        buf.L, buf.capacity, buf.path = int(state["chunk_len"]), int(state["capacity"]), Path(path)
+        for name, (shape, dtype) in buf._layout(hidden).items():
+            f = buf.path / f"{name}.npy"
+            if not f.exists():
+                raise FileNotFoundError(f"{f}: missing from the kept buffer")
+            arr = np.lib.format.open_memmap(f, mode="r+")
+            if arr.shape != shape or arr.dtype != np.dtype(dtype):
+                raise ValueError(f"{f}: {arr.shape} {arr.dtype}, the checkpoint's buffer is {shape} {np.dtype(dtype)}")
+            setattr(buf, name, arr)
+        buf.ptr, buf.size, buf.added = int(state["ptr"]), int(state["size"]), int(state["added"])
+        return buf
 
     @property
     def samples(self) -> int:
@@ -530,18 +576,21 @@ def make_student(args: DistillArgs | dict) -> PixelPolicy:
 
 
 def save_checkpoint(path: Path, student, opt, args: DistillArgs, iteration: int, counters: dict,
-                    teachers: list[dict], init_from: dict | None = None, ema: WeightEMA | None = None) -> None:
+                    teachers: list[dict], init_from: dict | None = None, ema: WeightEMA | None = None,
+                    buffer_state: dict | None = None) -> None:
     """Write the resumable checkpoint ``path`` and, next to it, ``snapshots/iter_NN.pt`` (the
     same without the optimizer): the student changes from one DAgger iteration to the next by
     more than it improves, so every iteration is kept for evaluation and export. ``init_from``:
     the lineage of the student this run started from (:func:`init_student`), kept in both. With
     ``ema``, also ``snapshots/ema_NN.pt`` (the same with the averaged weights as ``student``) and the
-    EMA's state in the checkpoint."""
+    EMA's state in the checkpoint; ``buffer_state``: a kept buffer's ring position, in the checkpoint."""
     state = {"student": student.state_dict(), "args": asdict(args), "iteration": iteration,
              "teachers": teachers, **counters, **({"init_from": init_from} if init_from else {})}
     snap = path.parent / "snapshots" / f"iter_{iteration:02d}.pt"
     snap.parent.mkdir(exist_ok=True)
     targets = [(snap, {}), (path, {"opt": opt.state_dict()})]
+    if buffer_state is not None:
+        targets[1][1]["buffer"] = buffer_state
     if ema is not None:
         targets[1][1]["ema"] = ema.state_dict()
         targets.insert(1, (snap.with_name(f"ema_{iteration:02d}.pt"),
@@ -689,7 +738,20 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     groups = make_groups(args)
     N, L = args.num_envs, args.chunk_len
     bc_T, it_T = args.steps_per_env(args.bc_steps), args.steps_per_env(args.steps_per_iter)
-    buffer = ChunkBuffer(args.capacity, L, args.hidden)
+    buffer_dir = out / "buffer"
+    kept = None
+    if args.keep_buffer and (out / "checkpoint.pt").exists():
+        state = torch.load(out / "checkpoint.pt", weights_only=False, map_location="cpu").get("buffer")
+        try:
+            if state is None:
+                raise FileNotFoundError("the checkpoint names no kept buffer")
+            if state["capacity"] != max(1, args.capacity // L) or state["chunk_len"] != L:
+                raise ValueError(f"it holds {state['capacity']} chunks of {state['chunk_len']} steps, "
+                                 f"--capacity / --chunk-len ask for {max(1, args.capacity // L)} of {L}")
+            kept = ChunkBuffer.reopen(buffer_dir, state, args.hidden)
+        except (FileNotFoundError, ValueError) as e:
+            log(f"the buffer is refilled: {e}")
+    buffer = kept or ChunkBuffer(args.capacity, L, args.hidden, buffer_dir if args.keep_buffer else None)
     buffer.check_fits(N * max(bc_T, it_T if args.dagger_iterations else 0) // L)  # fail now, not later
 
     student = make_student(args)
@@ -747,7 +809,9 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     wall_prev = float(counters["wall_s"])
     last: dict = {}
     totals = {"frames": 0, "render_s": 0.0, "samples": 0, "train_s": 0.0, "steps": 0, "collect_s": 0.0}
-    if start_iter and start_iter < args.iterations:
+    if kept is not None:
+        log(f"the buffer resumed from {buffer_dir}: {buffer.samples:,} samples")
+    elif start_iter and start_iter < args.iterations:
         refill = args.refill_steps if args.refill_steps is not None else args.bc_steps
         T = min(args.steps_per_env(refill), (buffer.capacity // N) * L)
         if T > 0:
@@ -756,7 +820,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
             counters["env_steps"] += st["samples"]
             student.update_norms(torch.from_numpy(buffer.proprio[st["slots"]]))
             log(f"refilled the buffer with {st['samples']:,} samples in {st['wall_s']:.1f} s "
-                f"(the buffer is not checkpointed)")
+                f"(the buffer was not kept)")
     for it in range(start_iter, args.iterations):
         beta = args.beta(it)
         phase = "bc" if it == 0 else "dagger"
@@ -806,7 +870,9 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
                 f"(n={row['teacher_episodes']}) | label mse {row['label_mse']:.4f} train loss {tr['loss']:.4f} | "
                 f"{row['env_steps_per_s']:,} steps/s, render {row['render_fps']:,} fps, train "
                 f"{row['train_samples_per_s']:,} samples/s | collect {row['collect_s']}s train {row['train_s']}s")
-        save_checkpoint(ckpt_path, student, opt, args, it + 1, counters, teachers, init_from, ema)
+        buffer.flush()  # the files hold what the checkpoint's ring position describes
+        save_checkpoint(ckpt_path, student, opt, args, it + 1, counters, teachers, init_from, ema,
+                        buffer.state_dict() if buffer.path is not None else None)
     csv_f.close()
     return {"iterations": args.iterations, "env_steps": counters["env_steps"],
             "samples_trained": counters["samples_trained"], "wall_s": round(wall_prev + time.perf_counter() - t_start, 1),
@@ -878,8 +944,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"beta factor per DAgger iteration (default {d.beta_decay})")
     p.add_argument("--beta-min", dest="beta_min", type=float, default=d.beta_min,
                    help=f"floor of beta (default {d.beta_min})")
+    p.add_argument("--buffer-in-ram", dest="keep_buffer", action="store_false",
+                   help="hold the buffer in RAM and refill it on resume (default: memory-mapped files in OUT/buffer/, "
+                        "--capacity x 48 KiB of disk, so a resumed run trains on the same samples)")
     p.add_argument("--refill-steps", dest="refill_steps", type=int, default=None,
-                   help="samples collected to refill the buffer on resume (default: --bc-steps)")
+                   help="samples collected to refill a buffer that was not kept, on resume (default: --bc-steps)")
     p.add_argument("--near-gap-weight", dest="near_gap_weight", type=float, default=d.near_gap_weight,
                    help="extra loss weight of the labels close to the wall: 1 + W * exp(-d / --near-gap-scale), d the "
                         "distance in front of the wall (m); the last metres decide a pass (default 0: all alike)")
