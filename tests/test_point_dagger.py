@@ -80,3 +80,55 @@ def test_cli_refuses_a_search_without_candidates(capsys):
     assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", "/tmp/x", "--expert", "cem",
                  "--candidates", "2"]) == 2
     assert "--expert cem needs" in capsys.readouterr().err
+
+
+def test_sample_tasks_draws_the_steep_share_and_refuses_an_impossible_one():
+    from sim_bridge.env import EnvConfig, GapVecEnv
+    from sim_bridge.gapset import load_gapset
+    from training.es import sample_tasks
+
+    env = GapVecEnv(4, load_gapset("hard"), config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    rng = np.random.default_rng(0)
+    t = sample_tasks(env, rng, 40, 0.75, 60.0)
+    bank = np.rad2deg(env.task_tilt_rad(t.gap_index, t.roll_rad))
+    assert len(bank) == 40 and int((bank >= 60.0).sum()) >= 30  # 30 drawn steep, the other 10 from the rest
+    u = sample_tasks(env, rng, 40, 0.0, 60.0)
+    assert int((np.rad2deg(env.task_tilt_rad(u.gap_index, u.roll_rad)) >= 60.0).sum()) < 30  # uniform: about a third
+    with pytest.raises(ValueError, match="too few tasks"):
+        sample_tasks(env, rng, 40, 1.0, 89.9)
+
+
+def test_a_steep_run_flies_steep_tasks_and_resumes_a_run_from_before_the_field(tmp_path, monkeypatch):
+    import training.point_dagger as pd
+
+    drawn = []
+    real = pd.sample_tasks
+
+    def spy(env, rng, n, fraction, deg):
+        t = real(env, rng, n, fraction, deg)
+        drawn.append(np.rad2deg(env.task_tilt_rad(t.gap_index, t.roll_rad)))
+        return t
+
+    monkeypatch.setattr(pd, "sample_tasks", spy)
+    args = PointDaggerArgs(source="models/point_hard.onnx", out=str(tmp_path / "pd"), iterations=1, episodes=8,
+                           candidates=3, eval_episodes=4, epochs=1, batch=256, steep_fraction=1.0, steep_deg=60.0)
+    train(args, log=lambda *_: None)
+    assert len(drawn) == 1 and len(drawn[0]) == 8 and np.all(drawn[0] >= 60.0)
+    # a checkpoint written before the steep fields existed resumes with them at their defaults ...
+    ck_path = tmp_path / "pd" / "it_001.pt"
+    ck = torch.load(ck_path, weights_only=False)
+    for k in ("steep_fraction", "steep_deg"):
+        ck["args"].pop(k)
+    torch.save(ck, ck_path)
+    with pytest.raises(ValueError, match="steep_deg, steep_fraction"):  # ... so this run's settings differ
+        train(PointDaggerArgs(**{**args.__dict__, "iterations": 2}), log=lambda *_: None)
+    res = train(PointDaggerArgs(**{**args.__dict__, "iterations": 2, "steep_fraction": 0.0, "steep_deg": 45.0}),
+                log=lambda *_: None)
+    assert [h["iteration"] for h in res["history"]] == [0, 1, 2] and len(drawn) == 2
+
+
+def test_cli_refuses_a_steep_share_outside_0_1(capsys):
+    from training.cli import main
+
+    assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", "/tmp/x", "--steep-fraction", "1.5"]) == 2
+    assert "--steep-fraction must be in [0, 1]" in capsys.readouterr().err

@@ -264,7 +264,10 @@ def cmd_point_dagger(args) -> int:
                         sigma=args.sigma, near_m=args.near_m, rebase_every=args.rebase_every, capacity=args.capacity,
                         epochs=args.epochs, batch=args.batch, lr=args.lr, near_weight=args.near_weight,
                         eval_episodes=args.eval_episodes, eval_seed=args.eval_seed, seed=args.seed,
-                        threads=args.threads)
+                        threads=args.threads, steep_fraction=args.steep_fraction, steep_deg=args.steep_deg)
+    if not 0.0 <= args.steep_fraction <= 1.0:
+        print(f"error: --steep-fraction must be in [0, 1], got {args.steep_fraction}", file=sys.stderr)
+        return 2
     if args.candidates < 2 or args.iterations < 1 or args.episodes < 1:
         print("error: point-dagger needs --candidates >= 2, --iterations >= 1 and --episodes >= 1", file=sys.stderr)
         return 2
@@ -739,6 +742,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=4096, help="samples per gradient step (default 4096)")
     p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4)")
     p.add_argument("--near-weight", type=float, default=4.0, help="loss weight of the samples near the wall (default 4)")
+    p.add_argument("--steep-fraction", type=float, default=0.0,
+                   help="share of each iteration's tasks drawn from the gaps needing >= --steep-deg of bank, where the "
+                        "policy fails (default 0: the gap set as is; the evaluation stays uniform)")
+    p.add_argument("--steep-deg", type=float, default=45.0, help="bank of the steep share, deg (default 45)")
     p.add_argument("--eval-episodes", type=int, default=300, help="seeded evaluation episodes per iteration (default 300)")
     p.add_argument("--eval-seed", type=int, default=1, help="their seed (default 1: keep seed 0 for the card)")
     p.add_argument("--seed", type=int, default=0, help="seed of the tasks and the search (default 0)")

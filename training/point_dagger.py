@@ -28,7 +28,7 @@ import torch
 from sim_bridge.env import EnvConfig, GapVecEnv
 from sim_bridge.gapset import load_gapset
 
-from .es import actor_arch
+from .es import actor_arch, sample_tasks
 from .evaluate import evaluate
 from .lookahead import LookaheadConfig, LookaheadPolicy, on_active, settle_episodes
 from .ppo import TorchEvalPolicy, load_point_actor
@@ -52,6 +52,8 @@ class PointDaggerArgs:
     batch: int = 4096
     lr: float = 1e-4
     near_weight: float = 4.0  # loss weight of samples within near_m of the wall (1 elsewhere)
+    steep_fraction: float = 0.0  # share of each iteration's tasks among the gaps needing >= steep_deg of bank
+    steep_deg: float = 45.0
     eval_episodes: int = 300
     eval_seed: int = 1
     seed: int = 0
@@ -140,7 +142,7 @@ def train(args: PointDaggerArgs, log=print) -> dict:
     ck = torch.load(snaps[-1], weights_only=False) if snaps else None
     if ck is not None:
         mine = {k: v for k, v in asdict(args).items() if k not in ("iterations", "threads")}
-        theirs = {"expert": "lookahead",  # runs from before the CEM expert
+        theirs = {"expert": "lookahead", "steep_fraction": 0.0, "steep_deg": 45.0,  # runs from before these fields
                   **{k: v for k, v in ck["args"].items() if k not in ("iterations", "threads")}}
         if mine != theirs:
             diff = sorted(k for k in mine if mine.get(k) != theirs.get(k))
@@ -189,7 +191,7 @@ def train(args: PointDaggerArgs, log=print) -> dict:
             csv.writer(fh).writerow(fields)
     for it in range(start + 1, args.iterations + 1):
         tc = time.perf_counter()
-        tasks = env.tasks.sample(rng, args.episodes)
+        tasks = sample_tasks(env, rng, args.episodes, args.steep_fraction, args.steep_deg)
         ch0, se0 = expert.changed, expert.searched
         learner.eval()
         pts, pro, y, near, ok, by_exp = collect(TorchEvalPolicy(learner), expert, env, tasks, args.expert_share,
