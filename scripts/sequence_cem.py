@@ -39,12 +39,12 @@ from training.sequence_cem import CEMConfig, SequenceCEM
 
 
 class RecordedCEM(SequenceCEM):
-    """SequenceCEM that keeps each batch's per-episode records (scores, rounds) in ``kept`` before
-    the next batch's reset clears them."""
+    """SequenceCEM that keeps each batch's per-episode records (scores, rounds, last plans) in
+    ``kept`` before the next batch's reset clears them."""
 
     def reset(self, n: int, mask=None) -> None:
         if mask is None and len(getattr(self, "planned", ())):
-            self.kept.append((self.scores.copy(), self.rounds.copy()))
+            self.kept.append((self.scores.copy(), self.rounds.copy(), self.plan.copy()))
         elif not hasattr(self, "kept"):
             self.kept = []
         super().reset(n, mask)
@@ -71,6 +71,10 @@ def main(argv=None) -> int:
                    help="re-plan every this many control steps from the current state (0: plan once)")
     p.add_argument("--replan-iterations", type=int, default=d.replan_iterations)
     p.add_argument("--replan-sigma", type=float, default=d.replan_sigma)
+    p.add_argument("--w-effort", type=float, default=d.w_effort,
+                   help="penalty per mean squared offset / sigma^2 in the choice (ties go to small offsets)")
+    p.add_argument("--cem-seed", type=int, default=d.seed, help="seed of the CEM's draws")
+    p.add_argument("--save-plans", metavar="FILE.npz", help="write each episode's last plan [episodes, knots, 4]")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if a.episodes < 1 or a.batch < 1:
@@ -84,7 +88,8 @@ def main(argv=None) -> int:
     gs = load_gapset(a.gaps)
     cfg = CEMConfig(population=a.population, iterations=a.iterations, elites=a.elites, knots=a.knots,
                     knot_steps=a.knot_steps, sigma=a.sigma, smoothing=a.smoothing,
-                    replan_every=a.replan_every, replan_iterations=a.replan_iterations, replan_sigma=a.replan_sigma)
+                    replan_every=a.replan_every, replan_iterations=a.replan_iterations, replan_sigma=a.replan_sigma,
+                    w_effort=a.w_effort, seed=a.cem_seed)
     try:
         pol = RecordedCEM(lambda obs: teacher(obs)[0], cfg)
     except ValueError as e:
@@ -103,7 +108,9 @@ def main(argv=None) -> int:
     rec = run_episodes(pol, gs, episodes=a.episodes, seed=a.seed, batch=a.batch, tasks=tasks)
     pol.reset(0)  # keeps the last batch's records
     s = rec.summary()
-    sc, rd = (np.concatenate(x) for x in zip(*pol.kept))
+    sc, rd, plans = (np.concatenate(x) for x in zip(*pol.kept))
+    if a.save_plans:
+        np.savez_compressed(a.save_plans, plans=plans, success=rec.outcome == SUCCESS)
     ok = rec.outcome == SUCCESS
     planned_pass = sc > 1.0
     res = {"model": a.model, "gaps": a.gaps, "episodes": len(rec.outcome), "seed": a.seed,
@@ -113,7 +120,8 @@ def main(argv=None) -> int:
            "per_geometry_tilt": s["per_geometry_tilt"],
            "planned_pass_rate": float(planned_pass.mean()),
            "replay_mismatches": int((planned_pass != ok).sum()),
-           "mean_rounds": float(rd.mean()), "wall_s": round(time.perf_counter() - t0, 1)}
+           "mean_rounds": float(rd.mean()), "plan_rms_offset": float(np.sqrt(np.mean(plans ** 2))),
+           "wall_s": round(time.perf_counter() - t0, 1)}
     if a.json:
         print(json.dumps(res))
     else:

@@ -1,8 +1,9 @@
 """scripts/: the argument checks of the training chain (the chain itself is hours of training)."""
 import subprocess
-
-import pytest
 from pathlib import Path
+
+import numpy as np
+import pytest
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "point_hard_chain.sh"
 
@@ -137,7 +138,7 @@ def test_sequence_cem_holds_each_knot_and_then_flies_the_teacher_alone():
         m.SequenceCEM(lambda o: o, m.CEMConfig(population=8, elites=9))
 
 
-def test_sequence_cem_replays_its_plans_and_passes_what_the_teacher_passes(capsys):
+def test_sequence_cem_replays_its_plans_and_passes_what_the_teacher_passes(capsys, tmp_path):
     """The teacher alone is in the first round's population, so the planned flights pass at least
     the episodes the teacher passes; the real episodes fly exactly what the copies flew."""
     import json
@@ -147,9 +148,13 @@ def test_sequence_cem_replays_its_plans_and_passes_what_the_teacher_passes(capsy
 
     m = _script("sequence_cem")
     assert m.main(["--episodes", "6", "--seed", "3", "--population", "4", "--elites", "2", "--iterations", "2",
-                   "--json"]) == 0
+                   "--w-effort", "0.1", "--save-plans", str(tmp_path / "plans.npz"), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["replay_mismatches"] == 0 and res["planned_pass_rate"] == res["success_rate"]
+    saved = np.load(tmp_path / "plans.npz")
+    assert saved["plans"].shape == (6, 16, 4) and saved["success"].mean() == res["success_rate"]
+    assert res["plan_rms_offset"] == pytest.approx(float(np.sqrt(np.mean(saved["plans"] ** 2))))
+    assert res["config"]["w_effort"] == 0.1
     teacher = OnnxPolicy("models/point_hard.onnx")
 
     class Teacher:

@@ -60,3 +60,24 @@ def test_the_teacher_labels_every_env_and_plans_an_episode_afresh_after_its_rese
         SequenceCEMTeacher(teacher, env, CEMConfig(replan_every=0))
     with pytest.raises(ValueError):
         SequenceCEM(lambda o: o, CEMConfig(knot_steps=5, replan_every=3))
+
+
+def test_the_effort_penalty_picks_the_smallest_of_tied_passes_and_reports_the_raw_score(teacher):
+    seen = []
+
+    class Tied(SequenceCEM):  # every correction passes equally well, the teacher alone fails
+        def _scores(self, env, idx, t0, seq):
+            seen.append(seq.copy())
+            return np.where(np.abs(seq).sum(axis=(-2, -1)) > 0, 1.2, 0.0)
+
+    env = GapVecEnv(2, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    obs, _ = env.reset(seed=5)
+    pol = Tied(lambda o: teacher(o)[0], CEMConfig(population=8, elites=2, iterations=1, knots=3, knot_steps=1,
+                                                  w_effort=1.0))
+    pol.reset(2)
+    pol(obs, env)
+    cand = seen[1]  # the round's population [2, 8, 3, 4]; seen[0] is the incumbent alone
+    effort = np.where(np.abs(cand).sum(axis=(-2, -1)) > 0, (cand ** 2).mean(axis=(-2, -1)), np.inf)
+    for e in range(2):
+        np.testing.assert_array_equal(pol.plan[e], cand[e, np.argmin(effort[e])])
+    np.testing.assert_array_equal(pol.scores, [1.2, 1.2])  # the flight's score, not the penalised one

@@ -4,7 +4,10 @@ A search through the simulator, like ``training.lookahead``: the teacher flies c
 episode (``GapVecEnv.copy_state_from``, a ghost wall) with its action plus a piecewise-constant
 offset sequence (``knots`` values of 4 normalised offsets, each held ``knot_steps`` control steps;
 the teacher alone after them), and the cross-entropy method picks the sequence whose flight scores
-best (``training.lookahead.flight_scores``: pass + w_margin x clip(clearance / 2 cm, -1, 1)). The
+best (``training.lookahead.flight_scores``: pass + w_margin x clip(clearance / 2 cm, -1, 1); with
+``w_effort``, minus w_effort x the sequence's mean squared offset in units of sigma^2, so that of the
+flights that pass with the same clipped clearance the smallest correction wins instead of the first
+one sampled, a label that depends on the state more than on the draw). The
 teacher alone and the best sequence so far are always candidates, so in the deterministic
 simulator it passes every episode the teacher passes. Planned once at an episode's start it is an
 existence test (scripts/sequence_cem.py); re-planned every few steps from the current state,
@@ -38,6 +41,7 @@ class CEMConfig:
     horizon: int = 200  # control steps a copy flies at most
     w_margin: float = 0.5
     margin_scale_m: float = 0.02
+    w_effort: float = 0.0  # the choice among sequences subtracts w_effort x mean(offset^2) / sigma^2 (ties to small offsets)
     stop_clearance_m: float = 0.01  # an episode whose best flight passes with this clearance is done
     max_copies: int = 16384  # copies flown at once (memory)
     replan_every: int = 0  # control steps between re-plans from the current state (0: plan once, at the start)
@@ -126,6 +130,12 @@ class SequenceCEM:
         return flight_scores(copies, cobs, base, np.zeros((m * K, 4)), 0, c.horizon,
                              c.w_margin, c.margin_scale_m).reshape(m, K)
 
+    def _effort(self, seq: np.ndarray) -> np.ndarray:
+        """The effort penalty [m, K] of offset sequences [m, K, knots, 4]: w_effort x mean(offset^2) / sigma^2."""
+        if not self.cfg.w_effort:
+            return np.zeros(seq.shape[:2])
+        return self.cfg.w_effort * np.mean(seq ** 2, axis=(-2, -1)) / self.cfg.sigma ** 2
+
     def _optimise(self, env: GapVecEnv, idx: np.ndarray, warm_start: bool) -> None:
         """Plan (or, ``warm_start``, re-plan from the rest of their plans) the envs ``idx`` from now.
         The incumbent (the rest of the plan, or the teacher alone) is flown first, by itself: an
@@ -143,9 +153,10 @@ class SequenceCEM:
             mean, iterations, sigma = np.zeros((m, c.knots, 4)), c.iterations, c.sigma
         std = np.full((m, c.knots, 4), sigma)
         best, mean0 = mean.copy(), mean.copy()
-        best_score = self._scores(env, idx, t0, best[:, None])[:, 0]
+        best_raw = self._scores(env, idx, t0, best[:, None])[:, 0]  # the flight's score
+        best_score = best_raw - self._effort(best[:, None])[:, 0]  # what the choice compares
         stop = 1.0 + c.w_margin * min(1.0, c.stop_clearance_m / c.margin_scale_m)
-        live = best_score < stop
+        live = best_raw < stop  # done once a flight passes well (the effort only breaks ties)
         rounds = np.zeros(m, dtype=np.int64)
         for it in range(iterations):
             L = np.flatnonzero(live)
@@ -155,7 +166,8 @@ class SequenceCEM:
             seq[:, 0] = 0.0 if it == 0 else mean[L]  # the teacher alone first, then the mean
             seq[:, 1] = best[L]
             seq = np.clip(seq, -2.0, 2.0)
-            score = self._scores(env, idx[L], t0[L], seq)
+            raw = self._scores(env, idx[L], t0[L], seq)
+            score = raw - self._effort(seq)
             rounds[L] += 1
             top = np.argsort(-score, axis=1)[:, :c.elites]
             b = top[:, 0]
@@ -163,14 +175,15 @@ class SequenceCEM:
             better = sb > best_score[L]
             best[L[better]] = seq[better, b[better]]
             best_score[L[better]] = sb[better]
+            best_raw[L[better]] = raw[better, b[better]]
             el = np.take_along_axis(seq, top[:, :, None, None], axis=1)
             mean[L] = (1 - c.smoothing) * el.mean(1) + c.smoothing * mean[L]
             std[L] = np.maximum((1 - c.smoothing) * el.std(1) + c.smoothing * std[L], c.sigma_min)
-            live[L] = best_score[L] < stop
+            live[L] = best_raw[L] < stop
         self.searched += m
         self.changed += int(np.any(best != mean0, axis=(1, 2)).sum())
         self.plan[idx], self.t0[idx], self.planned[idx] = best, t0, True
-        self.scores[idx] = best_score
+        self.scores[idx] = best_raw
         self.rounds[idx] += rounds
 
 
