@@ -174,3 +174,36 @@ def test_sequence_cem_replays_its_plans_and_passes_what_the_teacher_passes(capsy
     assert res["episodes"] == 2 and list(res["per_tilt_deg"]) == ["75-90"]
     with pytest.raises(SystemExit):  # no gap needs more than 90 deg of bank
         m.main(["--episodes", "2", "--min-tilt-deg", "91"])
+
+
+def test_label_noise_fit_grows_the_head_and_reports_a_curve_per_width(tmp_path, capsys):
+    import json
+
+    from training.point_dagger import save_buffer
+
+    rng = np.random.default_rng(0)
+    chunk = lambda n: {"pts": rng.normal(size=(n, 32, 3)).astype(np.float32),  # noqa: E731
+                       "pro": rng.normal(size=(n, 12)).astype(np.float32),
+                       "y": rng.uniform(-0.9, 0.9, (n, 4)).astype(np.float32), "w": np.ones(n, np.float32)}
+    parts = [chunk(300), chunk(100)]
+    save_buffer(tmp_path / "buffer_002.npz", {k: [c[k] for c in parts] for k in parts[0]})
+    m = _script("label_noise")
+    assert m.main(["fit", str(tmp_path / "buffer_002.npz"), "--widths", "128,128", "160,128", "--epochs", "2",
+                   "--batch", "128", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert (res["train_samples"], res["test_samples"]) == (300, 100)
+    a, b = res["rows"]
+    assert a["curve"][0] == b["curve"][0]  # grown with the function kept: the same losses before training
+    assert len(a["curve"]) == 3 and b["params"] > a["params"]
+    assert a["curve"][-1][1] < a["curve"][0][1]  # random labels, but the network moves towards them
+
+
+def test_label_noise_repeat_compares_two_seeds_plans(capsys):
+    import json
+
+    m = _script("label_noise")
+    assert m.main(["repeat", "--episodes", "3", "--population", "4", "--iterations", "1", "--elites", "2",
+                   "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert len(res["success_rate"]) == 2 and 0 <= res["changed_episodes"] <= 3
+    assert res["cem_seeds"] == [0, 1] and len(res["best_plan_rms_offset"]) == 2
