@@ -315,8 +315,9 @@ class ChunkBuffer:
         """The disk-backed buffer at ``path`` as a checkpoint's :meth:`state_dict` left it.
 
         Chunks written after that checkpoint (a run killed during its next collection) lie in the
-        slots the resumed collection reserves first, so they are overwritten before training
-        reads them. Raises ``FileNotFoundError`` / ``ValueError`` for missing or mismatched files."""
+        slots the resumed collection reserves first (with the same --steps-per-iter: all of them),
+        so they are overwritten before training reads them; every step marked valid was written
+        whole, so what training reads is never half a sample either way. Raises ``FileNotFoundError`` / ``ValueError`` for missing or mismatched files."""
         buf = cls.__new__(cls)
         buf.L, buf.capacity, buf.path = int(state["chunk_len"]), int(state["capacity"]), Path(path)
         for name, (shape, dtype) in buf._layout(hidden).items():
