@@ -4,8 +4,9 @@
 ``fit BUFFER``: regress the point teacher (``--source``), and copies of it with wider MLP heads
 grown with the function kept (``--widths``), onto a point-dagger sample buffer
 (``runs/NAME/buffer_NNN.npz``), all but its newest chunk, and report the weighted MSE on the
-squashed action (point-dagger's loss) on those samples and on the newest chunk, which no iterate
-has trained on. A wider head that fits no better says the residual is the labels', not the
+squashed action (point-dagger's loss) on those samples and on the newest chunk, held out from the
+fit (the run's own last iterate trained on it; the fitted networks start from ``--source``, which
+had not, so point the probe at a buffer the source did not collect). A wider head that fits no better says the residual is the labels', not the
 network's.
 
 ``repeat``: plan once, with the CEM around the teacher, from the same seeded start states with two
@@ -172,7 +173,9 @@ def main(argv=None) -> int:
     r.add_argument("--elites", type=int, default=8)
     r.add_argument("--sigma", type=float, default=0.05)
     r.add_argument("--w-effort", type=float, default=0.0)
-    r.add_argument("--all-rounds", action="store_true", help="no early stop: every episode gets every round")
+    r.add_argument("--all-rounds", action="store_true",
+                   help="no early stop at 1 cm of clearance: an episode stops only once its best flight has the "
+                        "maximum score (a pass with 2 cm)")
     r.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if a.cmd == "fit":

@@ -72,7 +72,8 @@ def main(argv=None) -> int:
     p.add_argument("--replan-iterations", type=int, default=d.replan_iterations)
     p.add_argument("--replan-sigma", type=float, default=d.replan_sigma)
     p.add_argument("--w-effort", type=float, default=d.w_effort,
-                   help="penalty per mean squared offset / sigma^2 in the choice (ties go to small offsets)")
+                   help="penalty per mean squared offset / sigma^2 in the choice, traded against the score "
+                        "(small offsets win ties; at 1.0 it gives up passes: training/sequence_cem.py)")
     p.add_argument("--cem-seed", type=int, default=d.seed, help="seed of the CEM's draws")
     p.add_argument("--save-plans", metavar="FILE.npz", help="write each episode's last plan [episodes, knots, 4]")
     p.add_argument("--json", action="store_true")

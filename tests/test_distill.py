@@ -94,18 +94,21 @@ def test_buffer_drops_the_oldest_chunks_at_capacity():
 
 
 def test_a_kept_buffer_reopens_as_it_was_and_refuses_other_files(tmp_path):
-    rng = np.random.default_rng(2)
     buf = ChunkBuffer(capacity_samples=3 * 2, chunk_len=2, hidden=4, path=tmp_path / "buf")
-    for i in range(4):  # one more than it holds: the ring has wrapped
-        buf.add(*_chunks(rng, 1, 2, marker0=i), h0=np.full((1, 4), i, np.float32))
+    twin = ChunkBuffer(capacity_samples=3 * 2, chunk_len=2, hidden=4)  # in RAM, fed the same chunks
+    for b in (buf, twin):
+        rng = np.random.default_rng(2)
+        for i in range(4):  # one more than it holds: the ring has wrapped
+            b.add(*_chunks(rng, 1, 2, marker0=i), h0=np.full((1, 4), i, np.float32))
     buf.flush()
     state = buf.state_dict()
-    again = ChunkBuffer.reopen(tmp_path / "buf", state, hidden=4)
-    assert (again.ptr, again.size, again.added, again.samples) == (buf.ptr, buf.size, buf.added, buf.samples)
-    for name in ChunkBuffer.ARRAYS:
-        np.testing.assert_array_equal(getattr(again, name), getattr(buf, name))
-    assert sorted(int(again.proprio[c, 0, 0]) for c in again.held()) == [1, 2, 3]
     del buf
+    again = ChunkBuffer.reopen(tmp_path / "buf", state, hidden=4)
+    assert (again.ptr, again.size, again.added, again.samples) == (twin.ptr, twin.size, twin.added, twin.samples)
+    for name in ChunkBuffer.ARRAYS:
+        np.testing.assert_array_equal(getattr(again, name), getattr(twin, name))
+    rng = np.random.default_rng(3)
+    assert sorted(int(again.proprio[c, 0, 0]) for c in again.held()) == [1, 2, 3]
     again.add(*_chunks(rng, 1, 2, marker0=9))  # it goes on where it stopped: the oldest (1) is dropped
     assert sorted(int(again.proprio[c, 0, 0]) for c in again.held()) == [2, 3, 9]
     with pytest.raises(ValueError, match="checkpoint's buffer"):
@@ -113,6 +116,17 @@ def test_a_kept_buffer_reopens_as_it_was_and_refuses_other_files(tmp_path):
     (tmp_path / "buf" / "label.npy").unlink()
     with pytest.raises(FileNotFoundError, match="label.npy"):
         ChunkBuffer.reopen(tmp_path / "buf", state, hidden=4)
+
+
+def test_a_kept_buffer_refuses_a_disk_without_room_for_it(tmp_path, monkeypatch):
+    import shutil
+
+    import training.distill as d
+
+    monkeypatch.setattr(d.shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10**12, 10**12 - 10**6, 10**6))
+    with pytest.raises(OSError, match="needs .* GiB of disk.*--buffer-in-ram"):
+        ChunkBuffer(capacity_samples=64, chunk_len=4, hidden=8, path=tmp_path / "buf")
+    ChunkBuffer(capacity_samples=64, chunk_len=4, hidden=8)  # in RAM: no disk needed
 
 
 def test_beta_schedule():
@@ -259,10 +273,15 @@ def test_a_run_whose_buffer_was_not_kept_refills_it_on_resume(teacher, tmp_path)
     assert not (out / "buffer").exists() and "buffer" not in torch.load(out / "checkpoint.pt", weights_only=False)
     logs = []  # resumed with the default (keep it): there is nothing to reopen, so one refill pass, then kept
     res = distill(DistillArgs(dagger_iterations=1, **kw), log=logs.append)
-    assert any("refilled: the checkpoint names no kept buffer" in m for m in logs)
+    assert any("not reopened: the checkpoint names no kept buffer" in m for m in logs)
     assert any("refilled the buffer with 16 samples" in m for m in logs)
     assert res["env_steps"] == 16 + 16 + 16  # BC, the refill pass, iteration 2
     assert torch.load(out / "checkpoint.pt", weights_only=False)["buffer"]["size"] == 4
+    logs.clear()  # a kept buffer of another capacity is not reopened either: refilled into a new one
+    distill(DistillArgs(dagger_iterations=2, **{**kw, "capacity": 128}), log=logs.append)
+    assert any("not reopened: it holds 8 chunks of 8 steps" in m and "16 of 8" in m for m in logs)
+    assert any("refilled the buffer with 16 samples" in m for m in logs)
+    assert torch.load(out / "checkpoint.pt", weights_only=False)["buffer"]["capacity"] == 16
 
 
 def test_tiny_distill_run_checkpoints_resumes_and_exports(teacher, tmp_path):

@@ -94,8 +94,16 @@ def test_sample_tasks_draws_the_steep_share_and_refuses_an_impossible_one():
     assert len(bank) == 40 and int((bank >= 60.0).sum()) >= 30  # 30 drawn steep, the other 10 from the rest
     u = sample_tasks(env, rng, 40, 0.0, 60.0)
     assert int((np.rad2deg(env.task_tilt_rad(u.gap_index, u.roll_rad)) >= 60.0).sum()) < 30  # uniform: about a third
-    with pytest.raises(ValueError, match="too few tasks"):
+    with pytest.raises(ValueError, match="too few tasks with >= 89.9 deg"):
         sample_tasks(env, rng, 40, 1.0, 89.9)
+
+
+def test_point_dagger_refuses_an_impossible_steep_share_before_it_evaluates(tmp_path):
+    args = PointDaggerArgs(source="models/point_hard.onnx", out=str(tmp_path / "pd"), iterations=1, episodes=8,
+                           candidates=3, eval_episodes=4, steep_fraction=1.0, steep_deg=89.9)
+    with pytest.raises(ValueError, match="lower --steep-fraction"):
+        train(args, log=lambda *_: None)
+    assert not (tmp_path / "pd" / "progress.csv").exists()
 
 
 def test_a_steep_run_flies_steep_tasks_and_resumes_a_run_from_before_the_field(tmp_path, monkeypatch):
@@ -113,7 +121,7 @@ def test_a_steep_run_flies_steep_tasks_and_resumes_a_run_from_before_the_field(t
     args = PointDaggerArgs(source="models/point_hard.onnx", out=str(tmp_path / "pd"), iterations=1, episodes=8,
                            candidates=3, eval_episodes=4, epochs=1, batch=256, steep_fraction=1.0, steep_deg=60.0)
     train(args, log=lambda *_: None)
-    assert len(drawn) == 1 and len(drawn[0]) == 8 and np.all(drawn[0] >= 60.0)
+    assert len(drawn) == 2 and all(len(d) == 8 and np.all(d >= 60.0) for d in drawn)  # the up-front check, iteration 1
     # a checkpoint written before the steep fields existed resumes with them at their defaults ...
     ck_path = tmp_path / "pd" / "it_001.pt"
     ck = torch.load(ck_path, weights_only=False)
@@ -124,7 +132,7 @@ def test_a_steep_run_flies_steep_tasks_and_resumes_a_run_from_before_the_field(t
         train(PointDaggerArgs(**{**args.__dict__, "iterations": 2}), log=lambda *_: None)
     res = train(PointDaggerArgs(**{**args.__dict__, "iterations": 2, "steep_fraction": 0.0, "steep_deg": 45.0}),
                 log=lambda *_: None)
-    assert [h["iteration"] for h in res["history"]] == [0, 1, 2] and len(drawn) == 2
+    assert [h["iteration"] for h in res["history"]] == [0, 1, 2] and len(drawn) == 4
 
 
 def test_cli_refuses_a_steep_share_outside_0_1(capsys):

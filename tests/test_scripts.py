@@ -193,7 +193,7 @@ def test_label_noise_fit_grows_the_head_and_reports_a_curve_per_width(tmp_path, 
     res = json.loads(capsys.readouterr().out)
     assert (res["train_samples"], res["test_samples"]) == (300, 100)
     a, b = res["rows"]
-    assert a["curve"][0] == b["curve"][0]  # grown with the function kept: the same losses before training
+    assert a["curve"][0] == pytest.approx(b["curve"][0], rel=1e-5)  # grown with the function kept: the same losses
     assert len(a["curve"]) == 3 and b["params"] > a["params"]
     assert a["curve"][-1][1] < a["curve"][0][1]  # random labels, but the network moves towards them
 

@@ -35,11 +35,12 @@ loop (log / checkpoint / resume) -> CLI.
 * Checkpoint (``out/checkpoint.pt``, after every iteration): the student (with its norm
   statistics), the optimizer, the iteration, counters, the arguments and the buffer's ring
   position. The buffer itself (48 KiB a sample, GBs) lives in ``out/buffer/`` as memory-mapped
-  ``.npy`` files, so a resumed run trains on what an uninterrupted one would, without
-  re-labelling it (with the CEM expert a refill took 5-18 min). With ``keep_buffer`` off, or a
-  checkpoint without a kept buffer, it is in RAM and refilled on resume by one collection pass
-  (``refill_steps``, teacher-labelled, driven with the resumed iteration's beta) before the
-  interrupted iteration runs again.
+  ``.npy`` files, so a resumed run keeps the samples it had, without re-labelling them (with the
+  CEM expert a refill took 5-18 min; the samples collected after the resume differ from an
+  uninterrupted run's, the collection's rng being re-seeded). With ``keep_buffer`` off the buffer is
+  in RAM; either way, a checkpoint without a kept buffer (or one of another capacity or chunk
+  length) has it refilled on resume by one collection pass (``refill_steps``, teacher-labelled,
+  driven with the resumed iteration's beta) before the interrupted iteration runs again.
 """
 from __future__ import annotations
 
@@ -50,6 +51,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -106,8 +108,8 @@ class DistillArgs:
     """beta is multiplied by this every DAgger iteration"""
     beta_min: float = 0.0
     keep_buffer: bool = True
-    """keep the buffer in ``out/buffer/`` (memory-mapped files, capacity x 48 KiB of disk) for resume;
-    False: in RAM, refilled on resume"""
+    """keep the buffer in ``out/buffer/`` (memory-mapped files, capacity x 48 KiB of disk, checked free
+    when they are made) for resume; False: in RAM, refilled on resume"""
     refill_steps: int | None = None
     """samples collected to refill a buffer that was not kept, on resume (None: bc_steps)"""
     near_gap_weight: float = 0.0
@@ -282,11 +284,17 @@ class ChunkBuffer:
         self.ptr = 0  # next chunk to write
         self.size = 0  # chunks held
         self.added = 0  # chunks ever reserved
+        if self.path is not None:  # sparse files: a disk that fills up later kills the run with SIGBUS
+            self.path.mkdir(parents=True, exist_ok=True)
+            need = self.capacity * (self.L * self.bytes_per_sample() + 4 * hidden)
+            have = sum(f.stat().st_blocks * 512 for f in self.path.glob("*.npy")) + shutil.disk_usage(self.path).free
+            if need > have:
+                raise OSError(f"{self.path}: the buffer needs {need / 2**30:.1f} GiB of disk, {have / 2**30:.1f} GiB "
+                              f"are free: lower --capacity or pass --buffer-in-ram")
         for name, (shape, dtype) in self._layout(hidden).items():
             if self.path is None:  # zeros: pages are only touched when written
                 arr = np.zeros(shape, dtype)
             else:  # a memory-mapped .npy file; a new (sparse) file reads as zeros
-                self.path.mkdir(parents=True, exist_ok=True)
                 arr = np.lib.format.open_memmap(self.path / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
             setattr(self, name, arr)
         self.weight[:] = 1.0
@@ -751,8 +759,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
                                  f"--capacity / --chunk-len ask for {max(1, args.capacity // L)} of {L}")
             kept = ChunkBuffer.reopen(buffer_dir, state, args.hidden)
         except (FileNotFoundError, ValueError) as e:
-            log(f"the buffer is refilled: {e}")
-    buffer = kept or ChunkBuffer(args.capacity, L, args.hidden, buffer_dir if args.keep_buffer else None)
+            log(f"the kept buffer is not reopened: {e}")
+    buffer = kept if kept is not None else ChunkBuffer(args.capacity, L, args.hidden, buffer_dir if args.keep_buffer else None)
     buffer.check_fits(N * max(bc_T, it_T if args.dagger_iterations else 0) // L)  # fail now, not later
 
     student = make_student(args)
@@ -901,8 +909,9 @@ the envs fly each gap set, each labelled by its own teacher (the unified student
 With --init-from the student starts from an earlier distillation's (re-distilling it from a
 better teacher costs a fraction of a run from scratch); iteration 0 still collects teacher-driven
 labels and trains --bc-epochs over them.
-Resumes from OUT/checkpoint.pt (written after every iteration; the replay buffer is not
-saved and is refilled by one collection pass). Logs to OUT/train.log and OUT/progress.csv
+Resumes from OUT/checkpoint.pt (written after every iteration) with the sample buffer kept in
+OUT/buffer/ (memory-mapped, --capacity x 48 KiB of disk; --buffer-in-ram: in RAM, refilled by one
+collection pass on resume). Logs to OUT/train.log and OUT/progress.csv
 (student success rate and normalised return of the episodes it drove, label loss,
 rendering frames/s, training samples/s). Every iteration's student is also kept as
 OUT/snapshots/iter_NN.pt (NN = iterations done, 01 = after behaviour cloning): export the last
@@ -947,7 +956,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"floor of beta (default {d.beta_min})")
     p.add_argument("--buffer-in-ram", dest="keep_buffer", action="store_false",
                    help="hold the buffer in RAM and refill it on resume (default: memory-mapped files in OUT/buffer/, "
-                        "--capacity x 48 KiB of disk, so a resumed run trains on the same samples)")
+                        "--capacity x 48 KiB of disk, so a resumed run keeps its samples; a buffer/ left by an "
+                        "earlier run is then not used: delete it to free the disk)")
     p.add_argument("--refill-steps", dest="refill_steps", type=int, default=None,
                    help="samples collected to refill a buffer that was not kept, on resume (default: --bc-steps)")
     p.add_argument("--near-gap-weight", dest="near_gap_weight", type=float, default=d.near_gap_weight,

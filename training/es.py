@@ -134,12 +134,13 @@ def sample_tasks(env: GapVecEnv, rng: np.random.Generator, n: int, steep_fractio
     k = int(round(n * steep_fraction))
     if k == 0:
         return env.tasks.sample(rng, n)
-    cand = env.tasks.sample(rng, 8 * n)
-    steep = np.rad2deg(env.task_tilt_rad(cand.gap_index, cand.roll_rad)) >= steep_deg
-    pick = np.concatenate([np.flatnonzero(steep)[:k], np.flatnonzero(~steep)[: n - k]])
-    if len(pick) < n:
-        raise ValueError(f"too few tasks with >= {steep_deg} deg of bank in the draw")
-    return cand.take(pick)
+    for _ in range(4):  # draws of 8 n candidates; a rare steep share needs more than one
+        cand = env.tasks.sample(rng, 8 * n)
+        steep = np.rad2deg(env.task_tilt_rad(cand.gap_index, cand.roll_rad)) >= steep_deg
+        if steep.sum() >= k and (~steep).sum() >= n - k:
+            return cand.take(np.concatenate([np.flatnonzero(steep)[:k], np.flatnonzero(~steep)[: n - k]]))
+    raise ValueError(f"too few tasks with {'>=' if steep.sum() < k else '<'} {steep_deg} deg of bank among "
+                     f"{len(steep)} drawn ({int(steep.sum())} steep): lower --steep-fraction or change --steep-deg")
 
 
 def actor_arch(actor: PointPolicy) -> dict:

@@ -148,6 +148,8 @@ def train(args: PointDaggerArgs, log=print) -> dict:
             diff = sorted(k for k in mine if mine.get(k) != theirs.get(k))
             raise ValueError(f"{out} holds a run with other settings ({', '.join(diff)}); use another --out")
     gapset = load_gapset(args.gaps)
+    env = GapVecEnv(args.episodes, gapset, config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    sample_tasks(env, np.random.default_rng(0), args.episodes, args.steep_fraction, args.steep_deg)  # fail now, not later
     base_policy = TorchEvalPolicy(base)
     if args.expert == "cem":  # re-plans every 5 steps from the learner's states; an episode is planned at its start
         from .sequence_cem import CEMConfig, SequenceCEM
@@ -160,7 +162,6 @@ def train(args: PointDaggerArgs, log=print) -> dict:
         expert = LookaheadPolicy(lambda obs, env: on_active(lambda o: base_policy(o, env), obs, env), gapset, la_cfg)
     else:
         raise ValueError(f"unknown expert {args.expert!r} (lookahead or cem)")
-    env = GapVecEnv(args.episodes, gapset, config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
     opt = torch.optim.Adam([p for n, p in learner.named_parameters() if n != "log_std"], lr=args.lr)
     buf = {k: [] for k in BUFFER_KEYS}
     fields = ["iteration", "success_rate", "collect_success_learner", "collect_success_expert", "samples",

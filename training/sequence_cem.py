@@ -5,9 +5,11 @@ episode (``GapVecEnv.copy_state_from``, a ghost wall) with its action plus a pie
 offset sequence (``knots`` values of 4 normalised offsets, each held ``knot_steps`` control steps;
 the teacher alone after them), and the cross-entropy method picks the sequence whose flight scores
 best (``training.lookahead.flight_scores``: pass + w_margin x clip(clearance / 2 cm, -1, 1); with
-``w_effort``, minus w_effort x the sequence's mean squared offset in units of sigma^2, so that of the
-flights that pass with the same clipped clearance the smallest correction wins instead of the first
-one sampled, a label that depends on the state more than on the draw). The
+``w_effort``, minus w_effort x the sequence's mean squared offset in units of sigma^2: of the flights
+that pass with the same clipped clearance the smallest correction wins instead of the first one
+sampled, but the penalty is traded against the score, not only a tie-break: a first-round sample
+costs ~w_effort, so at 1.0 a pass can lose to a near miss of the teacher alone, and the guarantees
+below hold for the penalised score only; measured in session 22: 91% -> 89% of `hard` at 1.0). The
 teacher alone and the best sequence so far are always candidates, so in the deterministic
 simulator it passes every episode the teacher passes. Planned once at an episode's start it is an
 existence test (scripts/sequence_cem.py); re-planned every few steps from the current state,
@@ -41,7 +43,7 @@ class CEMConfig:
     horizon: int = 200  # control steps a copy flies at most
     w_margin: float = 0.5
     margin_scale_m: float = 0.02
-    w_effort: float = 0.0  # the choice among sequences subtracts w_effort x mean(offset^2) / sigma^2 (ties to small offsets)
+    w_effort: float = 0.0  # the choice among sequences subtracts w_effort x mean(offset^2) / sigma^2 (a trade-off, see above)
     stop_clearance_m: float = 0.01  # an episode whose best flight passes with this clearance is done
     max_copies: int = 16384  # copies flown at once (memory)
     replan_every: int = 0  # control steps between re-plans from the current state (0: plan once, at the start)
@@ -156,7 +158,7 @@ class SequenceCEM:
         best_raw = self._scores(env, idx, t0, best[:, None])[:, 0]  # the flight's score
         best_score = best_raw - self._effort(best[:, None])[:, 0]  # what the choice compares
         stop = 1.0 + c.w_margin * min(1.0, c.stop_clearance_m / c.margin_scale_m)
-        live = best_raw < stop  # done once a flight passes well (the effort only breaks ties)
+        live = best_raw < stop  # done once a flight passes well (whatever its effort)
         rounds = np.zeros(m, dtype=np.int64)
         for it in range(iterations):
             L = np.flatnonzero(live)
