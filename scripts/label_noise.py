@@ -46,7 +46,7 @@ def fit(a) -> dict:
     import torch
 
     from training.networks import PointPolicy, grow_state_dict
-    from training.point_dagger import BUFFER_KEYS, _actions, load_buffer
+    from training.point_dagger import BUFFER_KEYS, load_buffer, regress
     from training.ppo import load_point_actor
 
     torch.set_num_threads(a.threads)
@@ -70,14 +70,7 @@ def fit(a) -> dict:
                "curve": [[0, weighted_loss(actor, *train), weighted_loss(actor, *test)]]}
         t0 = time.perf_counter()
         for ep in range(1, a.epochs + 1):
-            perm = torch.randperm(len(Y))
-            for s in range(0, len(Y), a.batch):
-                b = perm[s:s + a.batch]
-                err = ((_actions(actor, P[b].numpy(), R[b].numpy()) - Y[b]) ** 2).sum(-1)
-                loss = (W[b] * err).sum() / W[b].sum()
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
+            regress(actor, opt, P, R, Y, W, 1, a.batch)
             row["curve"].append([ep, weighted_loss(actor, *train), weighted_loss(actor, *test)])
         row["train_s"] = round(time.perf_counter() - t0, 1)
         rows.append(row)

@@ -75,6 +75,24 @@ def _actions(actor, pts, pro):
     return torch.tanh(actor(torch.from_numpy(pts), torch.from_numpy(pro)))
 
 
+def regress(actor, opt, P, R, Y, W, epochs: int, batch: int) -> list[float]:
+    """``epochs`` passes in random minibatches of ``batch`` over the samples (gap points P, proprio R,
+    labels Y: squashed actions, weights W; torch tensors): the weighted MSE on the squashed action.
+    Returns each step's loss."""
+    losses = []
+    for _ in range(epochs):
+        perm = torch.randperm(len(Y))
+        for s in range(0, len(Y), batch):
+            b = perm[s:s + batch]
+            err = ((_actions(actor, P[b].numpy(), R[b].numpy()) - Y[b]) ** 2).sum(-1)
+            loss = (W[b] * err).sum() / W[b].sum()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+    return losses
+
+
 def collect(learner_policy, expert, env: GapVecEnv, tasks, expert_share: float,
             rng: np.random.Generator, horizon: int, near_m: float):
     """Fly ``tasks``: a share by the expert, the rest by the learner; label every visited state with
@@ -209,17 +227,7 @@ def train(args: PointDaggerArgs, log=print) -> dict:
         P, R, Y, W = (torch.from_numpy(np.concatenate(buf[k])) for k in BUFFER_KEYS)
         tt = time.perf_counter()
         learner.train()
-        losses = []
-        for _ in range(args.epochs):
-            perm = torch.randperm(len(Y))
-            for s in range(0, len(Y), args.batch):
-                b = perm[s:s + args.batch]
-                err = ((_actions(learner, P[b].numpy(), R[b].numpy()) - Y[b]) ** 2).sum(-1)
-                loss = (W[b] * err).sum() / W[b].sum()
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                losses.append(float(loss.detach()))
+        losses = regress(learner, opt, P, R, Y, W, args.epochs, args.batch)
         train_s = time.perf_counter() - tt
         learner.eval()
         r = evaluate(TorchEvalPolicy(learner), gapset, args.eval_episodes, seed=args.eval_seed)
