@@ -517,7 +517,7 @@ def _add_ppo_arguments(p: argparse.ArgumentParser, d) -> None:
     p.add_argument("--anchor-coef", dest="anchor_coef", type=float, default=d.anchor_coef, metavar="W",
                    help="teacher, with --init-from: add W x the KL between the actor's Gaussian and the source "
                         "actor's (same std) to the loss, a trust region around the source; without one, all "
-                        "fine-tunes of the shipped teacher but one lost 5-20 points in their first 10-20M steps; W = 0.3 at "
+                        "fine-tunes of the then shipped PPO teacher but one lost 5-20 points in their first 10-20M steps; W = 0.3 at "
                         "std 0.03 and lr 2.5e-4 held its level for 15M steps, without a gain (session 11; "
                         "default 0: off)")
     p.add_argument("--eval-every", dest="eval_every", type=int, default=d.eval_every, metavar="ITERS",
@@ -675,7 +675,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "the same command again to resume. Measured (docs/teacher-experiments.md, "
                                    "session 12): from session 9's point_hard.onnx, +0.5 points in 60 updates (13 "
                                    "min), then with --steep-fraction 0.75 --lr 2e-4 150 more and the mean of their "
-                                   "snapshots (gaprt-train average, export): +2.7 points on hard, the shipped "
+                                   "snapshots (gaprt-train average, export): +2.7 points on hard, session 12's "
                                    "point_hard.onnx. PPO fine-tunes and the analytic gradient lost ground instead.")
     p.add_argument("--source", required=True, help="point policy to start from: .onnx, a teacher run or checkpoint, or an es snapshot (.pt)")
     p.add_argument("--out", required=True, help="run directory (snapshots, resume)")
@@ -708,10 +708,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_es)
 
     p = sub.add_parser("point-dagger", help="expert iteration: distil the lookahead search around a point policy back into it",
-                       description="DAgger for the point policy with the one-step lookahead search around it as the "
-                                   "expert (training/lookahead.py: K candidate actions flown ahead in copies of the env "
-                                   "through a ghost wall, the best by pass + clearance; the shipped teacher passes 71%% "
-                                   "of 300 seed-1 hard episodes, the search around it 86-88%%). Each iteration flies "
+                       description="DAgger for the point policy with a search around it as the expert: the one-step "
+                                   "lookahead (training/lookahead.py: K candidate actions flown ahead in copies of the env "
+                                   "through a ghost wall, the best by pass + clearance; around session 14's teacher, 71%% "
+                                   "of 300 seed-1 hard episodes, the search passed 86-88%%) or, with --expert cem, the "
+                                   "CEM-MPC over offset sequences (what sessions 21-22's teachers were made with). Each iteration flies "
                                    "--episodes episodes (a share --expert-share by the search itself, the rest by the "
                                    "learner), labels every state with the search's action (near the wall; the base's "
                                    "elsewhere), and regresses the learner onto all labels kept (weighted MSE on the "
