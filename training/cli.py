@@ -707,11 +707,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object at the end")
     p.set_defaults(func=cmd_es)
 
-    p = sub.add_parser("point-dagger", help="expert iteration: distil the lookahead search around a point policy back into it",
+    p = sub.add_parser("point-dagger", help="expert iteration: distil a search around a point policy (the one-step lookahead or the CEM-MPC) back into it",
                        description="DAgger for the point policy with a search around it as the expert: the one-step "
                                    "lookahead (training/lookahead.py: K candidate actions flown ahead in copies of the env "
-                                   "through a ghost wall, the best by pass + clearance; around session 14's teacher, 71%% "
-                                   "of 300 seed-1 hard episodes, the search passed 86-88%%) or, with --expert cem, the "
+                                   "through a ghost wall, the best by pass + clearance; session 14's teacher passed 71%% "
+                                   "of 300 seed-1 hard episodes, the search around it 86-88%%) or, with --expert cem, the "
                                    "CEM-MPC over offset sequences (what sessions 21-22's teachers were made with). Each iteration flies "
                                    "--episodes episodes (a share --expert-share by the search itself, the rest by the "
                                    "learner), labels every state with the search's action (near the wall; the base's "
