@@ -118,7 +118,7 @@ def repeat(a) -> dict:
     t0 = time.perf_counter()
     for cem_seed in a.cem_seeds:
         cfg = CEMConfig(population=a.population, iterations=a.iterations, elites=a.elites, sigma=a.sigma,
-                        w_effort=a.w_effort, seed=cem_seed,
+                        w_effort=a.w_effort, seed=cem_seed, knots=a.knots, knot_steps=a.knot_steps,
                         stop_clearance_m=1e9 if a.all_rounds else CEMConfig.stop_clearance_m)
         pol = Recorded(lambda obs: teacher(obs)[0], cfg)
         rec = run_episodes(pol, a.gaps, episodes=a.episodes, seed=a.seed, batch=a.episodes)
@@ -126,6 +126,8 @@ def repeat(a) -> dict:
         best, pmean, pn = (np.concatenate(x) for x in zip(*pol.kept))
         runs.append({"best": best, "pass_mean": pmean, "pass_n": pn, "success": rec.outcome == SUCCESS})
     r0, r1 = runs
+    steps = min(50, a.knots * a.knot_steps)  # the plans' first second, per control step (comparable across knot sizes)
+    per_step = [np.repeat(r["best"], a.knot_steps, axis=1)[:, :steps] for r in runs]
     changed = (np.abs(r0["best"]).sum((1, 2)) > 0) | (np.abs(r1["best"]).sum((1, 2)) > 0)
     both = changed & (r0["pass_n"] > 0) & (r1["pass_n"] > 0)
     return {"model": a.model, "gaps": a.gaps, "seed": a.seed, "episodes": a.episodes, "cem_seeds": a.cem_seeds,
@@ -135,6 +137,8 @@ def repeat(a) -> dict:
             "changed_episodes": int(changed.sum()),
             "best_plan_correlation": _agreement(r0["best"][changed], r1["best"][changed]),
             "best_plan_first4_correlation": _agreement(r0["best"][changed, :4], r1["best"][changed, :4]),
+            "knots": a.knots, "knot_steps": a.knot_steps,
+            "best_plan_first_second_correlation": _agreement(per_step[0][changed], per_step[1][changed]),
             "best_plan_rms_offset": [float(np.sqrt(np.mean(r["best"] ** 2))) for r in runs],
             "pass_mean_episodes": int(both.sum()),
             "pass_mean_correlation": _agreement(r0["pass_mean"][both], r1["pass_mean"][both]),
@@ -142,6 +146,8 @@ def repeat(a) -> dict:
 
 
 def main(argv=None) -> int:
+    from training.sequence_cem import CEMConfig
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     f = sub.add_parser("fit", help="fit the teacher and wider copies to a point-dagger buffer")
@@ -166,6 +172,10 @@ def main(argv=None) -> int:
     r.add_argument("--elites", type=int, default=8)
     r.add_argument("--sigma", type=float, default=0.05)
     r.add_argument("--w-effort", type=float, default=0.0)
+    r.add_argument("--knots", type=int, default=CEMConfig.knots,
+                   help=f"offset values per plan (default {CEMConfig.knots}); fewer, longer knots search fewer dimensions")
+    r.add_argument("--knot-steps", type=int, default=CEMConfig.knot_steps,
+                   help=f"control steps each knot is held (default {CEMConfig.knot_steps})")
     r.add_argument("--all-rounds", action="store_true",
                    help="no early stop at 1 cm of clearance: an episode stops only once its best flight has the "
                         "maximum score (a pass with 2 cm)")
@@ -182,11 +192,14 @@ def main(argv=None) -> int:
     else:
         if a.episodes < 1:
             p.error("--episodes must be >= 1")
+        if a.knots < 1 or a.knot_steps < 1:
+            p.error("--knots and --knot-steps must be >= 1")
         res = repeat(a)
         if not a.json:
             print(f"{res['changed_episodes']} of {a.episodes} episodes changed by either plan; the two CEM seeds' best "
                   f"plans correlate {res['best_plan_correlation']:.3f} (first four knots "
-                  f"{res['best_plan_first4_correlation']:.3f}), the means of their passing candidates "
+                  f"{res['best_plan_first4_correlation']:.3f}, first second "
+                  f"{res['best_plan_first_second_correlation']:.3f}), the means of their passing candidates "
                   f"{res['pass_mean_correlation']:.3f} over {res['pass_mean_episodes']}; success "
                   f"{', '.join(f'{100 * s:.0f}%' for s in res['success_rate'])} ({res['wall_s']} s)")
     if a.json:

@@ -72,6 +72,39 @@ def test_the_cem_expert_labels_a_tiny_run(tmp_path):
         train(PointDaggerArgs(**{**args.__dict__, "expert": "oracle", "out": str(tmp_path / "x")}), log=lambda *_: None)
 
 
+def test_the_cem_expert_plans_with_the_knots_asked_for_and_an_old_run_resumes(tmp_path, monkeypatch):
+    import training.sequence_cem as sc
+
+    seen = []
+    init = sc.SequenceCEM.__init__
+
+    def spy(self, act, config=None, env_config=None):
+        seen.append(config)
+        init(self, act, config, env_config)
+
+    monkeypatch.setattr(sc.SequenceCEM, "__init__", spy)
+    args = PointDaggerArgs(source="models/point_hard.onnx", out=str(tmp_path / "pd"), iterations=1, episodes=4,
+                           expert="cem", candidates=4, sigma=0.05, eval_episodes=4, epochs=1, batch=256,
+                           cem_knots=1, cem_knot_steps=80)
+    train(args, log=lambda *_: None)
+    assert (seen[-1].knots, seen[-1].knot_steps, seen[-1].replan_every) == (1, 80, 5)
+    ck_path = tmp_path / "pd" / "it_001.pt"
+    ck = torch.load(ck_path, weights_only=False)
+    assert (ck["args"]["cem_knots"], ck["args"]["cem_knot_steps"]) == (1, 80)
+    # a run from before the knot fields resumes with the knots it had (16 x 5)
+    old = tmp_path / "old"
+    old.mkdir()
+    for f in (tmp_path / "pd").iterdir():
+        (old / f.name).write_bytes(f.read_bytes())
+    ck["args"] = {**{k: v for k, v in ck["args"].items() if k not in ("cem_knots", "cem_knot_steps")}, "out": str(old)}
+    torch.save(ck, old / "it_001.pt")
+    with pytest.raises(ValueError, match="cem_knot"):  # resumed with other knots than it had: refused
+        train(PointDaggerArgs(**{**args.__dict__, "out": str(old), "iterations": 2}), log=lambda *_: None)
+    res = train(PointDaggerArgs(**{**args.__dict__, "out": str(old), "iterations": 2, "cem_knots": 16,
+                                   "cem_knot_steps": 5}), log=lambda *_: None)
+    assert res["history"][-1]["iteration"] == 2
+
+
 def test_cli_refuses_a_search_without_candidates(capsys):
     from training.cli import main
 
@@ -80,6 +113,9 @@ def test_cli_refuses_a_search_without_candidates(capsys):
     assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", "/tmp/x", "--expert", "cem",
                  "--candidates", "2"]) == 2
     assert "--expert cem needs" in capsys.readouterr().err
+    assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", "/tmp/x", "--expert", "cem",
+                 "--cem-knots", "0"]) == 2
+    assert "--cem-knots" in capsys.readouterr().err
 
 
 def test_sample_tasks_draws_the_steep_share_and_refuses_an_impossible_one():

@@ -207,3 +207,16 @@ def test_label_noise_repeat_compares_two_seeds_plans(capsys):
     res = json.loads(capsys.readouterr().out)
     assert len(res["success_rate"]) == 2 and 0 <= res["changed_episodes"] <= 3
     assert res["cem_seeds"] == [0, 1] and len(res["best_plan_rms_offset"]) == 2
+    assert res["knots"] == 16 and res["knot_steps"] == 5
+
+
+def test_label_noise_repeat_searches_fewer_longer_knots(capsys):
+    import json
+
+    m = _script("label_noise")
+    assert m.main(["repeat", "--episodes", "3", "--population", "4", "--iterations", "1", "--elites", "2",
+                   "--knots", "4", "--knot-steps", "20", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["knots"] == 4 and res["knot_steps"] == 20 and len(res["success_rate"]) == 2
+    with pytest.raises(SystemExit):
+        m.main(["repeat", "--knots", "0"])

@@ -59,7 +59,26 @@ def test_the_teacher_labels_every_env_and_plans_an_episode_afresh_after_its_rese
     with pytest.raises(ValueError):
         SequenceCEMTeacher(teacher, env, CEMConfig(replan_every=0))
     with pytest.raises(ValueError):
-        SequenceCEM(lambda o: o, CEMConfig(knot_steps=5, replan_every=3))
+        SequenceCEM(lambda o: o, CEMConfig(knot_steps=5, replan_every=-1))
+
+
+def test_a_replan_between_two_knots_reanchors_the_plan_at_now(teacher):
+    """Few long knots re-planned more often than a knot lasts (session 23): every re-plan starts its
+    plan now, the knot flown then held knot_steps more steps."""
+    cfg = CEMConfig(population=4, elites=2, iterations=1, knots=1, knot_steps=80, replan_every=3,
+                    replan_iterations=1, horizon=40)
+    pol = SequenceCEM(lambda o: teacher(o)[0], cfg)
+    env = GapVecEnv(2, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    obs, _ = env.reset(seed=5)
+    pol.reset(2)
+    for _ in range(7):
+        live = env._active.copy()
+        act = pol(obs, env)
+        np.testing.assert_array_equal(pol.t0[live], env.steps[live] // 3 * 3)
+        assert np.all(np.abs(act) <= 1.0)
+        obs, _, term, trunc, _ = env.step(act)
+        env.freeze(term | trunc)
+    assert pol.searched >= 2 * 3
 
 
 def test_the_effort_penalty_picks_the_smallest_of_tied_passes_and_reports_the_raw_score(teacher):

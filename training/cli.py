@@ -260,7 +260,7 @@ def cmd_point_dagger(args) -> int:
 
     a = PointDaggerArgs(source=args.source, out=args.out, gaps=args.gaps, iterations=args.iterations,
                         episodes=args.episodes, expert_share=args.expert_share, expert=args.expert,
-                        candidates=args.candidates,
+                        candidates=args.candidates, cem_knots=args.cem_knots, cem_knot_steps=args.cem_knot_steps,
                         sigma=args.sigma, near_m=args.near_m, rebase_every=args.rebase_every, capacity=args.capacity,
                         epochs=args.epochs, batch=args.batch, lr=args.lr, near_weight=args.near_weight,
                         eval_episodes=args.eval_episodes, eval_seed=args.eval_seed, seed=args.seed,
@@ -270,6 +270,9 @@ def cmd_point_dagger(args) -> int:
         return 2
     if args.candidates < 2 or args.iterations < 1 or args.episodes < 1:
         print("error: point-dagger needs --candidates >= 2, --iterations >= 1 and --episodes >= 1", file=sys.stderr)
+        return 2
+    if args.cem_knots < 1 or args.cem_knot_steps < 1:
+        print("error: --cem-knots and --cem-knot-steps must be >= 1", file=sys.stderr)
         return 2
     if args.expert == "cem" and (args.candidates < 3 or args.sigma <= 0):
         print("error: point-dagger --expert cem needs --candidates >= 3 (its population) and --sigma > 0", file=sys.stderr)
@@ -734,6 +737,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "then its population, --sigma its std, 0.05 measured)")
     p.add_argument("--candidates", type=int, default=32, help="candidate actions per searched step, the base's included (default 32)")
     p.add_argument("--sigma", type=float, default=0.1, help="std of the candidates' offsets, normalised action units (default 0.1)")
+    p.add_argument("--cem-knots", type=int, default=16,
+                   help="with --expert cem: offset values per plan (default 16); with --cem-knot-steps, fewer and "
+                        "longer knots give labels that depend more on the state: 1 x 80 steps passes as often (93%% "
+                        "of 300 hard episodes) and two CEM seeds' plans correlate 0.68 against 0.04 for 16 x 5 "
+                        "(scripts/label_noise.py repeat, session 23)")
+    p.add_argument("--cem-knot-steps", type=int, default=5,
+                   help="with --expert cem: control steps each knot is held (default 5)")
     p.add_argument("--near-m", type=float, default=1.5,
                    help="the lookahead searches within this distance in front of the wall, m, and the samples there "
                         "weigh --near-weight (the CEM expert labels every step; default 1.5)")

@@ -45,6 +45,8 @@ class PointDaggerArgs:
     expert: str = "lookahead"  # or "cem": the CEM-MPC around the base (training.sequence_cem)
     candidates: int = 32  # the lookahead's candidate actions per step; the CEM's population
     sigma: float = 0.1
+    cem_knots: int = 16  # the CEM expert's plan: knots of cem_knot_steps control steps each
+    cem_knot_steps: int = 5  # (1 x 80: two seeds' plans correlate 0.68 where 16 x 5 give 0.04, session 23)
     near_m: float = 1.5
     rebase_every: int = 0  # 0: the lookahead's base stays the source
     capacity: int = 262144  # samples kept (first in, first out)
@@ -161,6 +163,7 @@ def train(args: PointDaggerArgs, log=print) -> dict:
     if ck is not None:
         mine = {k: v for k, v in asdict(args).items() if k not in ("iterations", "threads")}
         theirs = {"expert": "lookahead", "steep_fraction": 0.0, "steep_deg": 45.0,  # runs from before these fields
+                  "cem_knots": 16, "cem_knot_steps": 5,
                   **{k: v for k, v in ck["args"].items() if k not in ("iterations", "threads")}}
         if mine != theirs:
             diff = sorted(k for k in mine if mine.get(k) != theirs.get(k))
@@ -174,7 +177,7 @@ def train(args: PointDaggerArgs, log=print) -> dict:
 
         expert = SequenceCEM(lambda o: base_policy(o, None), CEMConfig(
             population=args.candidates, elites=max(1, args.candidates // 8), sigma=args.sigma, replan_every=5,
-            seed=args.seed))
+            knots=args.cem_knots, knot_steps=args.cem_knot_steps, seed=args.seed))
     elif args.expert == "lookahead":
         la_cfg = LookaheadConfig(candidates=args.candidates, sigma=args.sigma, near_m=args.near_m, seed=args.seed)
         expert = LookaheadPolicy(lambda obs, env: on_active(lambda o: base_policy(o, env), obs, env), gapset, la_cfg)

@@ -46,7 +46,8 @@ class CEMConfig:
     w_effort: float = 0.0  # the choice among sequences subtracts w_effort x mean(offset^2) / sigma^2 (a trade-off, see above)
     stop_clearance_m: float = 0.01  # an episode whose best flight passes with this clearance is done
     max_copies: int = 16384  # copies flown at once (memory)
-    replan_every: int = 0  # control steps between re-plans from the current state (0: plan once, at the start)
+    replan_every: int = 0  # control steps between re-plans from the current state (0: plan once, at the start;
+    # not a multiple of knot_steps: each re-plan re-anchors the knot flown now, session 23's few long knots)
     replan_iterations: int = 2  # rounds of a re-plan, started from the rest of the last plan
     replan_sigma: float = 0.05  # the std a re-plan's Gaussian starts from
     seed: int = 0
@@ -69,9 +70,8 @@ class SequenceCEM:
         if c.population < 3 or not 1 <= c.elites <= c.population or c.knots < 1 or c.knot_steps < 1 or c.sigma <= 0:
             raise ValueError("CEM needs population >= 3, 1 <= elites <= population, knots >= 1, "
                              "knot_steps >= 1 and sigma > 0")
-        if c.replan_every < 0 or c.replan_every % c.knot_steps or (c.replan_every and c.replan_iterations < 1):
-            raise ValueError("replan_every must be 0 (plan once) or a multiple of knot_steps, with "
-                             "replan_iterations >= 1")
+        if c.replan_every < 0 or (c.replan_every and c.replan_iterations < 1):
+            raise ValueError("replan_every must be 0 (plan once) or > 0 with replan_iterations >= 1")
         self.env_config = env_config or EnvConfig()
         self.rng = np.random.default_rng(c.seed)
         self.searched = 0  # (re-)plans made
@@ -144,8 +144,10 @@ class SequenceCEM:
         episode it already flies through with ``stop_clearance_m`` costs one copy, not a population."""
         c, m, P = self.cfg, len(idx), self.cfg.population
         t0 = env.steps[idx].copy()
-        if warm_start:  # the rest of the plan, shifted to start now (an exact continuation)
-            if np.any((t0 - self.t0[idx]) % c.knot_steps):
+        if warm_start:  # the rest of the plan, shifted to start now
+            # replan_every a multiple of knot_steps: an exact continuation; otherwise the knot flown now
+            # is re-anchored to start now (held knot_steps more steps), the rest follows it
+            if not c.replan_every % c.knot_steps and np.any((t0 - self.t0[idx]) % c.knot_steps):
                 raise RuntimeError("a re-plan between two knots: call act_and_label at every control step")
             shift = (t0 - self.t0[idx]) // c.knot_steps
             k = np.arange(c.knots)[None] + shift[:, None]
