@@ -492,6 +492,8 @@ def test_the_model_card_says_where_the_labels_came_from():
     ck["args"].update(teacher_lookahead=0, teacher_cem=64, cem_replan_every=5)
     assert "by a CEM-MPC around the teacher (64 offset sequences per round, re-planned every 5 steps)" in \
         training_metadata(ck, "runs/x")["algorithm"]
+    ck["args"].update(cem_knots=1, cem_knot_steps=80)
+    assert "re-planned every 5 steps, 1 knot(s) of 80 steps)" in training_metadata(ck, "runs/x")["algorithm"]
 
 
 def test_the_cem_teacher_labels_with_the_settings_asked(teacher, tmp_path, capsys):
@@ -500,7 +502,11 @@ def test_the_cem_teacher_labels_with_the_settings_asked(teacher, tmp_path, capsy
     g = make_groups(DistillArgs(teacher=teacher, num_envs=2, teacher_cem=16, cem_replan_every=10))[0]
     assert isinstance(g.teacher, SequenceCEMTeacher)
     assert (g.teacher.search.cfg.population, g.teacher.search.cfg.elites, g.teacher.search.cfg.replan_every) == (16, 2, 10)
-    for bad in (["--teacher-cem", "2"], ["--teacher-cem", "16", "--cem-replan-every", "7"],
+    assert (g.teacher.search.cfg.knots, g.teacher.search.cfg.knot_steps) == (16, 5)
+    g = make_groups(DistillArgs(teacher=teacher, num_envs=2, teacher_cem=16, cem_knots=1, cem_knot_steps=80))[0]
+    assert (g.teacher.search.cfg.knots, g.teacher.search.cfg.knot_steps, g.teacher.search.cfg.replan_every) == (1, 80, 5)
+    for bad in (["--teacher-cem", "2"], ["--teacher-cem", "16", "--cem-replan-every", "0"],
+                ["--teacher-cem", "16", "--cem-knots", "0"], ["--teacher-cem", "16", "--cem-knot-steps", "0"],
                 ["--teacher-cem", "16", "--teacher-lookahead", "8"]):
         _, ns = _cli(["distill", "--teacher", teacher, "--out", str(tmp_path / "x"), *bad])
         assert run(ns) == 2 and "--teacher-cem needs" in capsys.readouterr().err

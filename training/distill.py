@@ -143,7 +143,11 @@ class DistillArgs:
     ``cem_replan_every`` steps from the state the student flew into. Not with ``teacher_lookahead``
     or noise"""
     cem_replan_every: int = 5
-    """with ``teacher_cem``: control steps between re-plans (a multiple of the plan's 5-step knots)"""
+    """with ``teacher_cem``: control steps between re-plans"""
+    cem_knots: int = 16
+    """with ``teacher_cem``: offset values per plan, each held ``cem_knot_steps`` control steps (1 x 80
+    passes as often as 16 x 5 and its plans are far more a function of the state: session 23)"""
+    cem_knot_steps: int = 5
     lookahead_near_m: float = 1.5
     """with ``teacher_lookahead``: the search labels the states at most this far in front of the
     wall's centre plane, m (1.5: 89.3%, 3.0: 91.0% of 300 seed-1 `hard` episodes, ~3x the search)"""
@@ -257,7 +261,8 @@ def make_groups(args: DistillArgs) -> list[Group]:
 
             teacher = SequenceCEMTeacher(teacher, env, CEMConfig(
                 population=args.teacher_cem, elites=max(1, args.teacher_cem // 8), sigma=0.05,
-                replan_every=args.cem_replan_every, seed=args.seed + start))
+                replan_every=args.cem_replan_every, knots=args.cem_knots, knot_steps=args.cem_knot_steps,
+                seed=args.seed + start))
         groups.append(Group(gap_label(gaps), env, teacher, slice(start, start + n)))
         start += n
     if len(groups) == 2 and groups[0].label == groups[1].label:
@@ -703,7 +708,10 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
     labels = (f"teacher-labelled; from {near:g} m before the wall on, by a {k}-candidate lookahead search "
               "around the teacher" if k > 1 else
               f"teacher-labelled, by a CEM-MPC around the teacher ({cem} offset sequences per round, re-planned "
-              f"every {a.get('cem_replan_every')} steps)" if cem > 2 else "teacher-labelled")
+              f"every {a.get('cem_replan_every')} steps"
+              + (f", {a.get('cem_knots')} knot(s) of {a.get('cem_knot_steps')} steps"
+                 if (a.get("cem_knots", 16), a.get("cem_knot_steps", 5)) != (16, 5) else "") + ")"
+              if cem > 2 else "teacher-labelled")
     return {"algorithm": f"online distillation: behaviour cloning + DAgger ({labels})",
             "teachers": ck.get("teachers", []),
             "gaps": [a["gaps"]] + ([a["gaps2"]] if a.get("gaps2") else []),
@@ -986,7 +994,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "re-planned every --cem-replan-every steps from the student's state); not with "
                         "--teacher-lookahead or --noise (default 0: off)")
     p.add_argument("--cem-replan-every", dest="cem_replan_every", type=int, default=d.cem_replan_every, metavar="N",
-                   help=f"with --teacher-cem: control steps between re-plans, a multiple of 5 (default {d.cem_replan_every})")
+                   help=f"with --teacher-cem: control steps between re-plans (default {d.cem_replan_every})")
+    p.add_argument("--cem-knots", dest="cem_knots", type=int, default=d.cem_knots, metavar="K",
+                   help=f"with --teacher-cem: offset values per plan (default {d.cem_knots}; session 23: 1 knot of 80 "
+                        "steps passes as often and two CEM seeds' plans correlate 0.68 against 0.04)")
+    p.add_argument("--cem-knot-steps", dest="cem_knot_steps", type=int, default=d.cem_knot_steps, metavar="S",
+                   help=f"with --teacher-cem: control steps each knot is held (default {d.cem_knot_steps})")
     p.add_argument("--lookahead-near-m", dest="lookahead_near_m", type=float, default=d.lookahead_near_m,
                    metavar="M",
                    help=f"with --teacher-lookahead: search the states at most M metres in front of the wall "
@@ -1039,9 +1052,9 @@ def run(ns: argparse.Namespace) -> int:
         print(f"error: --ema-decay must be in [0, 1), got {args.ema_decay}", file=sys.stderr)
         return 2
     if args.teacher_cem and (args.teacher_cem < 3 or args.teacher_lookahead > 1 or args.noise
-                             or args.cem_replan_every < 5 or args.cem_replan_every % 5):
-        print("error: --teacher-cem needs P >= 3, a --cem-replan-every that is a multiple of 5, clean sensors "
-              "and no --teacher-lookahead", file=sys.stderr)
+                             or args.cem_replan_every < 1 or args.cem_knots < 1 or args.cem_knot_steps < 1):
+        print("error: --teacher-cem needs P >= 3, --cem-replan-every, --cem-knots and --cem-knot-steps >= 1, "
+              "clean sensors and no --teacher-lookahead", file=sys.stderr)
         return 2
     if args.teacher_lookahead > 1 and args.noise:
         print("error: --teacher-lookahead needs clean sensors (the search flies copies of the env, which do not "
