@@ -176,3 +176,58 @@ def test_cli_refuses_a_steep_share_outside_0_1(capsys):
 
     assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", "/tmp/x", "--steep-fraction", "1.5"]) == 2
     assert "--steep-fraction must be in [0, 1]" in capsys.readouterr().err
+
+
+def test_a_fixed_pixel_model_labels_with_its_own_actions_and_memory_along_the_flight():
+    from sim_bridge.env import EnvConfig, GapVecEnv
+    from sim_bridge.gapset import load_gapset
+    from training.evaluate import OnnxEvalPolicy
+    from training.lookahead import settle_episodes
+    from training.point_dagger import PolicyExpert, collect
+
+    expert = PolicyExpert("models/pixel.onnx")
+    assert expert.pixels
+    env = GapVecEnv(4, load_gapset("hard"), config=EnvConfig(informed_reset_prob=0.0), autoreset=False, pixels=True)
+    tasks = env.tasks.sample(np.random.default_rng(3), 4)
+    hover = lambda obs, env: np.zeros((env.num_envs, 4), np.float32)  # noqa: E731  the learner: not the expert
+    runs = [collect(hover, expert, env, tasks, 1.0, np.random.default_rng(0), 40, 1.5) for _ in range(2)]
+    # the expert flew every episode: its labels are what the model alone does on them, step by step
+    ref = OnnxEvalPolicy("models/pixel.onnx")
+    obs, _ = env.reset(options={"tasks": tasks})
+    ref.reset(4)
+    want, ok, done = [], np.zeros(4, bool), np.zeros(4, bool)
+    for _ in range(40):
+        a = ref(obs, env)
+        want.append(a[np.flatnonzero(env._active)])
+        obs, _, term, trunc, info = env.step(a)
+        if settle_episodes(env, term, trunc, info, ok, done):
+            break
+    want = np.concatenate(want)
+    for pts, pro, y, near, ok, by_exp in runs:  # the second collection starts from a zero state again
+        assert by_exp.all() and len(y) == len(want)
+        np.testing.assert_allclose(y, want, atol=1e-5)
+    # flown by the learner instead, the labels follow the learner's flight: the model's memory of it
+    pts, pro, y, *_ = collect(hover, expert, env, tasks, 0.0, np.random.default_rng(0), 40, 1.5)
+    np.testing.assert_allclose(y[:4], want[:4], atol=1e-5)  # the first step: the same frames, a zero state
+    assert not np.allclose(y[-4:], want[-4:], atol=1e-3)
+    assert expert.changed == expert.searched > 0
+
+
+def test_a_tiny_run_learns_from_a_fixed_model_and_says_so(tmp_path, capsys):
+    from training.cli import main
+    from training.model_card import write_card
+
+    args = PointDaggerArgs(source="models/point_hard.onnx", out=str(tmp_path / "pd"), iterations=1, episodes=6,
+                           expert="policy", expert_model="models/pixel.onnx", eval_episodes=6, epochs=1, batch=256)
+    row = train(args, log=lambda *_: None)["history"][-1]
+    assert row["samples"] > 6 * 10 and row["changed_share"] == 1.0 and row["collect_success_expert"] is not None
+    card = write_card(str(tmp_path / "pd" / "it_001.onnx"), {}, []).read_text()
+    assert "DAgger from a fixed policy's actions" in card and "pixel.onnx" in card
+    with pytest.raises(ValueError, match="expert_model"):  # resumed with another expert model: refused
+        train(PointDaggerArgs(**{**args.__dict__, "iterations": 2, "expert_model": "models/point_hard.onnx"}),
+              log=lambda *_: None)
+    for extra, msg in ((["--expert", "policy"], "needs --expert-model"),
+                       (["--expert-model", "models/pixel.onnx"], "needs --expert-model"),
+                       (["--expert", "policy", "--expert-model", str(tmp_path / "none.onnx")], "no such file")):
+        assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", str(tmp_path / "x"), *extra]) == 2
+        assert msg in capsys.readouterr().err

@@ -260,6 +260,7 @@ def cmd_point_dagger(args) -> int:
 
     a = PointDaggerArgs(source=args.source, out=args.out, gaps=args.gaps, iterations=args.iterations,
                         episodes=args.episodes, expert_share=args.expert_share, expert=args.expert,
+                        expert_model=args.expert_model,
                         candidates=args.candidates, cem_knots=args.cem_knots, cem_knot_steps=args.cem_knot_steps,
                         sigma=args.sigma, near_m=args.near_m, rebase_every=args.rebase_every, capacity=args.capacity,
                         epochs=args.epochs, batch=args.batch, lr=args.lr, near_weight=args.near_weight,
@@ -273,6 +274,13 @@ def cmd_point_dagger(args) -> int:
         return 2
     if args.cem_knots < 1 or args.cem_knot_steps < 1:
         print("error: --cem-knots and --cem-knot-steps must be >= 1", file=sys.stderr)
+        return 2
+    if (args.expert == "policy") != (args.expert_model is not None):
+        print("error: point-dagger --expert policy needs --expert-model (and --expert-model only goes with it)",
+              file=sys.stderr)
+        return 2
+    if args.expert_model is not None and not os.path.isfile(args.expert_model):
+        print(f"error: --expert-model {args.expert_model}: no such file", file=sys.stderr)
         return 2
     if args.expert == "cem" and (args.candidates < 3 or args.sigma <= 0):
         print("error: point-dagger --expert cem needs --candidates >= 3 (its population) and --sigma > 0", file=sys.stderr)
@@ -710,12 +718,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object at the end")
     p.set_defaults(func=cmd_es)
 
-    p = sub.add_parser("point-dagger", help="expert iteration: distil a search around a point policy (the one-step lookahead or the CEM-MPC) back into it",
+    p = sub.add_parser("point-dagger", help="expert iteration: distil a search around a point policy (the one-step lookahead or the CEM-MPC), or a fixed model, into it",
                        description="DAgger for the point policy with a search around it as the expert: the one-step "
                                    "lookahead (training/lookahead.py: K candidate actions flown ahead in copies of the env "
                                    "through a ghost wall, the best by pass + clearance; session 14's teacher passed 71%% "
                                    "of 300 seed-1 hard episodes, the search around it 86-88%%) or, with --expert cem, the "
-                                   "CEM-MPC over offset sequences (what sessions 21-22's teachers were made with). Each iteration flies "
+                                   "CEM-MPC over offset sequences (what sessions 21-22's teachers were made with), or, with "
+                                   "--expert policy, a fixed model's actions (e.g. the pixel student's). Each iteration flies "
                                    "--episodes episodes (a share --expert-share by the search itself, the rest by the "
                                    "learner), labels every state with the search's action (near the wall; the base's "
                                    "elsewhere), and regresses the learner onto all labels kept (weighted MSE on the "
@@ -731,10 +740,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=20, help="iterations in all, counting a resumed run's (default 20)")
     p.add_argument("--episodes", type=int, default=256, help="episodes per iteration (default 256)")
     p.add_argument("--expert-share", type=float, default=0.25, help="share of the episodes the search flies (default 0.25)")
-    p.add_argument("--expert", choices=("lookahead", "cem"), default="lookahead",
-                   help="the search that labels: the one-step lookahead (default), or the CEM-MPC over offset "
+    p.add_argument("--expert", choices=("lookahead", "cem", "policy"), default="lookahead",
+                   help="what labels: the one-step lookahead (default), the CEM-MPC over offset "
                         "sequences (training/sequence_cem.py: 93%% of hard around point_hard.onnx; --candidates is "
-                        "then its population, --sigma its std, 0.05 measured)")
+                        "then its population, --sigma its std, 0.05 measured), or a fixed policy's actions "
+                        "(--expert-model)")
+    p.add_argument("--expert-model", metavar="ONNX", default=None,
+                   help="with --expert policy: the model whose actions are the labels, point or pixel (a pixel "
+                        "model sees rendered frames and keeps its GRU state along each flight), e.g. "
+                        "models/pixel.onnx")
     p.add_argument("--candidates", type=int, default=32, help="candidate actions per searched step, the base's included (default 32)")
     p.add_argument("--sigma", type=float, default=0.1, help="std of the candidates' offsets, normalised action units (default 0.1)")
     p.add_argument("--cem-knots", type=int, default=16,

@@ -65,6 +65,8 @@ def write_card(model: str, evals: dict[str, str], commands: list[str], notes: st
             from .point_dagger import method_name
 
             row = f"{method_name(ft)}: {ft['iterations_done']} iterations"
+            if ft.get("expert_model"):
+                row += f" of {ft['expert_model']}'s labels"
         else:  # gaprt-train es
             row = f"{ft.get('method', 'fine-tune')}: {ft.get('updates', '?')} updates"
         if "wall_s" in ft:

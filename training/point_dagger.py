@@ -11,7 +11,9 @@ With ``rebase_every`` the lookahead's base policy becomes the latest learner, so
 from a better policy each time (expert iteration); otherwise it stays the source. With ``expert =
 "cem"`` the expert is the CEM-MPC over action-offset sequences around the base instead
 (``training.sequence_cem``: planned at each episode's start, re-planned every 5 steps, labelling
-every step, not only those near the wall).
+every step, not only those near the wall). With ``expert = "policy"`` the labels are a fixed
+policy's actions (:class:`PolicyExpert`), e.g. the pixel student's, which passes more than the teacher
+it was distilled from (docs/teacher-experiments.md, session 24).
 """
 from __future__ import annotations
 
@@ -42,7 +44,8 @@ class PointDaggerArgs:
     iterations: int = 20
     episodes: int = 256  # per iteration
     expert_share: float = 0.25  # share of each iteration's episodes the expert flies itself
-    expert: str = "lookahead"  # or "cem": the CEM-MPC around the base (training.sequence_cem)
+    expert: str = "lookahead"  # or "cem": the CEM-MPC around the base (training.sequence_cem); or "policy"
+    expert_model: str | None = None  # with expert "policy": the ONNX whose actions are the labels (e.g. pixel.onnx)
     candidates: int = 32  # the lookahead's candidate actions per step; the CEM's population
     sigma: float = 0.1
     cem_knots: int = 16  # the CEM expert's plan: knots of cem_knot_steps control steps each
@@ -64,7 +67,34 @@ class PointDaggerArgs:
 
 EXPERT_METHODS = {"lookahead": "expert iteration: DAgger from the lookahead search (gaprt-train point-dagger)",
                   "cem": "expert iteration: DAgger from the CEM-MPC over action-offset sequences "
-                         "(gaprt-train point-dagger --expert cem)"}
+                         "(gaprt-train point-dagger --expert cem)",
+                  "policy": "DAgger from a fixed policy's actions, e.g. the pixel student's "
+                            "(gaprt-train point-dagger --expert policy --expert-model M)"}
+
+
+class PolicyExpert:
+    """A fixed policy as point-dagger's expert: every visited state is labelled with its action
+    (normalised, [-1, 1]), and it flies its share of the episodes with the same action. Any ONNX the
+    runtime flies (``gaprt.policy.OnnxPolicy``); a pixel model (GRU) sees the env's frames and keeps
+    its memory along the flight the learner or it flies, from a zero state at each collection."""
+
+    def __init__(self, path: str, threads: int = 1, seed: int = 0):
+        from .evaluate import OnnxEvalPolicy
+
+        self.policy = OnnxEvalPolicy(path, threads=threads)
+        self.pixels = self.policy.pixels
+        self.rng = np.random.default_rng(seed)  # draws nothing; a run's checkpoint keeps every expert's rng
+        self.changed = self.searched = 0  # every label is the expert's own: changed_share 1
+
+    def reset(self, n: int) -> None:
+        self.policy.reset(n)
+
+    def act_and_label(self, obs: dict, env) -> tuple[np.ndarray, np.ndarray]:
+        a = np.asarray(self.policy(obs, env), dtype=np.float32)
+        n = int(env._active.sum())
+        self.changed += n
+        self.searched += n
+        return a, a
 
 
 def method_name(fine_tune: dict) -> str:
@@ -101,6 +131,8 @@ def collect(learner_policy, expert, env: GapVecEnv, tasks, expert_share: float,
     the expert's action. Returns (gap_points, proprio, labels, near, passed-per-episode, expert_flown)."""
     n = len(tasks)
     obs, _ = env.reset(options={"tasks": tasks})
+    if hasattr(expert, "reset"):  # an expert with memory starts each collection from a zero state
+        expert.reset(n)
     by_expert = rng.random(n) < expert_share
     P, R, Y, NR = [], [], [], []
     done = np.zeros(n, dtype=bool)
@@ -163,13 +195,15 @@ def train(args: PointDaggerArgs, log=print) -> dict:
     if ck is not None:
         mine = {k: v for k, v in asdict(args).items() if k not in ("iterations", "threads")}
         theirs = {"expert": "lookahead", "steep_fraction": 0.0, "steep_deg": 45.0,  # runs from before these fields
-                  "cem_knots": 16, "cem_knot_steps": 5,
+                  "cem_knots": 16, "cem_knot_steps": 5, "expert_model": None,
                   **{k: v for k, v in ck["args"].items() if k not in ("iterations", "threads")}}
         if mine != theirs:
             diff = sorted(k for k in mine if mine.get(k) != theirs.get(k))
             raise ValueError(f"{out} holds a run with other settings ({', '.join(diff)}); use another --out")
     gapset = load_gapset(args.gaps)
-    env = GapVecEnv(args.episodes, gapset, config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    expert = PolicyExpert(args.expert_model, args.threads, args.seed) if args.expert == "policy" else None
+    env = GapVecEnv(args.episodes, gapset, config=EnvConfig(informed_reset_prob=0.0), autoreset=False,
+                    pixels=bool(expert and expert.pixels))
     sample_tasks(env, np.random.default_rng(0), args.episodes, args.steep_fraction, args.steep_deg)  # fail now, not later
     base_policy = TorchEvalPolicy(base)
     if args.expert == "cem":  # re-plans every 5 steps from the learner's states; an episode is planned at its start
@@ -178,11 +212,13 @@ def train(args: PointDaggerArgs, log=print) -> dict:
         expert = SequenceCEM(lambda o: base_policy(o, None), CEMConfig(
             population=args.candidates, elites=max(1, args.candidates // 8), sigma=args.sigma, replan_every=5,
             knots=args.cem_knots, knot_steps=args.cem_knot_steps, seed=args.seed))
+    elif args.expert == "policy":
+        pass
     elif args.expert == "lookahead":
         la_cfg = LookaheadConfig(candidates=args.candidates, sigma=args.sigma, near_m=args.near_m, seed=args.seed)
         expert = LookaheadPolicy(lambda obs, env: on_active(lambda o: base_policy(o, env), obs, env), gapset, la_cfg)
     else:
-        raise ValueError(f"unknown expert {args.expert!r} (lookahead or cem)")
+        raise ValueError(f"unknown expert {args.expert!r} (lookahead, cem or policy)")
     opt = torch.optim.Adam([p for n, p in learner.named_parameters() if n != "log_std"], lr=args.lr)
     buf = {k: [] for k in BUFFER_KEYS}
     fields = ["iteration", "success_rate", "collect_success_learner", "collect_success_expert", "samples",
