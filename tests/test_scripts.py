@@ -220,3 +220,48 @@ def test_label_noise_repeat_searches_fewer_longer_knots(capsys):
     assert res["knots"] == 4 and res["knot_steps"] == 20 and len(res["success_rate"]) == 2
     with pytest.raises(SystemExit):
         m.main(["repeat", "--knots", "0"])
+
+
+def test_recurrent_point_starts_as_its_source_and_the_control_forgets():
+    import torch
+
+    from training.ppo import TorchEvalPolicy, load_point_actor
+
+    rp = _script("recurrent_point")
+    source, _ = load_point_actor("models/point_hard.onnx")
+    rng = np.random.default_rng(0)
+    pts = torch.from_numpy(rng.normal(0.0, 0.3, (5, 32, 3)).astype(np.float32) + np.float32([2.0, 0.0, 0.0]))
+    pro = torch.from_numpy(rng.normal(0.0, 0.3, (5, 12)).astype(np.float32))
+    want = TorchEvalPolicy(source)({"gap_points": pts.numpy(), "proprio": pro.numpy()}, None)
+    for memory in (True, False):
+        net = rp.RecurrentPointPolicy(source, hidden=16, memory=memory)
+        pre, h = net.step(pts, pro, torch.zeros(1, 5, 16))
+        np.testing.assert_allclose(torch.tanh(pre).detach().numpy(), want, atol=1e-6)  # the branch adds 0 at first
+        torch.nn.init.normal_(net.head[-1].weight, std=0.5)  # a trained branch: the state now matters, with memory
+        a1, _ = net.step(pts, pro, torch.zeros(1, 5, 16))
+        a2, _ = net.step(pts, pro, h + 1.0)
+        assert torch.allclose(a1, a2) != memory
+        # a sequence is the steps one after another from a zero state
+        seq = net.sequence(pts.unsqueeze(1).repeat(1, 3, 1, 1), pro.unsqueeze(1).repeat(1, 3, 1))
+        h = torch.zeros(1, 5, 16)
+        for t in range(3):
+            step, h = net.step(pts, pro, h)
+            torch.testing.assert_close(seq[:, t], step, atol=1e-5, rtol=0)
+
+
+def test_recurrent_point_runs_resumes_and_reports_the_mean(tmp_path, capsys):
+    import json
+
+    rp = _script("recurrent_point")
+    common = ["--source", "models/point_hard.onnx", "--expert", "models/point_hard.onnx", "--out", str(tmp_path / "r"),
+              "--episodes", "8", "--eval-episodes", "8", "--epochs", "1", "--average-from", "1", "--final-seeds", "1",
+              "--json"]
+    assert rp.main(["--iterations", "1", *common]) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert [h["iteration"] for h in first["history"]] == [0, 1] and first["memory"] is True
+    assert rp.main(["--iterations", "2", *common]) == 0
+    cap = capsys.readouterr()
+    res = json.loads(cap.out)
+    assert "resuming" in cap.err and [h["iteration"] for h in res["history"]] == [0, 1, 2]
+    assert res["mean_of"] == [1, 2] and 0.0 <= res["mean_success_by_seed"]["1"] <= 1.0
+    assert len((tmp_path / "r" / "progress.csv").read_text().splitlines()) == 4
