@@ -1,7 +1,7 @@
 """Does memory lift the point policy? DAgger of a GRU point policy from a fixed model's labels.
 
 The feed-forward point teacher regressed onto the pixel student's actions (``gaprt-train point-dagger
---expert policy``, session 24) fits them closely (weighted loss 0.00045) and still passes no more than
+--expert policy``, session 24) fits them closely (weighted loss 0.00044) and still passes no more than
 before (+0.4 points over three seeds), while the student it imitates passes ~4 points more. This
 script adds a branch with memory to a copy of the source teacher: pre-squash action = the
 teacher's head(features) + MLP(GRU(features)), the branch's last layer zero, so the learner starts
@@ -16,8 +16,9 @@ network with the GRU's state zeroed before every step (a feed-forward correction
     python scripts/recurrent_point.py --source models/point_hard.onnx --expert models/pixel.onnx \\
         --out runs/rp_gru --iterations 30 --json
 
-Writes OUT/it_NNN.pt (weights, optimiser, history) and OUT/progress.csv; run it again to resume from the
-last iteration (the sample buffer starts empty then, which the log says).
+Writes OUT/it_NNN.pt (weights, optimiser, history) and a row of OUT/progress.csv per iteration; run
+the same command again to resume from the last iteration (the sample buffer starts empty then, which
+the log says; other settings are refused).
 """
 from __future__ import annotations
 
@@ -38,10 +39,25 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sim_bridge.env import EnvConfig, GapVecEnv  # noqa: E402
 from sim_bridge.gapset import load_gapset  # noqa: E402
 from training.evaluate import evaluate  # noqa: E402
+from training.averaging import average_checkpoints  # noqa: E402
 from training.lookahead import settle_episodes  # noqa: E402
 from training.networks import PointPolicy, mlp  # noqa: E402
-from training.point_dagger import PolicyExpert  # noqa: E402
+from training.point_dagger import PointDaggerArgs, PolicyExpert  # noqa: E402
 from training.ppo import load_point_actor  # noqa: E402
+
+
+RUN_FREE = ("iterations", "threads", "json", "final_seeds", "average_from")  # a resumed run may change these
+FIELDS = ["iteration", "success_rate", "collect_success_learner", "collect_success_expert", "loss", "collect_s", "wall_s"]
+
+
+def append_row(path: Path, row: dict) -> None:
+    """One row of progress.csv (the header first when the file is new)."""
+    new = not path.exists()
+    with open(path, "a", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=FIELDS, restval="")
+        if new:
+            w.writeheader()
+        w.writerow(row)
 
 
 class RecurrentPointPolicy(nn.Module):
@@ -98,7 +114,7 @@ class EvalPolicy:
 
 
 def collect(net: RecurrentPointPolicy, expert: PolicyExpert, env: GapVecEnv, tasks, share: float,
-            rng: np.random.Generator, near_m: float) -> tuple[dict, np.ndarray, np.ndarray]:
+            rng: np.random.Generator, near_m: float, near_weight: float) -> tuple[dict, np.ndarray, np.ndarray]:
     """Fly ``tasks`` (``share`` of them by the expert), label every step with the expert's action.
     Returns the episodes as arrays [N, T, ...] (pts, pro, y, w: loss weight, 0 after the episode's end),
     per-episode success and who flew it."""
@@ -116,7 +132,7 @@ def collect(net: RecurrentPointPolicy, expert: PolicyExpert, env: GapVecEnv, tas
         steps["pts"].append(obs["gap_points"].copy())
         steps["pro"].append(obs["proprio"].copy())
         steps["y"].append(label.astype(np.float32))
-        steps["w"].append(np.where(alive, np.where(env.xg >= -near_m, 4.0, 1.0), 0.0).astype(np.float32))
+        steps["w"].append(np.where(alive, np.where(env.xg >= -near_m, near_weight, 1.0), 0.0).astype(np.float32))
         act = np.where(by_expert[:, None], best, pol(obs, env))
         obs, _, term, trunc, info = env.step(act)
         if settle_episodes(env, term, trunc, info, ok, done):
@@ -165,12 +181,18 @@ def main(argv=None) -> int:
     ap.add_argument("--no-memory", action="store_true", help="the control: the state zeroed before every step")
     ap.add_argument("--eval-episodes", type=int, default=1000)
     ap.add_argument("--eval-seed", type=int, default=1)
+    ap.add_argument("--near-m", type=float, default=PointDaggerArgs.near_m,
+                    help=f"samples this close in front of the wall, m, weigh --near-weight (default {PointDaggerArgs.near_m})")
+    ap.add_argument("--near-weight", type=float, default=PointDaggerArgs.near_weight,
+                    help=f"their loss weight (default {PointDaggerArgs.near_weight:g}; 1 elsewhere)")
     ap.add_argument("--average-from", type=int, default=10, help="first iteration of the final mean (default 10)")
     ap.add_argument("--final-seeds", default="1,2,3", help="seeds the final mean is evaluated on (default 1,2,3)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true", help="print one JSON object at the end")
     a = ap.parse_args(argv)
+    if a.iterations < 1 or a.average_from < 1 or a.episodes < 1 or a.keep < 1:
+        ap.error("--iterations, --average-from, --episodes and --keep must be >= 1")
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     rng = np.random.default_rng(a.seed)
@@ -187,7 +209,12 @@ def main(argv=None) -> int:
     snaps = sorted(out.glob("it_*.pt"))
     if snaps:
         ck = torch.load(snaps[-1], weights_only=False)
-        net.load_state_dict(ck["net"])
+        mine = {k: v for k, v in vars(a).items() if k not in RUN_FREE}
+        theirs = {k: v for k, v in ck["args"].items() if k not in RUN_FREE}
+        if mine != theirs:
+            ap.error(f"{out} holds a run with other settings "
+                     f"({', '.join(sorted(k for k in mine if mine[k] != theirs.get(k)))}); use another --out")
+        net.load_state_dict(ck["actor"])
         opt.load_state_dict(ck["opt"])
         rng.bit_generator.state = ck["rng"]
         history, start = ck["history"], ck["iteration"]
@@ -197,11 +224,14 @@ def main(argv=None) -> int:
         r = evaluate(EvalPolicy(net.eval()), gapset, a.eval_episodes, seed=a.eval_seed)
         history.append({"iteration": 0, "success_rate": r["success_rate"], "wall_s": 0.0})
         print(json.dumps(history[0]), file=sys.stderr, flush=True)
+        (out / "progress.csv").unlink(missing_ok=True)
+        append_row(out / "progress.csv", history[0])
     buf: list[dict] = []
     for it in range(start + 1, a.iterations + 1):
         tc = time.perf_counter()
         net.eval()
-        eps, ok, by_exp = collect(net, expert, env, env.tasks.sample(rng, a.episodes), a.expert_share, rng, 1.5)
+        eps, ok, by_exp = collect(net, expert, env, env.tasks.sample(rng, a.episodes), a.expert_share, rng,
+                                  a.near_m, a.near_weight)
         buf = (buf + [eps])[-a.keep:]
         collect_s = time.perf_counter() - tc
         net.train()
@@ -214,18 +244,14 @@ def main(argv=None) -> int:
                "loss": round(loss, 6), "collect_s": round(collect_s, 1), "wall_s": round(time.perf_counter() - t0, 1)}
         history.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
+        append_row(out / "progress.csv", row)
         tmp = out / f"it_{it:03d}.pt.tmp"
-        torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "rng": rng.bit_generator.state,
+        torch.save({"actor": net.state_dict(), "opt": opt.state_dict(), "rng": rng.bit_generator.state,
                     "history": history, "iteration": it, "args": vars(a)}, tmp)
         tmp.rename(out / f"it_{it:03d}.pt")
-    with open(out / "progress.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(history[-1]), restval="")
-        w.writeheader()
-        w.writerows(history)
     first = min(a.average_from, a.iterations)
-    sds = [torch.load(out / f"it_{i:03d}.pt", weights_only=False)["net"] for i in range(first, a.iterations + 1)]
     mean = RecurrentPointPolicy(source, hidden=a.hidden, memory=not a.no_memory)
-    mean.load_state_dict({k: (sum(sd[k].double() for sd in sds) / len(sds)).to(sds[0][k].dtype) for k in sds[0]})
+    mean.load_state_dict(average_checkpoints([out / f"it_{i:03d}.pt" for i in range(first, a.iterations + 1)])["actor"])
     mean.eval()
     final = {}
     for s in (int(x) for x in a.final_seeds.split(",") if x):

@@ -206,11 +206,23 @@ def test_a_fixed_pixel_model_labels_with_its_own_actions_and_memory_along_the_fl
     for pts, pro, y, near, ok, by_exp in runs:  # the second collection starts from a zero state again
         assert by_exp.all() and len(y) == len(want)
         np.testing.assert_allclose(y, want, atol=1e-5)
-    # flown by the learner instead, the labels follow the learner's flight: the model's memory of it
+    # flown by the learner instead, the labels are what the model says along the learner's flight, its
+    # memory kept from step to step (not a model reset at every step)
     pts, pro, y, *_ = collect(hover, expert, env, tasks, 0.0, np.random.default_rng(0), 40, 1.5)
-    np.testing.assert_allclose(y[:4], want[:4], atol=1e-5)  # the first step: the same frames, a zero state
-    assert not np.allclose(y[-4:], want[-4:], atol=1e-3)
-    assert expert.changed == expert.searched > 0
+    obs, _ = env.reset(options={"tasks": tasks})
+    ref.reset(4)
+    kept, fresh, ok, done = [], [], np.zeros(4, bool), np.zeros(4, bool)
+    for _ in range(40):
+        alive = np.flatnonzero(env._active)
+        kept.append(ref(obs, env)[alive])
+        once = OnnxEvalPolicy("models/pixel.onnx")
+        once.reset(4)
+        fresh.append(once(obs, env)[alive])
+        obs, _, term, trunc, info = env.step(hover(obs, env))
+        if settle_episodes(env, term, trunc, info, ok, done):
+            break
+    np.testing.assert_allclose(y, np.concatenate(kept), atol=1e-5)
+    assert not np.allclose(y, np.concatenate(fresh), atol=1e-3)
 
 
 def test_a_tiny_run_learns_from_a_fixed_model_and_says_so(tmp_path, capsys):
@@ -227,7 +239,9 @@ def test_a_tiny_run_learns_from_a_fixed_model_and_says_so(tmp_path, capsys):
         train(PointDaggerArgs(**{**args.__dict__, "iterations": 2, "expert_model": "models/point_hard.onnx"}),
               log=lambda *_: None)
     for extra, msg in ((["--expert", "policy"], "needs --expert-model"),
-                       (["--expert-model", "models/pixel.onnx"], "needs --expert-model"),
+                       (["--expert-model", "models/pixel.onnx"], "only goes with --expert policy"),
+                       (["--expert", "policy", "--expert-model", "models/pixel.onnx", "--rebase-every", "2"],
+                        "--rebase-every"),
                        (["--expert", "policy", "--expert-model", str(tmp_path / "none.onnx")], "no such file")):
         assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", str(tmp_path / "x"), *extra]) == 2
         assert msg in capsys.readouterr().err

@@ -264,4 +264,23 @@ def test_recurrent_point_runs_resumes_and_reports_the_mean(tmp_path, capsys):
     res = json.loads(cap.out)
     assert "resuming" in cap.err and [h["iteration"] for h in res["history"]] == [0, 1, 2]
     assert res["mean_of"] == [1, 2] and 0.0 <= res["mean_success_by_seed"]["1"] <= 1.0
-    assert len((tmp_path / "r" / "progress.csv").read_text().splitlines()) == 4
+    assert len((tmp_path / "r" / "progress.csv").read_text().splitlines()) == 4  # the header, iterations 0-2
+    with pytest.raises(SystemExit):  # resumed as the control: another experiment, refused
+        rp.main(["--iterations", "3", "--no-memory", *common])
+    assert "other settings (no_memory)" in capsys.readouterr().err
+
+
+def test_action_gap_is_zero_for_the_driver_itself_and_not_for_another_model(capsys):
+    import json
+
+    ag = _script("action_gap")
+    assert ag.main(["--driver", "models/point_hard.onnx", "--models", "models/point_hard.onnx", "models/pixel.onnx",
+                    "--episodes", "4", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    same, pixel = res["models"]["models/point_hard.onnx"], res["models"]["models/pixel.onnx"]
+    assert same["msd_sum"] == 0.0 and same["msd_per_action"] == [0.0] * 4
+    assert pixel["msd_sum"] > 0.0 and 0.0 < pixel["smooth_share"] <= 1.0 and len(pixel["by_wall_distance"]) == 6
+    x = np.random.default_rng(0).normal(size=(20, 3, 4))
+    for k in (1, 4, 5):  # the moving average is np.convolve's 'same' along each flight
+        want = np.apply_along_axis(lambda v: np.convolve(v, np.ones(k) / k, mode="same"), 0, x)
+        np.testing.assert_allclose(ag.moving_average(x, k), want, atol=1e-12)

@@ -275,8 +275,14 @@ def cmd_point_dagger(args) -> int:
     if args.cem_knots < 1 or args.cem_knot_steps < 1:
         print("error: --cem-knots and --cem-knot-steps must be >= 1", file=sys.stderr)
         return 2
-    if (args.expert == "policy") != (args.expert_model is not None):
-        print("error: point-dagger --expert policy needs --expert-model (and --expert-model only goes with it)",
+    if args.expert == "policy" and args.expert_model is None:
+        print("error: point-dagger --expert policy needs --expert-model", file=sys.stderr)
+        return 2
+    if args.expert != "policy" and args.expert_model is not None:
+        print("error: --expert-model only goes with --expert policy", file=sys.stderr)
+        return 2
+    if args.expert == "policy" and args.rebase_every:
+        print("error: --rebase-every needs a search around a base (--expert lookahead or cem); a fixed model has none",
               file=sys.stderr)
         return 2
     if args.expert_model is not None and not os.path.isfile(args.expert_model):
@@ -286,8 +292,10 @@ def cmd_point_dagger(args) -> int:
         print("error: point-dagger --expert cem needs --candidates >= 3 (its population) and --sigma > 0", file=sys.stderr)
         return 2
     if not args.json:
+        expert = (f"{args.expert_model}'s labels" if args.expert == "policy"
+                  else f"{args.expert} expert, {args.candidates} candidates")
         print(f"point-dagger: {args.source} -> {args.out} ({args.iterations} iterations of {args.episodes} episodes, "
-              f"{args.expert} expert, {args.candidates} candidates; it_NNN.onnx and progress.csv per iteration)",
+              f"{expert}; it_NNN.onnx and progress.csv per iteration)",
               file=sys.stderr, flush=True)
     res = train(a, log=(lambda m: None) if args.json else (lambda m: print(m, file=sys.stderr, flush=True)))
     best = max(res["history"], key=lambda h: h["success_rate"])
@@ -726,8 +734,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "CEM-MPC over offset sequences (what sessions 21-22's teachers were made with), or, with "
                                    "--expert policy, a fixed model's actions (e.g. the pixel student's). Each iteration flies "
                                    "--episodes episodes (a share --expert-share by the search itself, the rest by the "
-                                   "learner), labels every state with the search's action (near the wall; the base's "
-                                   "elsewhere), and regresses the learner onto all labels kept (weighted MSE on the "
+                                   "learner), labels every state with the expert's action (the lookahead's near the wall and the base's "
+                                   "elsewhere; the CEM's or the fixed model's at every step), and regresses the learner onto all labels kept (weighted MSE on the "
                                    "squashed action), from the source's weights with its normalisation fixed. Writes "
                                    "it_NNN.onnx / .pt and progress.csv per iteration and evaluates on --eval-episodes "
                                    "seeded episodes; run the same command again to resume (the sample buffer is kept in "
@@ -760,7 +768,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --expert cem: control steps each knot is held (default 5)")
     p.add_argument("--near-m", type=float, default=1.5,
                    help="the lookahead searches within this distance in front of the wall, m, and the samples there "
-                        "weigh --near-weight (the CEM expert labels every step; default 1.5)")
+                        "weigh --near-weight (the CEM and policy experts label every step; default 1.5)")
     p.add_argument("--rebase-every", type=int, default=0, help="the search's base becomes the learner every N iterations (default 0: never)")
     p.add_argument("--capacity", type=int, default=262144, help="samples kept, oldest dropped (default 262,144)")
     p.add_argument("--epochs", type=int, default=2, help="epochs over the samples per iteration (default 2)")

@@ -68,7 +68,7 @@ class PointDaggerArgs:
 EXPERT_METHODS = {"lookahead": "expert iteration: DAgger from the lookahead search (gaprt-train point-dagger)",
                   "cem": "expert iteration: DAgger from the CEM-MPC over action-offset sequences "
                          "(gaprt-train point-dagger --expert cem)",
-                  "policy": "DAgger from a fixed policy's actions, e.g. the pixel student's "
+                  "policy": "DAgger from a fixed policy's actions "
                             "(gaprt-train point-dagger --expert policy --expert-model M)"}
 
 
@@ -201,6 +201,9 @@ def train(args: PointDaggerArgs, log=print) -> dict:
             diff = sorted(k for k in mine if mine.get(k) != theirs.get(k))
             raise ValueError(f"{out} holds a run with other settings ({', '.join(diff)}); use another --out")
     gapset = load_gapset(args.gaps)
+    if args.expert == "policy" and args.rebase_every:
+        raise ValueError("rebase_every needs a search around a base (expert lookahead or cem); a fixed model has none")
+    # a fixed model is loaded first: the env renders frames for a pixel one
     expert = PolicyExpert(args.expert_model, args.threads, args.seed) if args.expert == "policy" else None
     env = GapVecEnv(args.episodes, gapset, config=EnvConfig(informed_reset_prob=0.0), autoreset=False,
                     pixels=bool(expert and expert.pixels))
@@ -213,7 +216,7 @@ def train(args: PointDaggerArgs, log=print) -> dict:
             population=args.candidates, elites=max(1, args.candidates // 8), sigma=args.sigma, replan_every=5,
             knots=args.cem_knots, knot_steps=args.cem_knot_steps, seed=args.seed))
     elif args.expert == "policy":
-        pass
+        pass  # loaded above
     elif args.expert == "lookahead":
         la_cfg = LookaheadConfig(candidates=args.candidates, sigma=args.sigma, near_m=args.near_m, seed=args.seed)
         expert = LookaheadPolicy(lambda obs, env: on_active(lambda o: base_policy(o, env), obs, env), gapset, la_cfg)
