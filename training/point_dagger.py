@@ -131,8 +131,8 @@ def collect(learner_policy, expert, env: GapVecEnv, tasks, expert_share: float,
     the expert's action. Returns (gap_points, proprio, labels, near, passed-per-episode, expert_flown)."""
     n = len(tasks)
     obs, _ = env.reset(options={"tasks": tasks})
-    if hasattr(expert, "reset"):  # an expert with memory starts each collection from a zero state
-        expert.reset(n)
+    if isinstance(expert, PolicyExpert):  # a model with memory starts each collection from a zero state
+        expert.reset(n)                      # (the searches plan afresh at step 0 by themselves)
     by_expert = rng.random(n) < expert_share
     P, R, Y, NR = [], [], [], []
     done = np.zeros(n, dtype=bool)
