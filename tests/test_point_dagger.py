@@ -1,5 +1,6 @@
 """Expert iteration for the point policy: a tiny run learns, snapshots, resumes and refuses other settings."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -235,9 +236,14 @@ def test_a_tiny_run_learns_from_a_fixed_model_and_says_so(tmp_path, capsys):
     assert row["samples"] > 6 * 10 and row["changed_share"] == 1.0 and row["collect_success_expert"] is not None
     card = write_card(str(tmp_path / "pd" / "it_001.onnx"), {}, []).read_text()
     assert "DAgger from a fixed policy's actions" in card and "pixel.onnx" in card
-    with pytest.raises(ValueError, match="expert_model"):  # resumed with another expert model: refused
+    with pytest.raises(ValueError, match="another --expert-model"):  # resumed with another expert model: refused
         train(PointDaggerArgs(**{**args.__dict__, "iterations": 2, "expert_model": "models/point_hard.onnx"}),
               log=lambda *_: None)
+    moved = tmp_path / "same_model_elsewhere.onnx"  # the same file under another path resumes
+    moved.write_bytes(Path("models/pixel.onnx").read_bytes())
+    row2 = train(PointDaggerArgs(**{**args.__dict__, "iterations": 2, "expert_model": str(moved)}),
+                 log=lambda *_: None)["history"][-1]
+    assert row2["iteration"] == 2
     for extra, msg in ((["--expert", "policy"], "needs --expert-model"),
                        (["--expert-model", "models/pixel.onnx"], "only goes with --expert policy"),
                        (["--expert", "policy", "--expert-model", "models/pixel.onnx", "--rebase-every", "2"],

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import hashlib
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -177,6 +178,11 @@ def load_buffer(path: Path) -> dict | None:
         return {k: [z[f"{k}_{i}"] for i in range(n)] for k in BUFFER_KEYS}
 
 
+def _sha256(path: str) -> str:
+    """Hex SHA-256 of a file's bytes (a resumed run's fixed expert is identified by it, not its path)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def train(args: PointDaggerArgs, log=print) -> dict:
     """Run the expert iteration; per iteration write ``it_NNN.onnx`` and a row of ``progress.csv``."""
     from .export import export_point_policy
@@ -192,11 +198,17 @@ def train(args: PointDaggerArgs, log=print) -> dict:
     base = copy.deepcopy(learner).eval()
     snaps = sorted(out.glob("it_*.pt"))
     ck = torch.load(snaps[-1], weights_only=False) if snaps else None
+    expert_sha = _sha256(args.expert_model) if args.expert_model else None
     if ck is not None:
         mine = {k: v for k, v in asdict(args).items() if k not in ("iterations", "threads")}
         theirs = {"expert": "lookahead", "steep_fraction": 0.0, "steep_deg": 45.0,  # runs from before these fields
                   "cem_knots": 16, "cem_knot_steps": 5, "expert_model": None,
                   **{k: v for k, v in ck["args"].items() if k not in ("iterations", "threads")}}
+        if ck.get("expert_sha256") and args.expert_model and theirs.get("expert_model"):
+            if expert_sha != ck["expert_sha256"]:  # the file, not its path, decides
+                raise ValueError(f"{out} was labelled by another --expert-model (sha256 "
+                                 f"{ck['expert_sha256'][:12]}, not {args.expert_model}); use another --out")
+            theirs["expert_model"] = args.expert_model
         if mine != theirs:
             diff = sorted(k for k in mine if mine.get(k) != theirs.get(k))
             raise ValueError(f"{out} holds a run with other settings ({', '.join(diff)}); use another --out")
@@ -298,6 +310,7 @@ def train(args: PointDaggerArgs, log=print) -> dict:
                     "opt": opt.state_dict(), "rng": rng.bit_generator.state,
                     "expert_rng": expert.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
                     "args": asdict(args), "iteration": it,
+                    "expert_sha256": expert_sha,
                     "history": history, "training": meta}, tmp)
         save_buffer(buffer_path(out, it), buf)  # before the snapshot: a snapshot always has its buffer
         tmp.rename(out / f"it_{it:03d}.pt")
