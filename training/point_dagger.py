@@ -206,8 +206,8 @@ def train(args: PointDaggerArgs, log=print) -> dict:
                   **{k: v for k, v in ck["args"].items() if k not in ("iterations", "threads")}}
         if ck.get("expert_sha256") and args.expert_model and theirs.get("expert_model"):
             if expert_sha != ck["expert_sha256"]:  # the file, not its path, decides
-                raise ValueError(f"{out} was labelled by another --expert-model (sha256 {ck['expert_sha256'][:12]}; "
-                                 f"{args.expert_model} is {expert_sha[:12]}); use another --out")
+                raise ValueError(f"{out} was labelled by another --expert-model ({theirs['expert_model']}, sha256 "
+                                 f"{ck['expert_sha256'][:12]}; {args.expert_model} is {expert_sha[:12]}); use another --out")
             theirs["expert_model"] = args.expert_model
         if mine != theirs:
             diff = sorted(k for k in mine if mine.get(k) != theirs.get(k))
