@@ -244,6 +244,12 @@ def test_a_tiny_run_learns_from_a_fixed_model_and_says_so(tmp_path, capsys):
     row2 = train(PointDaggerArgs(**{**args.__dict__, "iterations": 2, "expert_model": str(moved)}),
                  log=lambda *_: None)["history"][-1]
     assert row2["iteration"] == 2
+    snap = tmp_path / "pd" / "it_002.pt"  # a snapshot from before the hash: the path decides, as it did
+    ck = torch.load(snap, weights_only=False)
+    del ck["expert_sha256"]
+    torch.save(ck, snap)
+    with pytest.raises(ValueError, match=r"other settings \(expert_model\)"):
+        train(PointDaggerArgs(**{**args.__dict__, "iterations": 3}), log=lambda *_: None)
     for extra, msg in ((["--expert", "policy"], "needs --expert-model"),
                        (["--expert-model", "models/pixel.onnx"], "only goes with --expert policy"),
                        (["--expert", "policy", "--expert-model", "models/pixel.onnx", "--rebase-every", "2"],
