@@ -212,11 +212,11 @@ def test_a_fixed_pixel_model_labels_with_its_own_actions_and_memory_along_the_fl
     pts, pro, y, *_ = collect(hover, expert, env, tasks, 0.0, np.random.default_rng(0), 40, 1.5)
     obs, _ = env.reset(options={"tasks": tasks})
     ref.reset(4)
+    once = OnnxEvalPolicy("models/pixel.onnx")  # the same model with its state zeroed before every step
     kept, fresh, ok, done = [], [], np.zeros(4, bool), np.zeros(4, bool)
     for _ in range(40):
         alive = np.flatnonzero(env._active)
         kept.append(ref(obs, env)[alive])
-        once = OnnxEvalPolicy("models/pixel.onnx")
         once.reset(4)
         fresh.append(once(obs, env)[alive])
         obs, _, term, trunc, info = env.step(hover(obs, env))
