@@ -23,6 +23,7 @@ from training.distill import (  # noqa: E402
     Collector,
     DistillArgs,
     add_parser,
+    args_from_namespace,
     buffer_loss,
     distill,
     init_student,
@@ -494,6 +495,9 @@ def test_the_model_card_says_where_the_labels_came_from():
         training_metadata(ck, "runs/x")["algorithm"]
     ck["args"].update(cem_knots=1, cem_knot_steps=80)
     assert "re-planned every 5 steps, 1 knot(s) of 80 steps)" in training_metadata(ck, "runs/x")["algorithm"]
+    ck["args"].update(cem_rounds=12, cem_replan_rounds=3)
+    assert "1 knot(s) of 80 steps, 12 rounds per first plan and 3 per re-plan)" in \
+        training_metadata(ck, "runs/x")["algorithm"]
 
 
 def test_the_cem_teacher_labels_with_the_settings_asked(teacher, tmp_path, capsys):
@@ -505,8 +509,14 @@ def test_the_cem_teacher_labels_with_the_settings_asked(teacher, tmp_path, capsy
     assert (g.teacher.search.cfg.knots, g.teacher.search.cfg.knot_steps) == (16, 5)
     g = make_groups(DistillArgs(teacher=teacher, num_envs=2, teacher_cem=16, cem_knots=1, cem_knot_steps=80))[0]
     assert (g.teacher.search.cfg.knots, g.teacher.search.cfg.knot_steps, g.teacher.search.cfg.replan_every) == (1, 80, 5)
+    assert (g.teacher.search.cfg.iterations, g.teacher.search.cfg.replan_iterations) == (8, 2)
+    _, ns = _cli(["distill", "--teacher", teacher, "--out", str(tmp_path / "y"), "--teacher-cem", "16",
+                  "--cem-rounds", "12", "--cem-replan-rounds", "3"])
+    g = make_groups(args_from_namespace(ns))[0]
+    assert (g.teacher.search.cfg.iterations, g.teacher.search.cfg.replan_iterations) == (12, 3)
     for bad in (["--teacher-cem", "2"], ["--teacher-cem", "16", "--cem-replan-every", "0"],
                 ["--teacher-cem", "16", "--cem-knots", "0"], ["--teacher-cem", "16", "--cem-knot-steps", "0"],
+                ["--teacher-cem", "16", "--cem-rounds", "0"], ["--teacher-cem", "16", "--cem-replan-rounds", "0"],
                 ["--teacher-cem", "16", "--teacher-lookahead", "8"]):
         _, ns = _cli(["distill", "--teacher", teacher, "--out", str(tmp_path / "x"), *bad])
         assert run(ns) == 2 and "--teacher-cem needs" in capsys.readouterr().err

@@ -148,6 +148,11 @@ class DistillArgs:
     """with ``teacher_cem``: offset values per plan, each held ``cem_knot_steps`` control steps (1 x 80
     passes as often as 16 x 5 and its plans are far more a function of the state: session 23)"""
     cem_knot_steps: int = 5
+    cem_rounds: int = 8
+    """with ``teacher_cem``: CEM rounds of an episode's first plan (128 sequences x 12 rounds, 3 per re-plan,
+    passed 94.7% of 300 seed-1 `hard` episodes against 92-93% at 64 x 8 / 2: session 21)"""
+    cem_replan_rounds: int = 2
+    """with ``teacher_cem``: CEM rounds of each re-plan, started from the rest of the last plan"""
     lookahead_near_m: float = 1.5
     """with ``teacher_lookahead``: the search labels the states at most this far in front of the
     wall's centre plane, m (1.5: 89.3%, 3.0: 91.0% of 300 seed-1 `hard` episodes, ~3x the search)"""
@@ -262,7 +267,7 @@ def make_groups(args: DistillArgs) -> list[Group]:
             teacher = SequenceCEMTeacher(teacher, env, CEMConfig(
                 population=args.teacher_cem, elites=max(1, args.teacher_cem // 8), sigma=0.05,
                 replan_every=args.cem_replan_every, knots=args.cem_knots, knot_steps=args.cem_knot_steps,
-                seed=args.seed + start))
+                iterations=args.cem_rounds, replan_iterations=args.cem_replan_rounds, seed=args.seed + start))
         groups.append(Group(gap_label(gaps), env, teacher, slice(start, start + n)))
         start += n
     if len(groups) == 2 and groups[0].label == groups[1].label:
@@ -710,7 +715,9 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
               f"teacher-labelled, by a CEM-MPC around the teacher ({cem} offset sequences per round, re-planned "
               f"every {a.get('cem_replan_every')} steps"
               + (f", {a.get('cem_knots')} knot(s) of {a.get('cem_knot_steps')} steps"
-                 if (a.get("cem_knots", 16), a.get("cem_knot_steps", 5)) != (16, 5) else "") + ")"
+                 if (a.get("cem_knots", 16), a.get("cem_knot_steps", 5)) != (16, 5) else "")
+              + (f", {a.get('cem_rounds')} rounds per first plan and {a.get('cem_replan_rounds')} per re-plan"
+                 if (a.get("cem_rounds", 8), a.get("cem_replan_rounds", 2)) != (8, 2) else "") + ")"
               if cem > 2 else "teacher-labelled")
     return {"algorithm": f"online distillation: behaviour cloning + DAgger ({labels})",
             "teachers": ck.get("teachers", []),
@@ -1000,6 +1007,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "steps passes as often and two CEM seeds' plans correlate 0.68 against 0.04)")
     p.add_argument("--cem-knot-steps", dest="cem_knot_steps", type=int, default=d.cem_knot_steps, metavar="S",
                    help=f"with --teacher-cem: control steps each knot is held (default {d.cem_knot_steps})")
+    p.add_argument("--cem-rounds", dest="cem_rounds", type=int, default=d.cem_rounds, metavar="R",
+                   help=f"with --teacher-cem: CEM rounds of an episode's first plan (default {d.cem_rounds}; "
+                        "session 21: 128 x 12 rounds, 3 per re-plan, passed 94.7%% of hard against 92-93%% at 64 x 8 / 2)")
+    p.add_argument("--cem-replan-rounds", dest="cem_replan_rounds", type=int, default=d.cem_replan_rounds,
+                   metavar="R", help=f"with --teacher-cem: CEM rounds of each re-plan (default {d.cem_replan_rounds})")
     p.add_argument("--lookahead-near-m", dest="lookahead_near_m", type=float, default=d.lookahead_near_m,
                    metavar="M",
                    help=f"with --teacher-lookahead: search the states at most M metres in front of the wall "
@@ -1052,8 +1064,10 @@ def run(ns: argparse.Namespace) -> int:
         print(f"error: --ema-decay must be in [0, 1), got {args.ema_decay}", file=sys.stderr)
         return 2
     if args.teacher_cem and (args.teacher_cem < 3 or args.teacher_lookahead > 1 or args.noise
-                             or args.cem_replan_every < 1 or args.cem_knots < 1 or args.cem_knot_steps < 1):
-        print("error: --teacher-cem needs P >= 3, --cem-replan-every, --cem-knots and --cem-knot-steps >= 1, "
+                             or min(args.cem_replan_every, args.cem_knots, args.cem_knot_steps, args.cem_rounds,
+                                    args.cem_replan_rounds) < 1):
+        print("error: --teacher-cem needs P >= 3, --cem-replan-every, --cem-knots, --cem-knot-steps, --cem-rounds "
+              "and --cem-replan-rounds >= 1, "
               "clean sensors and no --teacher-lookahead", file=sys.stderr)
         return 2
     if args.teacher_lookahead > 1 and args.noise:
