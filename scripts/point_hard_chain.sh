@@ -9,22 +9,25 @@
 # strategies into session 12's point_hard.onnx (PREFIX-es.pt); stage 11 (session 15, ~40 min on one core)
 # distils the one-step lookahead search around it back into it (`gaprt-train point-dagger`): session 15's
 # point_hard.onnx (PREFIX-pd.pt); stage 12 (sessions 15-16, ~50 min on one core) does it again with the
-# search's base re-set every 6 iterations: the shipped point_hard.onnx (PREFIX-pd2.pt).
+# search's base re-set every 6 iterations: session 16's (PREFIX-pd2.pt); stages 13-15 (sessions 21-22, ~2.7 h
+# on one core) use the CEM-MPC over whole flights as the expert instead: session 21's (PREFIX-cem.pt), then
+# the shipped point_hard.onnx (PREFIX-cem3.pt), the last stage with 60% of its tasks among the steep gaps.
 #
 # usage: scripts/point_hard_chain.sh PREFIX [TEACHER_ARGS...]
-#   PREFIX        run directories PREFIX-1 .. PREFIX-12, the stage averages PREFIX-4.pt .. PREFIX-7.pt
+#   PREFIX        run directories PREFIX-1 .. PREFIX-15, the stage averages PREFIX-4.pt .. PREFIX-7.pt
 #                 (PREFIX-6.pt: session 8's teacher), PREFIX.pt (session 9's), PREFIX-es.pt (session 12's
-#                 point_hard.onnx), PREFIX-pd.pt (session 15's) and PREFIX-pd2.pt (the shipped one)
+#                 point_hard.onnx), PREFIX-pd.pt (session 15's), PREFIX-pd2.pt (session 16's), PREFIX-cem.pt
+#                 (session 21's), PREFIX-cem2.pt and PREFIX-cem3.pt (the shipped one, session 22's)
 #   TEACHER_ARGS  added to every stage, e.g. --no-awareness (the paper's w/o-DA ablation);
 #                 not --reward, which the stages set themselves
 #
-# Differences from the shipped chain, which grew by hand over five sessions: stage 1 uses its
+# Differences from the shipped chain, which grew by hand over many sessions: stage 1 uses its
 # final settings from the start (the shipped run began with --curriculum-threshold 0.75 and
 # without lambda_roll_align, see models/point_hard.md), and every stage evaluates itself every
 # 150 iterations (stages 1-2 of the shipped chain predate that).
 set -euo pipefail
 if [ $# -lt 1 ] || [[ $1 == -* ]]; then
-    sed -n '2,24p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,27p' "$0" | sed 's/^# \{0,1\}//'
     exit 2
 fi
 prefix=$1
@@ -95,7 +98,7 @@ gaprt-train point-dagger --source "$prefix-es.pt" --out "$prefix-11" --iteration
 [ -f "$prefix-pd.pt" ] || gaprt-train average "$prefix-11"/it_0{10..17}.pt --out "$prefix-pd.pt"
 echo "teacher after point-dagger: $prefix-pd.pt (export with: gaprt-train export $prefix-pd.pt --out FILE.onnx)"
 # 12 (sessions 15-16): point-dagger again from that mean, the search's base re-set to the learner every 6 iterations,
-# and the mean of iterations 12-19: the shipped point_hard.onnx. The shipped run was stopped after iteration 17 and
+# and the mean of iterations 12-19: session 16's point_hard.onnx. The shipped run was stopped after iteration 17 and
 # resumed with an empty sample buffer (point-dagger did not keep it then) and iterations 1-17 ran before the
 # encoder's ELU moved after the max (same values, gradients differ on rounding ties): this call, uninterrupted,
 # replays the method, not the shipped weights.
@@ -103,3 +106,21 @@ gaprt-train point-dagger --source "$prefix-pd.pt" --out "$prefix-12" --iteration
     --lr 2e-4 --epochs 4 --eval-episodes 1000 --rebase-every 6 --threads "${THREADS:-1}"
 [ -f "$prefix-pd2.pt" ] || gaprt-train average "$prefix-12"/it_0{12..19}.pt --out "$prefix-pd2.pt"
 echo "teacher after point-dagger 2: $prefix-pd2.pt (export with: gaprt-train export $prefix-pd2.pt --out FILE.onnx)"
+# 13 (session 21): point-dagger with the CEM-MPC around the learner's source as the expert (64 offset sequences
+# of 16 x 100 ms per round, 8 rounds per plan, 2 per re-plan every 5 steps), 20 iterations, the mean of 8-20
+gaprt-train point-dagger --source "$prefix-pd2.pt" --out "$prefix-13" --iterations 20 --episodes 512 --expert cem \
+    --candidates 64 --sigma 0.05 --lr 2e-4 --epochs 4 --eval-episodes 1000 --threads "${THREADS:-1}"
+[ -f "$prefix-cem.pt" ] || gaprt-train average "$prefix-13"/it_0{08..20}.pt --out "$prefix-cem.pt"
+echo "teacher after the CEM-MPC: $prefix-cem.pt (export with: gaprt-train export $prefix-cem.pt --out FILE.onnx)"
+# 14 (session 22): the same again from that mean (seed 5), 20 iterations, the mean of 4-20 (not shipped alone)
+gaprt-train point-dagger --source "$prefix-cem.pt" --out "$prefix-14" --iterations 20 --episodes 512 --expert cem \
+    --candidates 64 --sigma 0.05 --lr 2e-4 --epochs 4 --eval-episodes 1000 --seed 5 --threads "${THREADS:-1}"
+[ -f "$prefix-cem2.pt" ] || gaprt-train average "$prefix-14"/it_0{04..20}.pt --out "$prefix-cem2.pt"
+# 15 (session 22): from that mean (seed 7), 60% of each iteration's tasks among the gaps needing >= 60 deg of bank,
+# 18 iterations, the mean of 8-18: the shipped point_hard.onnx. The shipped stages 13-15 started from the ONNX
+# exports of their sources and were stopped by hand (at 22 / 20 / 19 iterations): this replays the method.
+gaprt-train point-dagger --source "$prefix-cem2.pt" --out "$prefix-15" --iterations 18 --episodes 512 --expert cem \
+    --candidates 64 --sigma 0.05 --lr 2e-4 --epochs 4 --eval-episodes 1000 --seed 7 --steep-fraction 0.6 \
+    --steep-deg 60 --threads "${THREADS:-1}"
+[ -f "$prefix-cem3.pt" ] || gaprt-train average "$prefix-15"/it_0{08..18}.pt --out "$prefix-cem3.pt"
+echo "the shipped teacher's recipe: $prefix-cem3.pt (export with: gaprt-train export $prefix-cem3.pt --out FILE.onnx)"
