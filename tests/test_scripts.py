@@ -23,6 +23,23 @@ def test_chain_refuses_a_reward_override_before_training():
     assert r.returncode == 2 and "set --reward themselves" in r.stderr
 
 
+def test_chain_check_parses_every_stage_and_runs_nothing(tmp_path):
+    """GAPRT_CHAIN_CHECK=1: each of the 29 gaprt-train calls (every stage, average and dataset, made
+    or not) goes through gaprt-train's own parser; a flag it does not know fails the check."""
+    import os
+    import sys
+
+    env = {**os.environ, "GAPRT_CHAIN_CHECK": "1", "PYTHON": sys.executable}
+    run = lambda *a: subprocess.run(["bash", str(SCRIPT), str(tmp_path / "chain"), *a], capture_output=True,  # noqa: E731
+                                    text=True, timeout=60, env=env, cwd=tmp_path)
+    r = run()
+    assert r.returncode == 0, r.stderr
+    assert "checked 29 gaprt-train command lines: each one parses" in r.stdout
+    assert list(tmp_path.iterdir()) == []  # nothing trained, averaged or written
+    r = run("--no-such-flag")
+    assert r.returncode == 2 and "unrecognized arguments: --no-such-flag" in r.stderr
+
+
 def _script(name: str):
     """scripts/NAME.py imported as a module (the scripts are not a package)."""
     import importlib.util
