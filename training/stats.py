@@ -30,8 +30,9 @@ def mcnemar_p(only_a: int, only_b: int) -> float:
 
 def paired_delta_interval(only_a: int, only_b: int, n: int, z: float = Z95) -> tuple[float, float]:
     """Normal-approximation 95% interval of the paired difference in success rate (b - a),
-    from the discordant counts (``only_a``: episodes only policy a passed)."""
+    from the discordant counts (``only_a``: episodes only policy a passed), clipped to [-1, 1]: the
+    approximation runs past it when nearly every episode disagrees."""
     d = (only_b - only_a) / n
     var = ((only_a + only_b) / n - d * d) / n
     h = z * math.sqrt(max(var, 0.0))
-    return (d - h, d + h)
+    return (max(-1.0, d - h), min(1.0, d + h))
