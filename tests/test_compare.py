@@ -35,6 +35,8 @@ def test_paired_interval_is_centred_on_the_difference_and_narrows_with_fewer_dis
     assert lo < 0.03 < hi and (lo + hi) / 2 == pytest.approx(0.03)
     lo2, hi2 = paired_delta_interval(110, 140, 1000)  # same difference, many more disagreements
     assert hi2 - lo2 > hi - lo
+    assert paired_delta_interval(19, 0, 20)[0] == -1.0  # 95% of episodes only a passes: not below -100 points
+    assert paired_delta_interval(0, 20, 20) == (1.0, 1.0)
 
 
 def _record(ok, tilt, gap_index):
@@ -63,6 +65,31 @@ def test_compare_counts_the_discordant_episodes_per_policy_and_bin():
         compare({"ref": ref})
 
 
+def test_compare_seeds_pools_the_discordant_episodes_of_every_seed():
+    from training.compare import compare_seeds, concat_records, format_pooled
+
+    gi = [0, 1, 0, 1]
+    seed1 = {"ref": _record([1, 0, 0, 1], [5, 20, 80, 80], gi), "new": _record([1, 1, 1, 0], [5, 20, 80, 80], gi)}
+    seed2 = {"ref": _record([1, 1, 0, 0], [5, 5, 50, 80], gi), "new": _record([1, 1, 0, 1], [5, 5, 50, 80], gi)}
+    res = compare_seeds({1: seed1, 2: seed2})
+    assert res["seeds"] == [1, 2] and [r["seed"] for r in res["per_seed"]] == [1, 2]
+    assert [r["vs_reference"]["new"]["delta"] for r in res["per_seed"]] == [pytest.approx(1 / 4), pytest.approx(1 / 4)]
+    pooled = res["pooled"]
+    d = pooled["vs_reference"]["new"]
+    assert pooled["episodes"] == 8 and (d["only_this"], d["only_reference"], d["both"]) == (3, 1, 3)
+    assert d["mcnemar_p"] == pytest.approx(mcnemar_p(1, 3))
+    assert pooled["policies"]["new"]["success_rate"] == pytest.approx(6 / 8)
+    assert pooled["policies"]["ref"]["per_tilt_deg"]["75-90"] == pytest.approx(1 / 3)  # the bins of both seeds
+    text = format_pooled(res, "hard")
+    assert "seeds 1, 2: 8 episodes in all" in text and "per seed +25.0 +25.0; pooled +25.0" in text
+    with pytest.raises(ValueError, match="same policies"):
+        compare_seeds({1: seed1, 2: {"ref": seed2["ref"]}})
+    other = _record([1], [5], [0])
+    other.names = ["c", "d"]
+    with pytest.raises(ValueError, match="different gap sets"):
+        concat_records([seed1["ref"], other])
+
+
 def test_compare_cli_flies_the_same_episodes(point_model, tmp_path):
     # the same model twice under two names: identical episodes, so no discordant episode at all
     copy = tmp_path / "copy.onnx"
@@ -77,6 +104,21 @@ def test_compare_cli_flies_the_same_episodes(point_model, tmp_path):
         point_model, str(copy), "hover"}
     same = res["vs_reference"][str(copy)]
     assert same["only_this"] == same["only_reference"] == 0 and same["mcnemar_p"] == 1.0
+    two = subprocess.run([sys.executable, "-m", "training.cli", "compare", point_model, "hover", "--gaps", "simple",
+                          "--episodes", "6", "--seeds", "3", "4", "--threads", "1", "--json"],
+                         capture_output=True, text=True, timeout=300, env={**__import__("os").environ,
+                                                                            "GAPRT_NO_REEXEC": "1"})
+    assert two.returncode == 0, two.stderr
+    res2 = json.loads(two.stdout)
+    first = res2["per_seed"][0]
+    assert res2["seeds"] == [3, 4] and res2["pooled"]["episodes"] == 12
+    assert first["seed"] == 3 and res2["pooled"]["policies"][point_model]["success_rate"] == pytest.approx(
+        sum(r["policies"][point_model]["success_rate"] for r in res2["per_seed"]) / 2)
+    per = [r["vs_reference"]["hover"] for r in res2["per_seed"]]
+    assert res2["pooled"]["vs_reference"]["hover"]["only_reference"] == sum(d["only_reference"] for d in per)
+    both = subprocess.run([sys.executable, "-m", "training.cli", "compare", point_model, "hover", "--seed", "1",
+                           "--seeds", "2", "3"], capture_output=True, text=True, timeout=120)
+    assert both.returncode == 2 and "not both" in both.stderr
     bad = subprocess.run([sys.executable, "-m", "training.cli", "compare", point_model, "no-such.onnx"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "neither a model file nor a baseline" in bad.stderr

@@ -212,9 +212,14 @@ def _eval_policy(spec: str, gaps: str, threads: int, kind: str = "either"):
 def cmd_compare(args) -> int:
     from sim_bridge.env import EnvConfig, NoiseConfig
 
-    from .compare import compare, format_comparison
+    from .compare import compare, compare_seeds, format_comparison, format_pooled
     from .evaluate import run_episodes
 
+    seeds = args.seeds or [args.seed]
+    if args.seeds and args.seed != 0:
+        raise ValueError("compare: give --seed S or --seeds S1 S2 ..., not both")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError("compare: a seed is listed twice")
     if len(args.policies) < 2:
         raise ValueError("compare: give at least two policies (the first is the reference)")
     if len(set(args.policies)) != len(args.policies):
@@ -224,14 +229,24 @@ def cmd_compare(args) -> int:
     cfg = EnvConfig(noise=NoiseConfig.from_dict(noise))
     t0 = time.perf_counter()
     records = {}
-    for spec, pol in policies.items():
-        records[spec] = run_episodes(pol, args.gaps, episodes=args.episodes, seed=args.seed, batch=args.batch,
-                                     config=cfg)
-        if not args.json:
-            print(f"  flew {spec} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
-    res = {"gaps": args.gaps, "seed": args.seed, "noise": noise, **compare(records),
-           "wall_s": round(time.perf_counter() - t0, 2)}
-    print(json.dumps(res) if args.json else format_comparison(res, args.gaps, args.seed))
+    for seed in seeds:
+        records[seed] = {}
+        for spec, pol in policies.items():
+            records[seed][spec] = run_episodes(pol, args.gaps, episodes=args.episodes, seed=seed, batch=args.batch,
+                                               config=cfg)
+            if not args.json:
+                print(f"  flew {spec}, seed {seed} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+    if not args.seeds:  # one seed: the JSON as it always was
+        res = {"gaps": args.gaps, "seed": args.seed, "noise": noise, **compare(records[args.seed]),
+               "wall_s": round(time.perf_counter() - t0, 2)}
+        print(json.dumps(res) if args.json else format_comparison(res, args.gaps, args.seed))
+        return 0
+    res = {"gaps": args.gaps, "noise": noise, **compare_seeds(records), "wall_s": round(time.perf_counter() - t0, 2)}
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print("\n\n".join([*(format_comparison(r, args.gaps, r["seed"]) for r in res["per_seed"]),
+                            format_pooled(res, args.gaps)]))
     return 0
 
 
@@ -682,6 +697,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("policies", nargs="+", metavar="POLICY",
                    help="ONNX model files or built-in baselines (to-pid, hover); the first is the reference")
     _add_episode_args(p)
+    p.add_argument("--seeds", type=int, nargs="+", metavar="S",
+                   help="fly each of these seeds' episodes instead of --seed's and print each seed's table, then "
+                        "the differences per seed and pooled over all of them (JSON: per_seed and pooled); a pooled "
+                        "p-value is honest only on seeds not used to choose the policy")
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("es", help="fine-tune a point policy's last layer by evolution strategies",

@@ -60,6 +60,51 @@ def compare(records: dict[str, EpisodeRecord]) -> dict:
     return out
 
 
+def concat_records(records: list[EpisodeRecord]) -> EpisodeRecord:
+    """One record of several runs' episodes in order (e.g. one per seed), for pooled statistics."""
+    if not records:
+        raise ValueError("no records to concatenate")
+    names = records[0].names
+    if any(list(r.names) != list(names) for r in records):
+        raise ValueError("the records fly different gap sets")
+    cat = lambda xs: np.concatenate([np.asarray(x) for x in xs])  # noqa: E731
+    return EpisodeRecord(
+        outcome=cat(r.outcome for r in records), normalized_return=cat(r.normalized_return for r in records),
+        length=cat(r.length for r in records), gap_index=cat(r.gap_index for r in records), names=names,
+        tilt_deg=cat(r.tilt_deg for r in records),
+        approach={k: cat(r.approach[k] for r in records) for k in records[0].approach},
+        view={k: cat(r.view[k] for r in records) for k in records[0].view},
+        roll_sign=cat(r.roll_sign for r in records))
+
+
+def compare_seeds(records: dict[int, dict[str, EpisodeRecord]]) -> dict:
+    """:func:`compare` per seed (seed -> label -> record, the same labels for every seed) and over all
+    seeds' episodes pooled: ``{"seeds", "per_seed": [{"seed", ...compare}], "pooled": compare}``.
+    A pooled p-value is honest only for seeds not used to choose among the policies."""
+    seeds = list(records)
+    labels = list(records[seeds[0]])
+    if any(list(records[s]) != labels for s in seeds):
+        raise ValueError("every seed must fly the same policies")
+    return {"seeds": seeds, "per_seed": [{"seed": s, **compare(records[s])} for s in seeds],
+            "pooled": compare({lab: concat_records([records[s][lab] for s in seeds]) for lab in labels})}
+
+
+def format_pooled(res: dict, gaps: str) -> str:
+    """The text ``gaprt-train compare --seeds`` prints after each seed's table: each policy's difference
+    to the reference per seed, then pooled."""
+    seeds, pooled = res["seeds"], res["pooled"]
+    lines = [f"{gaps}, seeds {', '.join(map(str, seeds))}: {pooled['episodes']} episodes in all, the difference "
+             f"to {pooled['reference']} in points per seed, then pooled"]
+    for lab, d in pooled["vs_reference"].items():
+        per = " ".join(f"{100 * r['vs_reference'][lab]['delta']:+.1f}" for r in res["per_seed"])
+        lo, hi = d["delta_ci95"]
+        lines.append(f"  {lab}: {pooled['policies'][lab]['success_rate']:.3f} pooled; per seed {per}; pooled "
+                     f"{100 * d['delta']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}], {d['only_this']} / "
+                     f"{d['only_reference']} episodes only it / only the reference passes, McNemar p = "
+                     f"{d['mcnemar_p']:.3g}")
+    return "\n".join(lines)
+
+
 def format_comparison(res: dict, gaps: str, seed: int) -> str:
     """The text table ``gaprt-train compare`` prints."""
     labels = list(res["policies"])
