@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The shipped point_hard teacher's training (models/point_hard.md) as one resumable chain:
-# eight `gaprt-train teacher` stages, each started from the previous stage's checkpoint and
+# The shipped point_hard teacher's training (models/point_hard.md) as one resumable chain of fifteen
+# stages. First eight `gaprt-train teacher` (PPO) stages, each started from the previous stage's checkpoint and
 # stopped (--stop-at) where the shipped chain was stopped by hand; stages 4 to 8 are averaged
 # over their snapshots. Run it again after an interruption: every stage resumes from its
 # checkpoint, and a finished stage only re-reads its checkpoint. ~660M env steps: ~4 h alone on
@@ -18,7 +18,7 @@
 #                 (PREFIX-6.pt: session 8's teacher), PREFIX.pt (session 9's), PREFIX-es.pt (session 12's
 #                 point_hard.onnx), PREFIX-pd.pt (session 15's), PREFIX-pd2.pt (session 16's), PREFIX-cem.pt
 #                 (session 21's), PREFIX-cem2.pt and PREFIX-cem3.pt (the shipped one, session 22's)
-#   TEACHER_ARGS  added to every stage, e.g. --no-awareness (the paper's w/o-DA ablation);
+#   TEACHER_ARGS  added to the PPO stages 1-8, e.g. --no-awareness (the paper's w/o-DA ablation);
 #                 not --reward, which the stages set themselves
 #   GAPRT_CHAIN_CHECK=1  run nothing: parse every stage's command line with gaprt-train's own parser
 #
@@ -133,15 +133,19 @@ gaprt-train point-dagger --source "$prefix-cem2.pt" --out "$prefix-15" --iterati
 missing "$prefix-cem3.pt" && gaprt-train average "$prefix-15"/it_0{08..18}.pt --out "$prefix-cem3.pt"
 echo "the shipped teacher's recipe: $prefix-cem3.pt (export with: gaprt-train export $prefix-cem3.pt --out FILE.onnx)"
 if [ -n "$check" ]; then
-    "${PYTHON:-python}" - "$checked" <<'EOF'
+    PYTHONPATH="$(cd "$(dirname "$0")/.." && pwd)${PYTHONPATH:+:$PYTHONPATH}" "${PYTHON:-python3}" - "$checked" <<'EOF'
 import shlex
 import sys
 
 from training.cli import build_parser
 
 lines = [line for line in open(sys.argv[1]) if line.strip()]
-for line in lines:
-    build_parser().parse_args(shlex.split(line))  # a bad flag or value: argparse's message, exit 2
+for i, line in enumerate(lines, 1):
+    try:
+        build_parser().parse_args(shlex.split(line))  # a bad flag or value: argparse's message on stderr
+    except SystemExit:
+        print(f"command {i} of {len(lines)} does not parse: gaprt-train {line.strip()}", file=sys.stderr)
+        sys.exit(2)
 print(f"checked {len(lines)} gaprt-train command lines: each one parses")
 EOF
 fi

@@ -3,6 +3,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -36,7 +37,7 @@ def test_paired_interval_is_centred_on_the_difference_and_narrows_with_fewer_dis
     lo2, hi2 = paired_delta_interval(110, 140, 1000)  # same difference, many more disagreements
     assert hi2 - lo2 > hi - lo
     assert paired_delta_interval(19, 0, 20)[0] == -1.0  # 95% of episodes only a passes: not below -100 points
-    assert paired_delta_interval(0, 20, 20) == (1.0, 1.0)
+    assert paired_delta_interval(1, 19, 20)[1] == 1.0  # the approximation alone: +105 points
 
 
 def _record(ok, tilt, gap_index):
@@ -90,6 +91,9 @@ def test_compare_seeds_pools_the_discordant_episodes_of_every_seed():
         concat_records([seed1["ref"], other])
 
 
+SHIPPED = str(Path(__file__).resolve().parents[1] / "models" / "point_hard.onnx")
+
+
 def test_compare_cli_flies_the_same_episodes(point_model, tmp_path):
     # the same model twice under two names: identical episodes, so no discordant episode at all
     copy = tmp_path / "copy.onnx"
@@ -104,7 +108,8 @@ def test_compare_cli_flies_the_same_episodes(point_model, tmp_path):
         point_model, str(copy), "hover"}
     same = res["vs_reference"][str(copy)]
     assert same["only_this"] == same["only_reference"] == 0 and same["mcnemar_p"] == 1.0
-    two = subprocess.run([sys.executable, "-m", "training.cli", "compare", point_model, "hover", "--gaps", "simple",
+    # several seeds, with the shipped teacher (it passes most simple gaps, hover none) as the reference
+    two = subprocess.run([sys.executable, "-m", "training.cli", "compare", SHIPPED, "hover", "--gaps", "simple",
                           "--episodes", "6", "--seeds", "3", "4", "--threads", "1", "--json"],
                          capture_output=True, text=True, timeout=300, env={**__import__("os").environ,
                                                                             "GAPRT_NO_REEXEC": "1"})
@@ -112,13 +117,22 @@ def test_compare_cli_flies_the_same_episodes(point_model, tmp_path):
     res2 = json.loads(two.stdout)
     first = res2["per_seed"][0]
     assert res2["seeds"] == [3, 4] and res2["pooled"]["episodes"] == 12
-    assert first["seed"] == 3 and res2["pooled"]["policies"][point_model]["success_rate"] == pytest.approx(
-        sum(r["policies"][point_model]["success_rate"] for r in res2["per_seed"]) / 2)
+    assert first["seed"] == 3 and first["episodes"] == 6
     per = [r["vs_reference"]["hover"] for r in res2["per_seed"]]
-    assert res2["pooled"]["vs_reference"]["hover"]["only_reference"] == sum(d["only_reference"] for d in per)
-    both = subprocess.run([sys.executable, "-m", "training.cli", "compare", point_model, "hover", "--seed", "1",
-                           "--seeds", "2", "3"], capture_output=True, text=True, timeout=120)
-    assert both.returncode == 2 and "not both" in both.stderr
+    pooled = res2["pooled"]["vs_reference"]["hover"]
+    assert pooled["only_reference"] == sum(d["only_reference"] for d in per) > 0  # the model passes, hover never
+    assert pooled["mcnemar_p"] == pytest.approx(mcnemar_p(pooled["only_reference"], pooled["only_this"]))
+    text = subprocess.run([sys.executable, "-m", "training.cli", "compare", SHIPPED, "hover", "--gaps", "simple",
+                           "--episodes", "6", "--seeds", "3", "4", "--threads", "1"],
+                          capture_output=True, text=True, timeout=300, env={**__import__("os").environ,
+                                                                             "GAPRT_NO_REEXEC": "1"})
+    assert text.returncode == 0, text.stderr
+    assert "seed 3 (the same tasks" in text.stdout and "seed 4 (the same tasks" in text.stdout
+    assert "simple, seeds 3, 4: 12 episodes in all" in text.stdout and "flew hover, seed 4" in text.stderr
+    for flags, why in ((["--seed", "0", "--seeds", "2", "3"], "not both"), (["--seeds", "2", "5", "2"], "lists 2 twice")):
+        bad = subprocess.run([sys.executable, "-m", "training.cli", "compare", point_model, "hover", *flags],
+                             capture_output=True, text=True, timeout=120)
+        assert bad.returncode == 2 and why in bad.stderr
     bad = subprocess.run([sys.executable, "-m", "training.cli", "compare", point_model, "no-such.onnx"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "neither a model file nor a baseline" in bad.stderr

@@ -38,6 +38,7 @@ def test_chain_check_parses_every_stage_and_runs_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []  # nothing trained, averaged or written
     r = run("--no-such-flag")
     assert r.returncode == 2 and "unrecognized arguments: --no-such-flag" in r.stderr
+    assert "command 4 of 29 does not parse: gaprt-train teacher --gaps simple" in r.stderr  # stage 1, named
 
 
 def _script(name: str):

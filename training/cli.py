@@ -215,11 +215,13 @@ def cmd_compare(args) -> int:
     from .compare import compare, compare_seeds, format_comparison, format_pooled
     from .evaluate import run_episodes
 
-    seeds = args.seeds or [args.seed]
-    if args.seeds and args.seed != 0:
+    if args.seeds and args.seed is not None:
         raise ValueError("compare: give --seed S or --seeds S1 S2 ..., not both")
-    if len(set(seeds)) != len(seeds):
-        raise ValueError("compare: a seed is listed twice")
+    args.seed = 0 if args.seed is None else args.seed
+    seeds = args.seeds or [args.seed]
+    twice = sorted({s for s in seeds if seeds.count(s) > 1})
+    if twice:
+        raise ValueError(f"compare: --seeds lists {', '.join(map(str, twice))} twice")
     if len(args.policies) < 2:
         raise ValueError("compare: give at least two policies (the first is the reference)")
     if len(set(args.policies)) != len(args.policies):
@@ -235,7 +237,8 @@ def cmd_compare(args) -> int:
             records[seed][spec] = run_episodes(pol, args.gaps, episodes=args.episodes, seed=seed, batch=args.batch,
                                                config=cfg)
             if not args.json:
-                print(f"  flew {spec}, seed {seed} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+                print(f"  flew {spec}" + (f", seed {seed}" if args.seeds else "") + f" ({time.perf_counter() - t0:.0f} s)",
+                      file=sys.stderr, flush=True)
     if not args.seeds:  # one seed: the JSON as it always was
         res = {"gaps": args.gaps, "seed": args.seed, "noise": noise, **compare(records[args.seed]),
                "wall_s": round(time.perf_counter() - t0, 2)}
@@ -700,8 +703,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, nargs="+", metavar="S",
                    help="fly each of these seeds' episodes instead of --seed's and print each seed's table, then "
                         "the differences per seed and pooled over all of them (JSON: per_seed and pooled); a pooled "
-                        "p-value is honest only on seeds not used to choose the policy")
-    p.set_defaults(func=cmd_compare)
+                        "p-value is honest only on seeds not used to choose the policy. Put it after the policies")
+    p.set_defaults(func=cmd_compare, seed=None)  # None: --seed not given (0), so that --seeds can refuse it
 
     p = sub.add_parser("es", help="fine-tune a point policy's last layer by evolution strategies",
                        description="Antithetic evolution strategies on the deterministic policy (what ships): each "
