@@ -608,3 +608,29 @@ def test_an_ema_of_the_weights_is_kept_saved_beside_each_snapshot_and_resumed(te
         distill(DistillArgs(**{**kw, "ema_decay": 1.0, "out": str(tmp_path / "bad")}), log=lambda m: None)
     _, ns = _cli(["distill", "--teacher", teacher, "--ema-decay", "-0.5", "--out", str(tmp_path / "bad")])
     assert run(ns) == 2 and "--ema-decay must be in [0, 1)" in capsys.readouterr().err
+
+
+def test_buffer_fit_holds_chunks_out_and_reports_the_loss_on_both_sides(teacher, tmp_path):
+    """scripts/buffer_fit.py: training on a run's kept buffer less a held-out share lowers the loss on
+    the training chunks; with a zero step nothing moves; a run without a kept buffer is refused."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("buffer_fit", Path(__file__).resolve().parents[1] / "scripts" / "buffer_fit.py")
+    bf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bf)
+    run = tmp_path / "run"
+    distill(DistillArgs(**_tiny(teacher, run, dagger_iterations=1)), log=lambda m: None)
+    still = bf.fit(run, epochs=2, lr=0.0, held_out=0.25, log=lambda m: None)
+    assert still["chunks"] == 4 and still["held_out_chunks"] == 1  # 32 samples in chunks of 8
+    e = still["epochs"]
+    assert len(e) == 3 and e[0]["train"] == pytest.approx(e[2]["train"]) and e[0]["held_out"] == pytest.approx(e[2]["held_out"])
+    fitted = bf.fit(run, epochs=30, lr=3e-3, held_out=0.25, log=lambda m: None)
+    assert fitted["epochs"][-1]["train"] < 0.8 * fitted["epochs"][0]["train"]  # it memorises its own chunks
+    assert np.isfinite(fitted["epochs"][-1]["held_out"])
+    with pytest.raises(ValueError, match="held-out"):
+        bf.fit(run, held_out=1.0)
+    ram = tmp_path / "ram"
+    distill(DistillArgs(**_tiny(teacher, ram, dagger_iterations=0, keep_buffer=False)), log=lambda m: None)
+    with pytest.raises(FileNotFoundError, match="no kept buffer"):
+        bf.fit(ram)

@@ -1,0 +1,124 @@
+#!/usr/bin/env python3
+"""How far more training lowers a pixel student's label loss on chunks it has not trained on.
+
+Reads a distillation run's kept sample buffer (``RUN/buffer/``, `gaprt-train distill`), holds out
+a random share of its chunks, trains a student on the rest for ``--epochs`` passes (Adam, the
+run's batch size and gradient clip, the run's label weights) and after each pass prints the
+weighted label loss (the loss distillation minimises, normalised actions) on the held-out chunks
+and on as many training chunks. If the held-out loss does not fall, more epochs or a smaller step
+will not make the student fit its labels better: what is left is not learnable from these samples.
+
+    python scripts/buffer_fit.py runs/student_s25t3 --init-from runs/pixel_s25.onnx --epochs 3 --lr 3e-5 --json
+
+Session 26 (docs/teacher-experiments.md): the held-out loss of session 25's student rose from
+0.00079 to 0.00124 after one pass at the runs' lr 1.5e-4 and stayed at 0.00079-0.00081 over three
+at 3e-5, while its loss on the training chunks fell.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from training.distill import ChunkBuffer, batch_loss, make_student
+from training.onnx_import import pixel_student_from_onnx
+
+
+@torch.no_grad()
+def weighted_loss(student, buffer: ChunkBuffer, chunks: np.ndarray, batch: int = 16) -> float:
+    """The label weights' mean of the squared action error over ``chunks`` (buffer slots)."""
+    student.eval()
+    tot = n = 0.0
+    for i in range(0, len(chunks), batch):
+        b = buffer.get(chunks[i:i + batch])
+        w = float((b["valid"] * b["weight"]).sum())
+        tot += batch_loss(student, b).item() * w
+        n += w
+    return tot / max(n, 1e-12)
+
+
+def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, lr: float = 3e-5,
+        held_out: float = 0.2, seed: int = 0, log=print) -> dict:
+    """Train on the run's buffer less a held-out share of its chunks; the losses before and after each epoch."""
+    run = Path(run)
+    ck = torch.load(run / "checkpoint.pt", weights_only=False, map_location="cpu")
+    a = ck["args"]
+    if ck.get("buffer") is None or not (run / "buffer").is_dir():
+        raise FileNotFoundError(f"{run}: no kept buffer (the run was started with --buffer-in-ram)")
+    if not 0.0 < held_out < 1.0:
+        raise ValueError(f"--held-out must be in (0, 1), got {held_out}")
+    buffer = ChunkBuffer.reopen(run / "buffer", ck["buffer"], a["hidden"])
+    rng = np.random.default_rng(seed)
+    chunks = rng.permutation(buffer.held())
+    n_val = max(1, int(round(len(chunks) * held_out)))
+    if n_val >= len(chunks):
+        raise ValueError(f"{run}: {len(chunks)} chunk(s) in the buffer, too few to hold some out")
+    val, train = chunks[:n_val], chunks[n_val:]
+    probe = train[:n_val]  # as many training chunks as held-out ones, for a like-for-like loss
+    student = make_student(a)
+    if init_from is None:
+        student.load_state_dict(ck["student"])
+        source = f"{run}/checkpoint.pt"
+    elif str(init_from).endswith(".onnx"):
+        student.load_state_dict(pixel_student_from_onnx(init_from)[0].state_dict())
+        source = str(init_from)
+    else:
+        student.load_state_dict(torch.load(init_from, weights_only=False, map_location="cpu")["student"])
+        source = str(init_from)
+    opt = torch.optim.Adam(student.parameters(), lr=lr)
+    rows = [{"epoch": 0, "train": weighted_loss(student, buffer, probe), "held_out": weighted_loss(student, buffer, val),
+             "wall_s": 0.0}]
+    log(f"{len(chunks)} chunks of {a['chunk_len']} steps: {len(train)} to train on, {n_val} held out; "
+        f"student from {source}; epoch 0: train {rows[0]['train']:.6f} held-out {rows[0]['held_out']:.6f}")
+    for ep in range(1, epochs + 1):
+        t0 = time.perf_counter()
+        student.train()
+        order = rng.permutation(train)
+        for i in range(0, len(order), a["batch"]):
+            loss = batch_loss(student, buffer.get(order[i:i + a["batch"]]))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
+            opt.step()
+        rows.append({"epoch": ep, "train": weighted_loss(student, buffer, probe),
+                     "held_out": weighted_loss(student, buffer, val), "wall_s": round(time.perf_counter() - t0, 1)})
+        log(f"epoch {ep}: train {rows[-1]['train']:.6f} held-out {rows[-1]['held_out']:.6f} ({rows[-1]['wall_s']:.0f} s)")
+    return {"run": str(run), "init_from": source, "lr": lr, "chunks": int(len(chunks)), "held_out_chunks": int(n_val),
+            "chunk_len": int(a["chunk_len"]), "epochs": rows}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                epilog="The run keeps training undisturbed: the buffer is only read.")
+    p.add_argument("run", help="a distillation run directory with a kept buffer (RUN/buffer/, RUN/checkpoint.pt)")
+    p.add_argument("--init-from", default=None, help="student to start from: .onnx or a checkpoint / snapshot (.pt); "
+                                                     "default: the run's own, at its checkpoint")
+    p.add_argument("--epochs", type=int, default=3, help="passes over the training chunks (default 3)")
+    p.add_argument("--lr", type=float, default=3e-5, help="Adam's step size (default 3e-5)")
+    p.add_argument("--held-out", type=float, default=0.2, help="share of the chunks held out (default 0.2)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the split and the batch order (default 0)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--json", action="store_true", help="print one JSON object at the end")
+    args = p.parse_args(argv)
+    if args.epochs < 0:
+        p.error(f"--epochs must be >= 0, got {args.epochs}")
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    try:
+        res = fit(args.run, args.init_from, args.epochs, args.lr, args.held_out, args.seed,
+                  log=(lambda m: print(m, file=sys.stderr, flush=True)) if args.json else print)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
