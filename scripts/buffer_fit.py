@@ -10,9 +10,10 @@ will not make the student fit its labels better: what is left is not learnable f
 
     python scripts/buffer_fit.py runs/student_s25t3 --init-from runs/pixel_s25.onnx --epochs 3 --lr 3e-5 --json
 
-Session 26 (docs/teacher-experiments.md): the held-out loss of session 25's student rose from
-0.00079 to 0.00124 after one pass at the runs' lr 1.5e-4 and stayed at 0.00079-0.00081 over three
-at 3e-5, while its loss on the training chunks fell.
+Session 26 (docs/teacher-experiments.md), on runs/student_s25t3's buffer: the held-out loss of session
+25's student rose from 0.000894 to 0.001003 after one pass at the runs' lr 1.5e-4 and went 0.000894 ->
+0.000925 over three at 3e-5, while its loss on the training chunks fell 5-10%. Split by chunk (the
+neighbours of a held-out chunk, from the same flight, are trained on); Adam starts cold.
 """
 from __future__ import annotations
 
@@ -59,17 +60,23 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
     if n_val >= len(chunks):
         raise ValueError(f"{run}: {len(chunks)} chunk(s) in the buffer, too few to hold some out")
     val, train = chunks[:n_val], chunks[n_val:]
-    probe = train[:n_val]  # as many training chunks as held-out ones, for a like-for-like loss
+    probe = train[:n_val]  # as many training chunks as held-out ones (where there are), for a like-for-like loss
     student = make_student(a)
-    if init_from is None:
-        student.load_state_dict(ck["student"])
-        source = f"{run}/checkpoint.pt"
-    elif str(init_from).endswith(".onnx"):
-        student.load_state_dict(pixel_student_from_onnx(init_from)[0].state_dict())
-        source = str(init_from)
-    else:
-        student.load_state_dict(torch.load(init_from, weights_only=False, map_location="cpu")["student"])
-        source = str(init_from)
+    try:
+        if init_from is None:
+            student.load_state_dict(ck["student"])
+            source = f"{run}/checkpoint.pt"
+            log("note: the run's own student has trained on every chunk of its buffer, the held-out ones too; "
+                "pass --init-from the student the run started from for a held-out test")
+        elif str(init_from).endswith(".onnx"):
+            student.load_state_dict(pixel_student_from_onnx(init_from)[0].state_dict())
+            source = str(init_from)
+        else:
+            student.load_state_dict(torch.load(init_from, weights_only=False, map_location="cpu")["student"])
+            source = str(init_from)
+    except (KeyError, RuntimeError) as e:
+        raise ValueError(f"--init-from {init_from}: not a student of this run's network ({type(e).__name__}: {e})"
+                         ) from None
     opt = torch.optim.Adam(student.parameters(), lr=lr)
     rows = [{"epoch": 0, "train": weighted_loss(student, buffer, probe), "held_out": weighted_loss(student, buffer, val),
              "wall_s": 0.0}]
@@ -83,18 +90,20 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
             loss = batch_loss(student, buffer.get(order[i:i + a["batch"]]))
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
+            torch.nn.utils.clip_grad_norm_(student.parameters(), a.get("max_grad_norm", 1.0))
             opt.step()
         rows.append({"epoch": ep, "train": weighted_loss(student, buffer, probe),
                      "held_out": weighted_loss(student, buffer, val), "wall_s": round(time.perf_counter() - t0, 1)})
         log(f"epoch {ep}: train {rows[-1]['train']:.6f} held-out {rows[-1]['held_out']:.6f} ({rows[-1]['wall_s']:.0f} s)")
     return {"run": str(run), "init_from": source, "lr": lr, "chunks": int(len(chunks)), "held_out_chunks": int(n_val),
-            "chunk_len": int(a["chunk_len"]), "epochs": rows}
+            "chunk_len": int(a["chunk_len"]), "epochs": rows,
+            "split": {"train": sorted(int(c) for c in train), "held_out": sorted(int(c) for c in val)}}
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                epilog="The run keeps training undisturbed: the buffer is only read.")
+                                epilog="The buffer's files are only read, but a run still writing to them changes chunks under the check: "
+                                       "use a finished (or stopped) run.")
     p.add_argument("run", help="a distillation run directory with a kept buffer (RUN/buffer/, RUN/checkpoint.pt)")
     p.add_argument("--init-from", default=None, help="student to start from: .onnx or a checkpoint / snapshot (.pt); "
                                                      "default: the run's own, at its checkpoint")

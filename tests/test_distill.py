@@ -610,7 +610,7 @@ def test_an_ema_of_the_weights_is_kept_saved_beside_each_snapshot_and_resumed(te
     assert run(ns) == 2 and "--ema-decay must be in [0, 1)" in capsys.readouterr().err
 
 
-def test_buffer_fit_holds_chunks_out_and_reports_the_loss_on_both_sides(teacher, tmp_path):
+def test_buffer_fit_holds_chunks_out_and_reports_the_loss_on_both_sides(teacher, tmp_path, capsys):
     """scripts/buffer_fit.py: training on a run's kept buffer less a held-out share lowers the loss on
     the training chunks; with a zero step nothing moves; a run without a kept buffer is refused."""
     import importlib.util
@@ -625,11 +625,21 @@ def test_buffer_fit_holds_chunks_out_and_reports_the_loss_on_both_sides(teacher,
     assert still["chunks"] == 4 and still["held_out_chunks"] == 1  # 32 samples in chunks of 8
     e = still["epochs"]
     assert len(e) == 3 and e[0]["train"] == pytest.approx(e[2]["train"]) and e[0]["held_out"] == pytest.approx(e[2]["held_out"])
+    split = still["split"]
+    assert not set(split["train"]) & set(split["held_out"]) and len(split["held_out"]) == 1
+    assert sorted(split["train"] + split["held_out"]) == sorted(int(c) for c in ChunkBuffer.reopen(
+        run / "buffer", torch.load(run / "checkpoint.pt", weights_only=False)["buffer"], SMALL["hidden"]).held())
     fitted = bf.fit(run, epochs=30, lr=3e-3, held_out=0.25, log=lambda m: None)
     assert fitted["epochs"][-1]["train"] < 0.8 * fitted["epochs"][0]["train"]  # it memorises its own chunks
     assert np.isfinite(fitted["epochs"][-1]["held_out"])
     with pytest.raises(ValueError, match="held-out"):
         bf.fit(run, held_out=1.0)
+    torch.save({"weights": {}}, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="not a student of this run's network"):
+        bf.fit(run, init_from=tmp_path / "bad.pt", epochs=0)  # a checkpoint without a student
+    capsys.readouterr()
+    assert bf.main([str(run), "--epochs", "1", "--json"]) == 0
+    assert [e["epoch"] for e in json.loads(capsys.readouterr().out)["epochs"]] == [0, 1]
     ram = tmp_path / "ram"
     distill(DistillArgs(**_tiny(teacher, ram, dagger_iterations=0, keep_buffer=False)), log=lambda m: None)
     with pytest.raises(FileNotFoundError, match="no kept buffer"):
