@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import pickle
 import sys
 import time
 from pathlib import Path
@@ -74,7 +75,7 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
         else:
             student.load_state_dict(torch.load(init_from, weights_only=False, map_location="cpu")["student"])
             source = str(init_from)
-    except (KeyError, RuntimeError) as e:
+    except (KeyError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
         raise ValueError(f"--init-from {init_from}: not a student of this run's network ({type(e).__name__}: {e})"
                          ) from None
     opt = torch.optim.Adam(student.parameters(), lr=lr)
