@@ -27,21 +27,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from training.distill import ChunkBuffer, batch_loss, make_student
+from training.distill import ChunkBuffer, buffer_loss, make_student, train_on_buffer
 from training.onnx_import import pixel_student_from_onnx
-
-
-@torch.no_grad()
-def weighted_loss(student, buffer: ChunkBuffer, chunks: np.ndarray, batch: int = 16) -> float:
-    """The label weights' mean of the squared action error over ``chunks`` (buffer slots)."""
-    student.eval()
-    tot = n = 0.0
-    for i in range(0, len(chunks), batch):
-        b = buffer.get(chunks[i:i + batch])
-        w = float((b["valid"] * b["weight"]).sum())
-        tot += batch_loss(student, b).item() * w
-        n += w
-    return tot / max(n, 1e-12)
 
 
 def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, lr: float = 3e-5,
@@ -79,22 +66,15 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
         raise ValueError(f"--init-from {init_from}: not a student of this run's network ({type(e).__name__}: {e})"
                          ) from None
     opt = torch.optim.Adam(student.parameters(), lr=lr)
-    rows = [{"epoch": 0, "train": weighted_loss(student, buffer, probe), "held_out": weighted_loss(student, buffer, val),
-             "wall_s": 0.0}]
+    rows = [{"epoch": 0, "train": buffer_loss(student, buffer, chunks=probe),
+             "held_out": buffer_loss(student, buffer, chunks=val), "wall_s": 0.0}]
     log(f"{len(chunks)} chunks of {a['chunk_len']} steps: {len(train)} to train on, {n_val} held out; "
         f"student from {source}; epoch 0: train {rows[0]['train']:.6f} held-out {rows[0]['held_out']:.6f}")
     for ep in range(1, epochs + 1):
         t0 = time.perf_counter()
-        student.train()
-        order = rng.permutation(train)
-        for i in range(0, len(order), a["batch"]):
-            loss = batch_loss(student, buffer.get(order[i:i + a["batch"]]))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(student.parameters(), a.get("max_grad_norm", 1.0))
-            opt.step()
-        rows.append({"epoch": ep, "train": weighted_loss(student, buffer, probe),
-                     "held_out": weighted_loss(student, buffer, val), "wall_s": round(time.perf_counter() - t0, 1)})
+        train_on_buffer(student, opt, buffer, 1, a["batch"], rng, a.get("max_grad_norm", 1.0), chunks=train)
+        rows.append({"epoch": ep, "train": buffer_loss(student, buffer, chunks=probe),
+                     "held_out": buffer_loss(student, buffer, chunks=val), "wall_s": round(time.perf_counter() - t0, 1)})
         log(f"epoch {ep}: train {rows[-1]['train']:.6f} held-out {rows[-1]['held_out']:.6f} ({rows[-1]['wall_s']:.0f} s)")
     return {"run": str(run), "init_from": source, "lr": lr, "chunks": int(len(chunks)), "held_out_chunks": int(n_val),
             "chunk_len": int(a["chunk_len"]), "epochs": rows,

@@ -545,11 +545,11 @@ def batch_loss(student: PixelPolicy, b: dict) -> torch.Tensor:
 
 def train_on_buffer(student: PixelPolicy, opt: torch.optim.Optimizer, buffer: ChunkBuffer, epochs: int,
                     batch: int, rng: np.random.Generator, max_grad_norm: float = 1.0,
-                    ema: WeightEMA | None = None) -> dict:
-    """``epochs`` passes over the buffer's chunks in random batches of ``batch`` chunks; ``ema``,
-    if given, is updated after every optimizer step."""
+                    ema: WeightEMA | None = None, chunks: np.ndarray | None = None) -> dict:
+    """``epochs`` passes over the buffer's chunks (or only its slots ``chunks``) in random batches of
+    ``batch`` chunks; ``ema``, if given, is updated after every optimizer step."""
     student.train()
-    held = buffer.held()
+    held = buffer.held() if chunks is None else np.asarray(chunks)
     losses, samples = [], 0
     t0 = time.perf_counter()
     for _ in range(epochs):
@@ -573,11 +573,11 @@ def train_on_buffer(student: PixelPolicy, opt: torch.optim.Optimizer, buffer: Ch
 
 
 @torch.no_grad()
-def buffer_loss(student: PixelPolicy, buffer: ChunkBuffer, batch: int = 16) -> float:
-    """Label loss over the whole buffer, without training: the mean over every valid sample,
-    with the samples' label weights (the loss training minimises)."""
+def buffer_loss(student: PixelPolicy, buffer: ChunkBuffer, batch: int = 16, chunks: np.ndarray | None = None) -> float:
+    """Label loss over the whole buffer (or only its slots ``chunks``), without training: the mean over
+    every valid sample, with the samples' label weights (the loss training minimises)."""
     student.eval()
-    held = buffer.held()
+    held = buffer.held() if chunks is None else np.asarray(chunks)
     tot, n = 0.0, 0.0
     for i in range(0, len(held), batch):
         b = buffer.get(held[i:i + batch])
