@@ -27,13 +27,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from training.distill import ChunkBuffer, buffer_loss, make_student, train_on_buffer
+from training.distill import ChunkBuffer, buffer_losses, load_student_weights, make_student, train_on_buffer
 from training.onnx_import import pixel_student_from_onnx
 
 
 def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, lr: float = 3e-5,
-        held_out: float = 0.2, seed: int = 0, log=print) -> dict:
-    """Train on the run's buffer less a held-out share of its chunks; the losses before and after each epoch."""
+        held_out: float = 0.2, seed: int = 0, aux_weight: float | None = None, log=print) -> dict:
+    """Train on the run's buffer less a held-out share of its chunks; the losses before and after each epoch.
+    ``aux_weight``: the auxiliary gap-moment loss's weight (None: the run's own; > 0 needs a buffer
+    with the gap moments, i.e. one written since they are kept)."""
     run = Path(run)
     ck = torch.load(run / "checkpoint.pt", weights_only=False, map_location="cpu")
     a = ck["args"]
@@ -49,34 +51,49 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
         raise ValueError(f"{run}: {len(chunks)} chunk(s) in the buffer, too few to hold some out")
     val, train = chunks[:n_val], chunks[n_val:]
     probe = train[:n_val]  # as many training chunks as held-out ones (where there are), for a like-for-like loss
-    student = make_student(a)
+    aux_weight = float(a.get("aux_weight") or 0.0) if aux_weight is None else float(aux_weight)
+    if not aux_weight >= 0:
+        raise ValueError(f"--aux-weight must be >= 0, got {aux_weight}")
+    if aux_weight > 0 and not np.isfinite(buffer.aux[train]).all(-1)[buffer.valid[train]].any():
+        raise ValueError(f"{run}: its buffer holds no gap moments (written before they were kept): "
+                         "no auxiliary loss to train on")
+    student = make_student({**a, "aux_weight": aux_weight})
     try:
         if init_from is None:
-            student.load_state_dict(ck["student"])
+            load_student_weights(student, ck["student"])
             source = f"{run}/checkpoint.pt"
             log("note: the run's own student has trained on every chunk of its buffer, the held-out ones too; "
                 "pass --init-from the student the run started from for a held-out test")
         elif str(init_from).endswith(".onnx"):
-            student.load_state_dict(pixel_student_from_onnx(init_from)[0].state_dict())
+            load_student_weights(student, pixel_student_from_onnx(init_from)[0].state_dict())
             source = str(init_from)
         else:
-            student.load_state_dict(torch.load(init_from, weights_only=False, map_location="cpu")["student"])
+            load_student_weights(student, torch.load(init_from, weights_only=False, map_location="cpu")["student"])
             source = str(init_from)
     except (KeyError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
         raise ValueError(f"--init-from {init_from}: not a student of this run's network ({type(e).__name__}: {e})"
                          ) from None
     opt = torch.optim.Adam(student.parameters(), lr=lr)
-    rows = [{"epoch": 0, "train": buffer_loss(student, buffer, chunks=probe),
-             "held_out": buffer_loss(student, buffer, chunks=val), "wall_s": 0.0}]
+
+    def row(ep: int, wall: float) -> dict:
+        tr, ho = buffer_losses(student, buffer, chunks=probe), buffer_losses(student, buffer, chunks=val)
+        r = {"epoch": ep, "train": tr["label"], "held_out": ho["label"], "wall_s": round(wall, 1)}
+        if aux_weight > 0:
+            r.update(train_aux=tr["aux"], held_out_aux=ho["aux"])
+        aux = f" (aux: train {r['train_aux']:.5f} held-out {r['held_out_aux']:.5f})" if aux_weight > 0 else ""
+        log(f"epoch {ep}: train {r['train']:.6f} held-out {r['held_out']:.6f}{aux}" + (f" ({wall:.0f} s)" if ep else ""))
+        return r
+
     log(f"{len(chunks)} chunks of {a['chunk_len']} steps: {len(train)} to train on, {n_val} held out; "
-        f"student from {source}; epoch 0: train {rows[0]['train']:.6f} held-out {rows[0]['held_out']:.6f}")
+        f"student from {source}" + (f"; auxiliary loss weight {aux_weight:g}" if aux_weight > 0 else ""))
+    rows = [row(0, 0.0)]
     for ep in range(1, epochs + 1):
         t0 = time.perf_counter()
-        train_on_buffer(student, opt, buffer, 1, a["batch"], rng, a.get("max_grad_norm", 1.0), chunks=train)
-        rows.append({"epoch": ep, "train": buffer_loss(student, buffer, chunks=probe),
-                     "held_out": buffer_loss(student, buffer, chunks=val), "wall_s": round(time.perf_counter() - t0, 1)})
-        log(f"epoch {ep}: train {rows[-1]['train']:.6f} held-out {rows[-1]['held_out']:.6f} ({rows[-1]['wall_s']:.0f} s)")
-    return {"run": str(run), "init_from": source, "lr": lr, "chunks": int(len(chunks)), "held_out_chunks": int(n_val),
+        train_on_buffer(student, opt, buffer, 1, a["batch"], rng, a.get("max_grad_norm", 1.0), chunks=train,
+                        aux_weight=aux_weight)
+        rows.append(row(ep, time.perf_counter() - t0))
+    return {"run": str(run), "init_from": source, "lr": lr, "aux_weight": aux_weight,
+            "chunks": int(len(chunks)), "held_out_chunks": int(n_val),
             "chunk_len": int(a["chunk_len"]), "epochs": rows,
             "split": {"train": sorted(int(c) for c in train), "held_out": sorted(int(c) for c in val)}}
 
@@ -92,6 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr", type=float, default=3e-5, help="Adam's step size (default 3e-5)")
     p.add_argument("--held-out", type=float, default=0.2, help="share of the chunks held out (default 0.2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split and the batch order (default 0)")
+    p.add_argument("--aux-weight", type=float, default=None,
+                   help="weight of the auxiliary gap-moment loss to train with (default: the run's own --aux-weight); "
+                        "needs a buffer that holds the gap moments")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object at the end")
     args = p.parse_args(argv)
@@ -100,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     try:
-        res = fit(args.run, args.init_from, args.epochs, args.lr, args.held_out, args.seed,
+        res = fit(args.run, args.init_from, args.epochs, args.lr, args.held_out, args.seed, args.aux_weight,
                   log=(lambda m: print(m, file=sys.stderr, flush=True)) if args.json else print)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -68,7 +68,7 @@ from sim_bridge.rewards import RewardConfig
 from .averaging import WeightEMA, average_checkpoints, snapshot_files
 from .onnx_import import is_onnx, pixel_student_from_onnx
 from .runlog import checkpoint_file
-from .student import PixelPolicy, chunk_loss
+from .student import GAP_MOMENT_DIM, PixelPolicy, chunk_losses, gap_moments
 
 
 # --- arguments -------------------------------------------------------------------------------
@@ -185,6 +185,11 @@ class DistillArgs:
     channels: tuple[int, ...] = (16, 32, 64, 64)
     feature_dim: int = 128
     head: tuple[int, ...] = (128,)
+    aux_weight: float = 0.0
+    """> 0: the student gains an auxiliary head (GRU output -> the gap's centre and covariance in the
+    body frame, :func:`training.student.gap_moments`, from the privileged gap points) and its mean square
+    error joins the loss with this weight: a lesson in where the gap is for the encoder and the GRU.
+    The head is not exported (the deployed graph is the same). 0: no head"""
     seed: int = 0
     out: str = "runs/student"
     torch_threads: int = 2
@@ -283,9 +288,11 @@ class ChunkBuffer:
     [L, 4] (the teacher's normalised action), weight [L] (the label's loss weight), start [L]
     (episode starts: the GRU state is zeroed before that step), valid [L] (written steps), h0
     [hidden] (the student's GRU state at the chunk's first step, as computed during
-    collection). When full, new chunks overwrite the oldest."""
+    collection), aux [L, 9] (the gap's :func:`~training.student.gap_moments`, the auxiliary
+    head's target; NaN where unknown, e.g. in a buffer kept by a run older than the field).
+    When full, new chunks overwrite the oldest."""
 
-    ARRAYS = ("depth", "mask", "proprio", "label", "weight", "start", "valid", "h0")
+    ARRAYS = ("depth", "mask", "proprio", "label", "weight", "start", "valid", "h0", "aux")
 
     def __init__(self, capacity_samples: int, chunk_len: int, hidden: int, path: str | Path | None = None):
         self.L = int(chunk_len)
@@ -308,6 +315,7 @@ class ChunkBuffer:
                 arr = np.lib.format.open_memmap(self.path / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
             setattr(self, name, arr)
         self.weight[:] = 1.0
+        self.aux[:] = np.nan
 
     def _layout(self, hidden: int) -> dict:
         C, L = self.capacity, self.L
@@ -315,7 +323,7 @@ class ChunkBuffer:
         return {"depth": ((C, L, H, W), np.uint16), "mask": ((C, L, H, W), np.uint8),
                 "proprio": ((C, L, PROPRIO_DIM), np.float32), "label": ((C, L, ACTION_DIM), np.float32),
                 "weight": ((C, L), np.float32), "start": ((C, L), bool), "valid": ((C, L), bool),
-                "h0": ((C, hidden), np.float32)}
+                "h0": ((C, hidden), np.float32), "aux": ((C, L, GAP_MOMENT_DIM), np.float32)}
 
     def state_dict(self) -> dict:
         """The ring's position (its contents are the arrays, on disk with ``path``)."""
@@ -340,6 +348,10 @@ class ChunkBuffer:
         buf.L, buf.capacity, buf.path = int(state["chunk_len"]), int(state["capacity"]), Path(path)
         for name, (shape, dtype) in buf._layout(hidden).items():
             f = buf.path / f"{name}.npy"
+            if name == "aux" and not f.exists():  # kept by a run older than the field: targets unknown
+                arr = np.lib.format.open_memmap(f, mode="w+", dtype=dtype, shape=shape)
+                arr[:] = np.nan
+                arr.flush()
             if not f.exists():
                 raise FileNotFoundError(f"{f}: missing from the kept buffer")
             arr = np.lib.format.open_memmap(f, mode="r+")
@@ -356,7 +368,7 @@ class ChunkBuffer:
     @staticmethod
     def bytes_per_sample() -> int:
         _, H, W = IMAGE_SHAPE
-        return H * W * (2 + 1) + 4 * (PROPRIO_DIM + ACTION_DIM + 1) + 2
+        return H * W * (2 + 1) + 4 * (PROPRIO_DIM + ACTION_DIM + 1 + GAP_MOMENT_DIM) + 2
 
     def check_fits(self, n: int) -> None:
         if n > self.capacity:
@@ -373,27 +385,30 @@ class ChunkBuffer:
         self.valid[slots] = False
         self.start[slots] = False
         self.h0[slots] = 0.0
+        self.aux[slots] = np.nan
         return slots
 
     def write(self, slots: np.ndarray, j: int, image: np.ndarray, proprio: np.ndarray, label: np.ndarray,
-              start: np.ndarray, weight: np.ndarray | None = None) -> None:
+              start: np.ndarray, weight: np.ndarray | None = None, aux: np.ndarray | None = None) -> None:
         """Write step ``j`` of the chunks ``slots`` (one per env): image [n, 2, H, W] float (depth m),
-        ``weight`` [n] the labels' loss weights (default 1)."""
+        ``weight`` [n] the labels' loss weights (default 1), ``aux`` [n, 9] the gap moments (default unknown)."""
         self.depth[slots, j] = np.rint(image[:, 0] * (1.0 / CAMERA.depth_scale_m)).astype(np.uint16)
         self.mask[slots, j] = image[:, 1] > 0.5
         self.proprio[slots, j] = proprio
         self.label[slots, j] = label
         self.weight[slots, j] = 1.0 if weight is None else weight
         self.start[slots, j] = start
+        self.aux[slots, j] = np.nan if aux is None else aux
         self.valid[slots, j] = True
 
-    def add(self, image, proprio, label, start, valid=None, h0=None) -> np.ndarray:
+    def add(self, image, proprio, label, start, valid=None, h0=None, aux=None) -> np.ndarray:
         """Append whole chunks: image [n, L, 2, H, W], proprio [n, L, 12], label [n, L, 4],
-        start [n, L] (and optional valid [n, L], h0 [n, hidden]). Returns their slots."""
+        start [n, L] (and optional valid [n, L], h0 [n, hidden], aux [n, L, 9]). Returns their slots."""
         n = len(image)
         slots = self.reserve(n)
         for j in range(self.L):
-            self.write(slots, j, image[:, j], proprio[:, j], label[:, j], start[:, j])
+            self.write(slots, j, image[:, j], proprio[:, j], label[:, j], start[:, j],
+                       aux=None if aux is None else aux[:, j])
         if valid is not None:
             self.valid[slots] = valid
         if h0 is not None:
@@ -402,7 +417,7 @@ class ChunkBuffer:
 
     def get(self, idx: np.ndarray) -> dict:
         """Torch tensors of the chunks ``idx``: image [B, L, 2, H, W] float32 (depth m, mask),
-        proprio, label, weight, start, valid, h0 [1, B, hidden]."""
+        proprio, label, weight, start, valid, h0 [1, B, hidden], aux [B, L, 9] (NaN: unknown)."""
         idx = np.sort(np.asarray(idx))  # sequential reads
         n, (C, H, W) = len(idx), IMAGE_SHAPE
         # built channels-last ([..., H, W, C] in memory), the layout the student's CNN trains fastest in
@@ -413,7 +428,8 @@ class ChunkBuffer:
         return {"image": image, "proprio": torch.from_numpy(self.proprio[idx]),
                 "label": torch.from_numpy(self.label[idx]), "weight": torch.from_numpy(self.weight[idx]),
                 "start": torch.from_numpy(self.start[idx]),
-                "valid": torch.from_numpy(self.valid[idx]), "h0": torch.from_numpy(self.h0[idx]).unsqueeze(0)}
+                "valid": torch.from_numpy(self.valid[idx]), "h0": torch.from_numpy(self.h0[idx]).unsqueeze(0),
+                "aux": torch.from_numpy(self.aux[idx])}
 
     def held(self) -> np.ndarray:
         """Indices of the chunks that hold at least one sample."""
@@ -504,7 +520,8 @@ class Collector:
             t_teacher += time.perf_counter() - tt
             t_student += tt - ts
             w = None if self.label_weight is None else self.label_weight(self._xg())
-            buffer.write(slots[k], j, image, proprio, a_t, self.start, w)
+            aux = np.concatenate([gap_moments(o.get("gap_points_clean", o["gap_points"])) for o in self.obs])
+            buffer.write(slots[k], j, image, proprio, a_t, self.start, w, aux)
             se = ((a_s - a_t) ** 2).mean(axis=1)
             se_all += float(se.sum())
             se_student += float(se[self.student_drives].sum())
@@ -538,60 +555,100 @@ class Collector:
 
 
 # --- training ---------------------------------------------------------------------------------
-def batch_loss(student: PixelPolicy, b: dict) -> torch.Tensor:
-    """:func:`chunk_loss` of a batch from :meth:`ChunkBuffer.get` (its label weights included)."""
-    return chunk_loss(student, b["image"], b["proprio"], b["label"], b["start"], b["valid"], b["h0"], b["weight"])
+def batch_losses(student: PixelPolicy, b: dict, aux: bool = False) -> dict:
+    """:func:`~training.student.chunk_losses` of a batch from :meth:`ChunkBuffer.get` (its label
+    weights included; the auxiliary term only with ``aux``)."""
+    return chunk_losses(student, b["image"], b["proprio"], b["label"], b["start"], b["valid"], b["h0"], b["weight"],
+                        b["aux"] if aux else None)
+
+
+def batch_loss(student: PixelPolicy, b: dict, aux_weight: float = 0.0) -> torch.Tensor:
+    """The loss training minimises on a batch: the label loss, plus ``aux_weight`` x the auxiliary
+    gap-moment loss (where the student has the head and the batch's targets are known)."""
+    parts = batch_losses(student, b, aux=aux_weight > 0)
+    return parts["label"] if parts["aux"] is None else parts["label"] + aux_weight * parts["aux"]
 
 
 def train_on_buffer(student: PixelPolicy, opt: torch.optim.Optimizer, buffer: ChunkBuffer, epochs: int,
                     batch: int, rng: np.random.Generator, max_grad_norm: float = 1.0,
-                    ema: WeightEMA | None = None, chunks: np.ndarray | None = None) -> dict:
+                    ema: WeightEMA | None = None, chunks: np.ndarray | None = None, aux_weight: float = 0.0) -> dict:
     """``epochs`` passes over the buffer's chunks (or only its slots ``chunks``) in random batches of
-    ``batch`` chunks; ``ema``, if given, is updated after every optimizer step."""
+    ``batch`` chunks, minimising :func:`batch_loss` (``aux_weight``: its auxiliary term's weight);
+    ``ema``, if given, is updated after every optimizer step. "loss" / "aux_loss": the last
+    epoch's mean label / auxiliary loss (NaN without one)."""
     student.train()
     held = buffer.held() if chunks is None else np.asarray(chunks)
-    losses, samples = [], 0
+    losses, aux_losses, samples = [], [], 0
     t0 = time.perf_counter()
     for _ in range(epochs):
         perm = rng.permutation(held)
-        losses = []
+        losses, aux_losses = [], []
         for i in range(0, len(perm), batch):
             b = buffer.get(perm[i:i + batch])
-            loss = batch_loss(student, b)
+            parts = batch_losses(student, b, aux=aux_weight > 0)
+            loss = parts["label"]
+            if parts["aux"] is not None:
+                loss = loss + aux_weight * parts["aux"]
+                aux_losses.append(parts["aux"].item())
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(student.parameters(), max_grad_norm)
             opt.step()
             if ema is not None:
                 ema.update(student)
-            losses.append(loss.item())
+            losses.append(parts["label"].item())
             samples += int(b["valid"].sum())
     wall = time.perf_counter() - t0
     student.eval()
-    return {"loss": float(np.mean(losses)) if losses else float("nan"), "samples": samples, "wall_s": wall,
+    return {"loss": float(np.mean(losses)) if losses else float("nan"),
+            "aux_loss": float(np.mean(aux_losses)) if aux_losses else float("nan"), "samples": samples, "wall_s": wall,
             "samples_per_s": samples / max(wall, 1e-9)}
 
 
 @torch.no_grad()
-def buffer_loss(student: PixelPolicy, buffer: ChunkBuffer, batch: int = 16, chunks: np.ndarray | None = None) -> float:
-    """Label loss over the whole buffer (or only its slots ``chunks``), without training: the mean over
-    every valid sample, with the samples' label weights (the loss training minimises)."""
+def buffer_losses(student: PixelPolicy, buffer: ChunkBuffer, batch: int = 16, chunks: np.ndarray | None = None) -> dict:
+    """Losses over the whole buffer (or only its slots ``chunks``), without training: "label", the mean
+    over every valid sample with the samples' label weights (the loss training minimises); "aux", the
+    auxiliary head's mean square error over the samples whose gap moments are known (NaN without a
+    head or targets)."""
     student.eval()
     held = buffer.held() if chunks is None else np.asarray(chunks)
-    tot, n = 0.0, 0.0
+    tot, n, aux_tot, aux_n = 0.0, 0.0, 0.0, 0
     for i in range(0, len(held), batch):
         b = buffer.get(held[i:i + batch])
-        w = float((b["valid"] * b["weight"]).sum())  # batch_loss is the weighted mean over this
-        tot += batch_loss(student, b).item() * w
+        w = float((b["valid"] * b["weight"]).sum())  # the label loss is the weighted mean over this
+        parts = batch_losses(student, b, aux=student.aux_head is not None)
+        tot += parts["label"].item() * w
         n += w
-    return tot / max(n, 1e-9)
+        if parts["aux"] is not None:
+            k = int((b["valid"].bool() & torch.isfinite(b["aux"]).all(-1)).sum())  # the aux loss's mean is over this
+            aux_tot += parts["aux"].item() * k
+            aux_n += k
+    return {"label": tot / max(n, 1e-9), "aux": aux_tot / aux_n if aux_n else float("nan")}
+
+
+def buffer_loss(student: PixelPolicy, buffer: ChunkBuffer, batch: int = 16, chunks: np.ndarray | None = None) -> float:
+    """The label loss of :func:`buffer_losses`."""
+    return buffer_losses(student, buffer, batch, chunks)["label"]
 
 
 # --- checkpoints ------------------------------------------------------------------------------
 def make_student(args: DistillArgs | dict) -> PixelPolicy:
+    """A fresh student of the run's architecture (with the auxiliary head where ``aux_weight`` > 0)."""
     a = asdict(args) if isinstance(args, DistillArgs) else args
     return PixelPolicy(a["hidden"], tuple(a["channels"]), a["feature_dim"], tuple(a["head"]),
-                       init_action=torch.tensor(HOVER_ACTION, dtype=torch.float32))
+                       init_action=torch.tensor(HOVER_ACTION, dtype=torch.float32),
+                       aux_dim=GAP_MOMENT_DIM if float(a.get("aux_weight") or 0.0) > 0 else 0)
+
+
+def load_student_weights(student: PixelPolicy, state: dict) -> None:
+    """Load ``state`` into ``student`` where only the auxiliary head may differ: a student without one
+    (an ONNX file, an older run) starts a run with one with the head fresh, and a run without one
+    takes a student with one less its head. Any other missing or unexpected key raises ``RuntimeError``."""
+    missing, unexpected = student.load_state_dict(state, strict=False)
+    bad = [k for k in (*missing, *unexpected) if not k.startswith("aux_head.")]
+    if bad:
+        raise RuntimeError(f"the student's weights do not fit this network: {', '.join(bad[:6])}")
 
 
 def save_checkpoint(path: Path, student, opt, args: DistillArgs, iteration: int, counters: dict,
@@ -678,7 +735,7 @@ def init_student(student: PixelPolicy, args: DistillArgs) -> dict:
                     "feature_dim": src.encoder.out_dim,
                     "head": tuple(int(m.out_features) for m in src.head if isinstance(m, torch.nn.Linear))[:-1]},
                    path)
-        student.load_state_dict(src.state_dict())
+        load_student_weights(student, src.state_dict())
         lineage = {"path": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
                    "teachers": tr.get("teachers", []), "iterations": int(tr.get("iterations", 0)),
                    "env_steps": int(tr.get("env_steps", 0)), "wall_s": round(float(tr.get("wall_s", 0.0)), 1)}
@@ -693,7 +750,7 @@ def init_student(student: PixelPolicy, args: DistillArgs) -> dict:
     if not isinstance(ck, dict) or "student" not in ck:
         raise ValueError(f"--init-from {path}: not a distillation checkpoint (no student in it)")
     check_arch(arch(ck["args"]), path)
-    student.load_state_dict(ck["student"])
+    load_student_weights(student, ck["student"])
     lineage = {"path": str(path), "teachers": ck.get("teachers", []), "iterations": int(ck["iteration"]),
                "env_steps": int(ck["env_steps"]), "wall_s": round(float(ck["wall_s"]), 1)}
     for k in ("averaged_from", "init_from"):
@@ -719,6 +776,8 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
               + (f", {a.get('cem_rounds')} rounds per first plan and {a.get('cem_replan_rounds')} per re-plan"
                  if (a.get("cem_rounds", 8), a.get("cem_replan_rounds", 2)) != (8, 2) else "") + ")"
               if cem > 2 else "teacher-labelled")
+    if float(a.get("aux_weight") or 0.0) > 0:
+        labels += f"; an auxiliary loss on the gap's centre and covariance, weight {float(a['aux_weight']):g}"
     return {"algorithm": f"online distillation: behaviour cloning + DAgger ({labels})",
             "teachers": ck.get("teachers", []),
             "gaps": [a["gaps"]] + ([a["gaps2"]] if a.get("gaps2") else []),
@@ -759,6 +818,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
         raise ValueError(f"--drive-mean must be >= 1 snapshot, got {args.drive_mean}")
     if not 0.0 <= args.ema_decay < 1.0:
         raise ValueError(f"--ema-decay must be in [0, 1), got {args.ema_decay}")
+    if not args.aux_weight >= 0:
+        raise ValueError(f"--aux-weight must be >= 0, got {args.aux_weight}")
     groups = make_groups(args)
     N, L = args.num_envs, args.chunk_len
     bc_T, it_T = args.steps_per_env(args.bc_steps), args.steps_per_env(args.steps_per_iter)
@@ -823,6 +884,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
                "train_s"]
     if len(groups) > 1:
         fields_ += [f"success_rate_{g.label}" for g in groups] + [f"normalized_return_{g.label}" for g in groups]
+    if args.aux_weight > 0:  # only then: the columns of older runs' files stay as they were
+        fields_ += ["aux_loss"]
     new_file = not csv_path.exists()
     csv_f = open(csv_path, "a", newline="")
     writer = csv.DictWriter(csv_f, fieldnames=fields_)
@@ -855,7 +918,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
         student.update_norms(torch.from_numpy(buffer.proprio[st["slots"]]))
         # ---- train on the aggregated buffer ----
         tr = train_on_buffer(student, opt, buffer, args.bc_epochs if it == 0 else args.epochs, args.batch, rng,
-                             args.max_grad_norm, ema)
+                             args.max_grad_norm, ema, aux_weight=args.aux_weight)
         counters["samples_trained"] += tr["samples"]
         wall = wall_prev + time.perf_counter() - t_start
         counters["wall_s"] = wall
@@ -884,6 +947,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
                 m = s & (st["group"] == i)
                 row[f"success_rate_{g.label}"] = _rate(outc[m], SUCCESS)
                 row[f"normalized_return_{g.label}"] = float(nret[m].mean()) if m.any() else float("nan")
+        if args.aux_weight > 0:
+            row["aux_loss"] = tr["aux_loss"]
         writer.writerow(row)
         csv_f.flush()
         last = row
@@ -891,7 +956,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
             log(f"it {it + 1}/{args.iterations} {phase} beta {beta:.3f} | steps {counters['env_steps']:,} "
                 f"buffer {row['buffer_samples']:,} | student SR {row['success_rate']:.3f} ret "
                 f"{row['normalized_return']:.3f} (n={row['episodes']}) teacher SR {row['teacher_success_rate']:.3f} "
-                f"(n={row['teacher_episodes']}) | label mse {row['label_mse']:.4f} train loss {tr['loss']:.4f} | "
+                f"(n={row['teacher_episodes']}) | label mse {row['label_mse']:.4f} train loss {tr['loss']:.4f}"
+                + (f" aux {tr['aux_loss']:.4f}" if args.aux_weight > 0 else "") + " | "
                 f"{row['env_steps_per_s']:,} steps/s, render {row['render_fps']:,} fps, train "
                 f"{row['train_samples_per_s']:,} samples/s | collect {row['collect_s']}s train {row['train_s']}s")
         buffer.flush()  # the files hold what the checkpoint's ring position describes
@@ -1034,6 +1100,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="with --noise: the teacher labels from the student's noisy, delayed sensors instead of the "
                         "clean ones (for a teacher trained with the noise, `teacher --noise`)")
     p.add_argument("--hidden", type=int, default=d.hidden, help=f"GRU hidden size (default {d.hidden})")
+    p.add_argument("--aux-weight", dest="aux_weight", type=float, default=d.aux_weight, metavar="W",
+                   help="give the student an auxiliary head that predicts the gap's centre and covariance in the body "
+                        "frame (from the privileged gap points) and add W x its mean square error to the loss; the "
+                        "head is not exported (default 0: none)")
     p.add_argument("--max-episode-steps", dest="max_episode_steps", type=int, default=d.max_episode_steps,
                    help=f"episode time limit in control steps (default {d.max_episode_steps})")
     p.add_argument("--seed", type=int, default=d.seed, help=f"seed (default {d.seed})")
@@ -1062,6 +1132,9 @@ def run(ns: argparse.Namespace) -> int:
         return 2
     if not 0.0 <= args.ema_decay < 1.0:
         print(f"error: --ema-decay must be in [0, 1), got {args.ema_decay}", file=sys.stderr)
+        return 2
+    if not args.aux_weight >= 0:
+        print(f"error: --aux-weight must be >= 0, got {args.aux_weight}", file=sys.stderr)
         return 2
     if args.teacher_cem and (args.teacher_cem < 3 or args.teacher_lookahead > 1 or args.noise
                              or min(args.cem_replan_every, args.cem_knots, args.cem_knot_steps, args.cem_rounds,

@@ -14,17 +14,44 @@ Two ways to run it, same weights and the same numbers:
   flags that zero the state *before* that step.
 * :meth:`PixelPolicy.forward` (= :meth:`step`) for deployment and export: one step,
   ``(image, proprio, h_in) -> (action, command, h_out)``.
+
+With ``aux_dim > 0`` the student also has an auxiliary head, GRU output -> :func:`gap_moments` of
+the gap (its centre and spread in the body frame), trained beside the action in distillation
+(``--aux-weight``) so that the encoder is taught where the gap is; it is not part of
+:meth:`step`, so the exported graph and the deployed policy are the same without it.
 """
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 
 from gaprt.contract import ACTION_DIM, CAMERA, COMMAND_HIGH, COMMAND_LOW, IMAGE_SHAPE, PROPRIO_DIM
 
 from .networks import RunningNorm, mlp
+
+GAP_MOMENT_DIM = 9
+GAP_CENTRE_SCALE_M = 2.0  # the centre's coordinates are divided by this
+GAP_SPREAD_SCALE_M2 = 0.03  # the second moments by this (the hard gaps' largest: ~0.01-0.05 m^2)
+_UPPER = np.triu_indices(3)
+
+
+def gap_moments(points: np.ndarray) -> np.ndarray:
+    """The gap's first two moments, the auxiliary head's target: ``points`` [N, K, 3] (the gap edge's
+    points, body FRD, m; e.g. ``obs["gap_points"]``) -> [N, 9] float32 = centre [N, 3] / 2 m and the
+    upper triangle (xx, xy, xz, yy, yz, zz) of the points' covariance about it / 0.03 m^2.
+
+    Invariant to the points' order, so a gap rolled by 180 deg (the same hole for the rectangle,
+    the rhombus, the ellipse and the parallelogram) has one target; the covariance's principal
+    axis is the gap's long side, the bank it needs, and its smallest the wall's normal."""
+    p = np.asarray(points, dtype=np.float64)
+    c = p.mean(axis=1)
+    d = p - c[:, None]
+    cov = np.einsum("nki,nkj->nij", d, d) / p.shape[1]
+    return np.concatenate([c / GAP_CENTRE_SCALE_M, cov[:, _UPPER[0], _UPPER[1]] / GAP_SPREAD_SCALE_M2],
+                          axis=1).astype(np.float32)
 
 
 class PixelEncoder(nn.Module):
@@ -59,13 +86,16 @@ class PixelPolicy(nn.Module):
     """Pixel student: CNN + proprioception -> GRU (1 layer) -> MLP -> tanh (see module doc)."""
 
     def __init__(self, hidden: int = 128, channels: tuple[int, ...] = (16, 32, 64, 64), feature_dim: int = 128,
-                 head: tuple[int, ...] = (128,), init_action: torch.Tensor | None = None):
+                 head: tuple[int, ...] = (128,), init_action: torch.Tensor | None = None, aux_dim: int = 0):
         super().__init__()
         self.hidden = int(hidden)
+        self.aux_dim = int(aux_dim)
         self.encoder = PixelEncoder(tuple(channels), feature_dim)
         self.proprio_norm = RunningNorm(PROPRIO_DIM)
         self.gru = nn.GRU(self.encoder.out_dim + PROPRIO_DIM, self.hidden, num_layers=1)
         self.head = mlp([self.hidden, *head, ACTION_DIM], out_gain=0.01)
+        # training only (gap_moments from the GRU output); not in step(), so not exported
+        self.aux_head = mlp([self.hidden, 64, self.aux_dim]) if self.aux_dim else None
         # per-channel input scale: depth m -> [0, 1], mask unchanged
         scale = torch.ones(IMAGE_SHAPE[0], 1, 1)
         scale[0] = 1.0 / CAMERA.max_depth_m
@@ -105,10 +135,11 @@ class PixelPolicy(nn.Module):
 
     # --- sequences (training) -------------------------------------------------------------
     def sequence(self, image: torch.Tensor, proprio: torch.Tensor, h0: torch.Tensor | None = None,
-                 starts: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                 starts: torch.Tensor | None = None, outputs: bool = False):
         """Run chunks: image [B, T, 2, H, W], proprio [B, T, 12], h0 [1, B, hidden] (None: zeros),
         starts [B, T] bool (True: step t is the first of an episode, the state is zeroed
-        before it; None: no resets). Returns (pre-squash action [B, T, 4], h_T [1, B, hidden]).
+        before it; None: no resets). Returns (pre-squash action [B, T, 4], h_T [1, B, hidden]),
+        and with ``outputs`` also the GRU outputs [B, T, hidden] (what the heads read).
 
         The CNN runs once over all B*T frames; the GRU runs over the longest stretches
         without a reset in any chunk (one cuDNN/MKL call each), zeroing the state of the
@@ -133,22 +164,41 @@ class PixelPolicy(nn.Module):
                 ys.append(y)
             y = torch.cat(ys, dim=0)
         pre = self.head(y) + self.mean_bias  # [T, B, 4]
+        if outputs:
+            return pre.transpose(0, 1), h, y.transpose(0, 1)
         return pre.transpose(0, 1), h
+
+
+def chunk_losses(student: PixelPolicy, image: torch.Tensor, proprio: torch.Tensor, label: torch.Tensor,
+                 starts: torch.Tensor, valid: torch.Tensor, h0: torch.Tensor | None = None,
+                 weight: torch.Tensor | None = None, aux: torch.Tensor | None = None) -> dict:
+    """The losses of one batch of chunks, {"label": ..., "aux": ... or None}.
+
+    "label", the behaviour-cloning loss: MSE between the student's squashed (normalised, [-1, 1])
+    action and the teacher's normalised action ``label [B, T, 4]``, averaged over the ``valid [B, T]``
+    steps only (weighted by ``weight [B, T]`` if given). The GRU starts from ``h0`` and is zeroed where
+    ``starts`` is True (truncated BPTT over the chunk).
+    "aux" (a student with an aux head, and ``aux [B, T, 9]`` given: :func:`gap_moments`, NaN where
+    unknown): MSE of the head's prediction, over the valid steps whose target is known, unweighted;
+    None when no step has one."""
+    pre, _, y = student.sequence(image, proprio, h0, starts, outputs=True)
+    se = (torch.tanh(pre) - label).pow(2).mean(-1)
+    v = valid.to(se.dtype)
+    if weight is not None:
+        v = v * weight.to(se.dtype)
+    out = {"label": (se * v).sum() / v.sum().clamp_min(1e-9), "aux": None}
+    if aux is not None and student.aux_head is not None:
+        known = valid.bool() & torch.isfinite(aux).all(-1)
+        if bool(known.any()):
+            out["aux"] = (student.aux_head(y[known]) - aux[known]).pow(2).mean()
+    return out
 
 
 def chunk_loss(student: PixelPolicy, image: torch.Tensor, proprio: torch.Tensor, label: torch.Tensor,
                starts: torch.Tensor, valid: torch.Tensor, h0: torch.Tensor | None = None,
                weight: torch.Tensor | None = None) -> torch.Tensor:
-    """Behaviour-cloning loss of one batch of chunks: MSE between the student's squashed
-    (normalised, [-1, 1]) action and the teacher's normalised action ``label [B, T, 4]``,
-    averaged over the ``valid [B, T]`` steps only (weighted by ``weight [B, T]`` if given).
-    The GRU starts from ``h0`` and is zeroed where ``starts`` is True (truncated BPTT over the chunk)."""
-    pre, _ = student.sequence(image, proprio, h0, starts)
-    se = (torch.tanh(pre) - label).pow(2).mean(-1)
-    v = valid.to(se.dtype)
-    if weight is not None:
-        v = v * weight.to(se.dtype)
-    return (se * v).sum() / v.sum().clamp_min(1e-9)
+    """The behaviour-cloning loss of :func:`chunk_losses` (the action's, no auxiliary term)."""
+    return chunk_losses(student, image, proprio, label, starts, valid, h0, weight)["label"]
 
 
 def count_parameters(module: nn.Module) -> int:
