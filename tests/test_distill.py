@@ -644,3 +644,138 @@ def test_buffer_fit_holds_chunks_out_and_reports_the_loss_on_both_sides(teacher,
     distill(DistillArgs(**_tiny(teacher, ram, dagger_iterations=0, keep_buffer=False)), log=lambda m: None)
     with pytest.raises(FileNotFoundError, match="no kept buffer"):
         bf.fit(ram)
+
+
+# --- the auxiliary gap-moment loss (--aux-weight) -----------------------------------------------
+def test_gap_moments_are_the_centre_and_covariance_whatever_the_points_order():
+    from training.student import GAP_CENTRE_SCALE_M, GAP_SPREAD_SCALE_M2, gap_moments
+
+    rng = np.random.default_rng(0)
+    # a 0.4 m x 0.2 m rectangle's corners, 3 m ahead (body FRD: x forward, y right, z down), long side along y
+    pts = np.array([[[3.0, 0.2, 0.1], [3.0, -0.2, 0.1], [3.0, -0.2, -0.1], [3.0, 0.2, -0.1]]]) + [0.0, 0.5, -0.3]
+    m = gap_moments(pts)
+    assert m.shape == (1, 9) and m.dtype == np.float32
+    np.testing.assert_allclose(m[0, :3] * GAP_CENTRE_SCALE_M, [3.0, 0.5, -0.3], atol=1e-6)
+    # upper triangle xx, xy, xz, yy, yz, zz: the corners spread 0.2 m along y, 0.1 m along z, none along x
+    np.testing.assert_allclose(m[0, 3:] * GAP_SPREAD_SCALE_M2, [0, 0, 0, 0.04, 0, 0.01], atol=1e-7)
+    np.testing.assert_array_equal(gap_moments(pts[:, rng.permutation(4)]), m)  # order does not matter
+    # the same rectangle rolled 180 deg about the wall normal (x): points swapped, the same target
+    rolled = (pts - pts.mean(1, keepdims=True)) * [1, -1, -1] + pts.mean(1, keepdims=True)
+    np.testing.assert_allclose(gap_moments(rolled), m, atol=1e-6)
+    # rolled 45 deg: the spread shows in the yz term, shared equally by yy and zz
+    r45 = np.array([[1, 0, 0], [0, np.cos(np.pi / 4), -np.sin(np.pi / 4)], [0, np.sin(np.pi / 4), np.cos(np.pi / 4)]])
+    tilted = gap_moments((pts - pts.mean(1, keepdims=True)) @ r45.T)
+    assert abs(tilted[0, 7]) > 0.4 and tilted[0, 6] == pytest.approx(tilted[0, 8])  # yz; yy == zz
+
+
+def test_the_buffer_keeps_gap_moments_and_an_older_buffer_reopens_with_them_unknown(tmp_path):
+    buf = ChunkBuffer(capacity_samples=4, chunk_len=2, hidden=4, path=tmp_path / "buf")
+    rng = np.random.default_rng(0)
+    aux = rng.normal(size=(1, 2, 9)).astype(np.float32)
+    s0 = buf.add(*_chunks(rng, 1, 2), aux=aux)
+    s1 = buf.add(*_chunks(rng, 1, 2))  # none given: unknown
+    np.testing.assert_array_equal(buf.get(s0)["aux"].numpy(), aux)
+    assert torch.isnan(buf.get(s1)["aux"]).all()
+    buf.flush()
+    state = buf.state_dict()
+    (tmp_path / "buf" / "aux.npy").unlink()  # what a run older than the field kept
+    old = ChunkBuffer.reopen(tmp_path / "buf", state, hidden=4)
+    assert np.isnan(old.aux).all() and old.samples == 4
+    s2 = old.add(*_chunks(rng, 1, 2), aux=aux)  # and it keeps them from then on
+    np.testing.assert_array_equal(old.aux[s2], aux)
+
+
+def test_the_auxiliary_head_is_trained_through_the_shared_network_and_left_out_of_the_export(tmp_path):
+    from gaprt.policy import OnnxPolicy
+    from training.distill import batch_loss, batch_losses, load_student_weights
+    from training.export import export_pixel_policy
+    from training.student import GAP_MOMENT_DIM
+
+    plain, aux_student = make_student(dict(SMALL)), make_student(dict(SMALL, aux_weight=0.1))
+    assert plain.aux_head is None and aux_student.aux_head is not None
+    load_student_weights(aux_student, plain.state_dict())  # a student without the head starts one with it
+    load_student_weights(plain, aux_student.state_dict())  # and the other way
+    bad = {k.replace("gru.", "rnn."): v for k, v in plain.state_dict().items()}
+    with pytest.raises(RuntimeError, match="rnn"):
+        load_student_weights(aux_student, bad)
+    buf = ChunkBuffer(capacity_samples=8, chunk_len=4, hidden=SMALL["hidden"])
+    rng = np.random.default_rng(1)
+    target = rng.normal(size=(2, 4, GAP_MOMENT_DIM)).astype(np.float32)
+    target[1, 2:] = np.nan  # unknown steps are left out of the mean
+    b = buf.get(buf.add(*_chunks(rng, 2, 4), aux=target))
+    parts = batch_losses(aux_student, b, aux=True)
+    assert batch_losses(plain, b, aux=True)["aux"] is None and batch_losses(aux_student, b)["aux"] is None
+    with torch.no_grad():
+        _, _, y = aux_student.sequence(b["image"], b["proprio"], b["h0"], b["start"], outputs=True)
+        known = torch.isfinite(b["aux"]).all(-1)
+        want = (aux_student.aux_head(y[known]) - b["aux"][known]).pow(2).mean()
+    assert int(known.sum()) == 6
+    torch.testing.assert_close(parts["aux"], want)
+    torch.testing.assert_close(batch_loss(aux_student, b, 0.5), parts["label"] + 0.5 * parts["aux"])
+    torch.testing.assert_close(batch_loss(aux_student, b), parts["label"])
+    # the auxiliary term's gradient reaches the encoder (its purpose), and only the label term moves the action head
+    aux_student.zero_grad()
+    parts["aux"].backward()
+    assert aux_student.encoder.fc.weight.grad.abs().sum() > 0
+    assert all(p.grad is None or not p.grad.any() for p in aux_student.head.parameters())
+    # the exported graph is the student without its head: the same actions, no extra output
+    path = export_pixel_policy(aux_student, tmp_path / "aux.onnx", training={"algorithm": "test"})
+    pol = OnnxPolicy(str(path), threads=1)
+    assert [o.name for o in pol.session.get_outputs()] == [o.name for o in OnnxPolicy(
+        str(export_pixel_policy(plain, tmp_path / "plain.onnx", training={"algorithm": "test"})), threads=1
+    ).session.get_outputs()]
+    img = np.stack([np.full(IMAGE_SHAPE[1:], 4.0), np.zeros(IMAGE_SHAPE[1:])]).astype(np.float32)[None]
+    pol.reset(1)
+    a, _ = pol({"image": img, "proprio": np.zeros((1, 12), np.float32)})
+    with torch.no_grad():
+        want_a, _, _ = aux_student.step(torch.from_numpy(img), torch.zeros(1, 12), aux_student.initial_state(1))
+    np.testing.assert_allclose(a, want_a.numpy(), atol=1e-5)
+
+
+def test_a_run_with_the_auxiliary_loss_logs_it_and_names_it_in_the_model(teacher, tmp_path, capsys):
+    from gaprt.policy import OnnxPolicy
+    from training.export import export_run
+
+    out = tmp_path / "aux"
+    distill(DistillArgs(**_tiny(teacher, out, dagger_iterations=1, aux_weight=0.5)), log=lambda m: None)
+    rows = _rows(out / "progress.csv")
+    assert all(np.isfinite(float(r["aux_loss"])) and float(r["aux_loss"]) > 0 for r in rows)
+    kept = np.load(out / "buffer" / "aux.npy")
+    valid = np.load(out / "buffer" / "valid.npy")
+    assert np.isfinite(kept[valid]).all() and np.abs(kept[valid]).max() > 0  # the collector wrote the targets
+    ck = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert any(k.startswith("aux_head.") for k in ck["student"])
+    pol = OnnxPolicy(str(export_run(out, tmp_path / "aux.onnx")), threads=1)
+    assert "auxiliary loss" in pol.meta["training"]["algorithm"]
+    plain = tmp_path / "plain"
+    distill(DistillArgs(**_tiny(teacher, plain, dagger_iterations=0)), log=lambda m: None)
+    assert "aux_loss" not in _rows(plain / "progress.csv")[0]  # older runs' columns stay as they were
+    # the plain run's student starts a run with the head (and its buffer holds the targets too)
+    res = distill(DistillArgs(**_tiny(teacher, tmp_path / "from_plain", dagger_iterations=0, aux_weight=0.5,
+                                      init_from=str(plain))), log=lambda m: None)
+    assert res["iterations"] == 1
+    with pytest.raises(ValueError, match="aux-weight"):
+        distill(DistillArgs(**_tiny(teacher, tmp_path / "neg", aux_weight=-1.0)), log=lambda m: None)
+    _, ns = _cli(["distill", "--teacher", teacher, "--out", str(tmp_path / "n"), "--aux-weight", "-1"])
+    capsys.readouterr()
+    assert run(ns) == 2 and "--aux-weight must be >= 0" in capsys.readouterr().err
+    assert not (tmp_path / "n").exists()  # refused before anything was made
+
+
+def test_buffer_fit_trains_with_the_auxiliary_loss_where_the_buffer_has_its_targets(teacher, tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("buffer_fit", Path(__file__).resolve().parents[1] / "scripts" / "buffer_fit.py")
+    bf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bf)
+    run = tmp_path / "run"
+    distill(DistillArgs(**_tiny(teacher, run, dagger_iterations=1)), log=lambda m: None)
+    res = bf.fit(run, epochs=20, lr=3e-3, held_out=0.25, aux_weight=1.0, log=lambda m: None)
+    e = res["epochs"]
+    assert res["aux_weight"] == 1.0 and e[-1]["train_aux"] < 0.5 * e[0]["train_aux"]  # the head learns
+    assert "train_aux" not in bf.fit(run, epochs=0, held_out=0.25, log=lambda m: None)["epochs"][0]
+    buf_aux = run / "buffer" / "aux.npy"
+    buf_aux.unlink()  # as if kept before the field: reopened with the targets unknown
+    with pytest.raises(ValueError, match="no gap moments"):
+        bf.fit(run, epochs=1, aux_weight=1.0, held_out=0.25)
