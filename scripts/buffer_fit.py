@@ -10,6 +10,12 @@ will not make the student fit its labels better: what is left is not learnable f
 
     python scripts/buffer_fit.py runs/student_s25t3 --init-from runs/pixel_s25.onnx --epochs 3 --lr 3e-5 --json
 
+With ``--probe`` only an auxiliary head on the frozen student's GRU output is trained, to predict
+the gap's centre and covariance in the body frame (:func:`training.student.gap_moments`); the
+held-out R^2 of each of the nine moments says how much of where the gap is the student's state holds.
+
+    python scripts/buffer_fit.py runs/student_s27c28 --init-from runs/pixel_s26.onnx --probe --epochs 6 --lr 1e-3 --json
+
 Session 26 (docs/teacher-experiments.md), on runs/student_s25t3's buffer: the held-out loss of session
 25's student rose from 0.000894 to 0.001003 after one pass at the runs' lr 1.5e-4 and went 0.000894 ->
 0.000925 over three at 3e-5, while its loss on the training chunks fell 5-10%. Split by chunk (the
@@ -28,14 +34,47 @@ import numpy as np
 import torch
 
 from training.distill import ChunkBuffer, buffer_losses, load_student_weights, make_student, train_on_buffer
+from training.student import GAP_CENTRE_SCALE_M
 from training.onnx_import import pixel_student_from_onnx
 
 
+MOMENTS = ("cx", "cy", "cz", "xx", "xy", "xz", "yy", "yz", "zz")
+DISTANCE_BINS_M = ((0.5, 1.5), (1.5, 3.0), (3.0, 9.0))  # of the gap's centre ahead of the vehicle (body x)
+
+
+@torch.no_grad()
+def aux_r2(student, buffer: ChunkBuffer, chunks: np.ndarray, batch: int = 16) -> dict:
+    """R^2 of the auxiliary head's prediction of each gap moment over the valid samples of ``chunks``
+    whose targets are known: all of them ("all") and by the gap centre's distance ahead (m)."""
+    student.eval()
+    pred, tgt = [], []
+    for i in range(0, len(chunks), batch):
+        b = buffer.get(chunks[i:i + batch])
+        _, _, y = student.sequence(b["image"], b["proprio"], b["h0"], b["start"], outputs=True)
+        known = b["valid"].bool() & torch.isfinite(b["aux"]).all(-1)
+        pred.append(student.aux_head(y[known]).numpy())
+        tgt.append(b["aux"][known].numpy())
+    pred, tgt = np.concatenate(pred), np.concatenate(tgt)
+    ahead = tgt[:, 0] * GAP_CENTRE_SCALE_M
+
+    def r2(m):
+        return {k: round(float(v), 3) for k, v in zip(MOMENTS, 1 - ((pred[m] - tgt[m]) ** 2).mean(0) / tgt[m].var(0))}
+
+    out = {"all": {"samples": int(len(tgt)), **r2(slice(None))}}
+    for lo, hi in DISTANCE_BINS_M:
+        m = (ahead >= lo) & (ahead < hi)
+        if m.sum() >= 50:
+            out[f"{lo:g}-{hi:g} m"] = {"samples": int(m.sum()), **r2(m)}
+    return out
+
+
 def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, lr: float = 3e-5,
-        held_out: float = 0.2, seed: int = 0, aux_weight: float | None = None, log=print) -> dict:
+        held_out: float = 0.2, seed: int = 0, aux_weight: float | None = None, probe: bool = False,
+        log=print) -> dict:
     """Train on the run's buffer less a held-out share of its chunks; the losses before and after each epoch.
     ``aux_weight``: the auxiliary gap-moment loss's weight (None: the run's own; > 0 needs a buffer
-    with the gap moments, i.e. one written since they are kept)."""
+    with the gap moments, i.e. one written since they are kept). ``probe``: train only an auxiliary
+    head on the frozen student (weight 1 unless given) and report its held-out R^2 per moment."""
     run = Path(run)
     ck = torch.load(run / "checkpoint.pt", weights_only=False, map_location="cpu")
     a = ck["args"]
@@ -50,8 +89,10 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
     if n_val >= len(chunks):
         raise ValueError(f"{run}: {len(chunks)} chunk(s) in the buffer, too few to hold some out")
     val, train = chunks[:n_val], chunks[n_val:]
-    probe = train[:n_val]  # as many training chunks as held-out ones (where there are), for a like-for-like loss
-    aux_weight = float(a.get("aux_weight") or 0.0) if aux_weight is None else float(aux_weight)
+    train_sample = train[:n_val]  # as many training chunks as held-out ones (where there are), for a like-for-like loss
+    aux_weight = (1.0 if probe else float(a.get("aux_weight") or 0.0)) if aux_weight is None else float(aux_weight)
+    if probe and not aux_weight > 0:
+        raise ValueError("--probe trains the auxiliary head: it needs --aux-weight > 0")
     if not aux_weight >= 0:
         raise ValueError(f"--aux-weight must be >= 0, got {aux_weight}")
     if aux_weight > 0 and not np.isfinite(buffer.aux[train]).all(-1)[buffer.valid[train]].any():
@@ -73,10 +114,13 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
     except (KeyError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
         raise ValueError(f"--init-from {init_from}: not a student of this run's network ({type(e).__name__}: {e})"
                          ) from None
-    opt = torch.optim.Adam(student.parameters(), lr=lr)
+    if probe:  # only the head learns; the student's own network stays as it came
+        for name, prm in student.named_parameters():
+            prm.requires_grad_(name.startswith("aux_head."))
+    opt = torch.optim.Adam([prm for prm in student.parameters() if prm.requires_grad], lr=lr)
 
     def row(ep: int, wall: float) -> dict:
-        tr, ho = buffer_losses(student, buffer, chunks=probe), buffer_losses(student, buffer, chunks=val)
+        tr, ho = buffer_losses(student, buffer, chunks=train_sample), buffer_losses(student, buffer, chunks=val)
         r = {"epoch": ep, "train": tr["label"], "held_out": ho["label"], "wall_s": round(wall, 1)}
         if aux_weight > 0:
             r.update(train_aux=tr["aux"], held_out_aux=ho["aux"])
@@ -85,14 +129,20 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
         return r
 
     log(f"{len(chunks)} chunks of {a['chunk_len']} steps: {len(train)} to train on, {n_val} held out; "
-        f"student from {source}" + (f"; auxiliary loss weight {aux_weight:g}" if aux_weight > 0 else ""))
+        f"student from {source}" + ("; a probe: only the auxiliary head trains" if probe else
+                                    f"; auxiliary loss weight {aux_weight:g}" if aux_weight > 0 else ""))
     rows = [row(0, 0.0)]
     for ep in range(1, epochs + 1):
         t0 = time.perf_counter()
         train_on_buffer(student, opt, buffer, 1, a["batch"], rng, a.get("max_grad_norm", 1.0), chunks=train,
                         aux_weight=aux_weight)
         rows.append(row(ep, time.perf_counter() - t0))
-    return {"run": str(run), "init_from": source, "lr": lr, "aux_weight": aux_weight,
+    r2 = aux_r2(student, buffer, np.sort(val)) if aux_weight > 0 else None
+    if r2 is not None:
+        for k, v in r2.items():
+            log(f"held-out R^2 ({k}, {v['samples']} samples): " + " ".join(f"{m} {v[m]:.2f}" for m in MOMENTS))
+    return {"run": str(run), "init_from": source, "lr": lr, "aux_weight": aux_weight, "probe": probe,
+            **({"held_out_r2": r2} if r2 is not None else {}),
             "chunks": int(len(chunks)), "held_out_chunks": int(n_val),
             "chunk_len": int(a["chunk_len"]), "epochs": rows,
             "split": {"train": sorted(int(c) for c in train), "held_out": sorted(int(c) for c in val)}}
@@ -112,6 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--aux-weight", type=float, default=None,
                    help="weight of the auxiliary gap-moment loss to train with (default: the run's own --aux-weight); "
                         "needs a buffer that holds the gap moments")
+    p.add_argument("--probe", action="store_true",
+                   help="train only an auxiliary head on the frozen student and report its held-out R^2 per gap "
+                        "moment: how much of the gap's pose the student's state holds")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object at the end")
     args = p.parse_args(argv)
@@ -120,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     try:
-        res = fit(args.run, args.init_from, args.epochs, args.lr, args.held_out, args.seed, args.aux_weight,
+        res = fit(args.run, args.init_from, args.epochs, args.lr, args.held_out, args.seed, args.aux_weight, args.probe,
                   log=(lambda m: print(m, file=sys.stderr, flush=True)) if args.json else print)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -775,6 +775,15 @@ def test_buffer_fit_trains_with_the_auxiliary_loss_where_the_buffer_has_its_targ
     e = res["epochs"]
     assert res["aux_weight"] == 1.0 and e[-1]["train_aux"] < 0.5 * e[0]["train_aux"]  # the head learns
     assert "train_aux" not in bf.fit(run, epochs=0, held_out=0.25, log=lambda m: None)["epochs"][0]
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)["student"]
+    probe = bf.fit(run, epochs=3, lr=3e-3, held_out=0.25, probe=True, log=lambda m: None)
+    assert probe["probe"] and probe["aux_weight"] == 1.0
+    assert probe["epochs"][0]["train"] == pytest.approx(probe["epochs"][-1]["train"])  # the student is frozen
+    assert probe["epochs"][-1]["train_aux"] < probe["epochs"][0]["train_aux"]  # only the head learns
+    assert set(probe["held_out_r2"]["all"]) == {"samples", *bf.MOMENTS} and probe["held_out_r2"]["all"]["samples"] == 8
+    assert all(torch.equal(v, torch.load(run / "checkpoint.pt", weights_only=False)["student"][k]) for k, v in ck.items())
+    with pytest.raises(ValueError, match="needs --aux-weight"):
+        bf.fit(run, epochs=0, probe=True, aux_weight=0.0, held_out=0.25)
     buf_aux = run / "buffer" / "aux.npy"
     buf_aux.unlink()  # as if kept before the field: reopened with the targets unknown
     with pytest.raises(ValueError, match="no gap moments"):
