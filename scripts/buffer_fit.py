@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from training.distill import ChunkBuffer, buffer_losses, load_student_weights, make_student, train_on_buffer
+from training.distill import ChunkBuffer, buffer_losses, load_student_weights, make_student, train_aux_head, train_on_buffer
 from training.student import GAP_CENTRE_SCALE_M
 from training.onnx_import import pixel_student_from_onnx
 
@@ -114,10 +114,7 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
     except (KeyError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
         raise ValueError(f"--init-from {init_from}: not a student of this run's network ({type(e).__name__}: {e})"
                          ) from None
-    if probe:  # only the head learns; the student's own network stays as it came
-        for name, prm in student.named_parameters():
-            prm.requires_grad_(name.startswith("aux_head."))
-    opt = torch.optim.Adam([prm for prm in student.parameters() if prm.requires_grad], lr=lr)
+    opt = torch.optim.Adam(student.aux_head.parameters() if probe else student.parameters(), lr=lr)
 
     def row(ep: int, wall: float) -> dict:
         tr, ho = buffer_losses(student, buffer, chunks=train_sample), buffer_losses(student, buffer, chunks=val)
@@ -134,8 +131,12 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
     rows = [row(0, 0.0)]
     for ep in range(1, epochs + 1):
         t0 = time.perf_counter()
-        train_on_buffer(student, opt, buffer, 1, a["batch"], rng, a.get("max_grad_norm", 1.0), chunks=train,
-                        aux_weight=aux_weight)
+        if probe:  # only the head learns; the student's own network stays as it came
+            train_aux_head(student, buffer, 1, a["batch"], rng, max_grad_norm=a.get("max_grad_norm", 1.0), chunks=train,
+                           opt=opt)
+        else:
+            train_on_buffer(student, opt, buffer, 1, a["batch"], rng, a.get("max_grad_norm", 1.0), chunks=train,
+                            aux_weight=aux_weight)
         rows.append(row(ep, time.perf_counter() - t0))
     r2 = aux_r2(student, buffer, np.sort(val)) if aux_weight > 0 else None
     if r2 is not None:

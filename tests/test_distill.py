@@ -737,7 +737,9 @@ def test_a_run_with_the_auxiliary_loss_logs_it_and_names_it_in_the_model(teacher
     from training.export import export_run
 
     out = tmp_path / "aux"
-    distill(DistillArgs(**_tiny(teacher, out, dagger_iterations=1, aux_weight=0.5)), log=lambda m: None)
+    logs = []
+    distill(DistillArgs(**_tiny(teacher, out, dagger_iterations=1, aux_weight=0.5)), log=logs.append)
+    assert sum("auxiliary head alone, 2 epoch(s)" in m for m in logs) == 1  # warmed up once, before BC
     rows = _rows(out / "progress.csv")
     assert all(np.isfinite(float(r["aux_loss"])) and float(r["aux_loss"]) > 0 for r in rows)
     kept = np.load(out / "buffer" / "aux.npy")
@@ -788,3 +790,24 @@ def test_buffer_fit_trains_with_the_auxiliary_loss_where_the_buffer_has_its_targ
     buf_aux.unlink()  # as if kept before the field: reopened with the targets unknown
     with pytest.raises(ValueError, match="no gap moments"):
         bf.fit(run, epochs=1, aux_weight=1.0, held_out=0.25)
+
+
+def test_the_auxiliary_head_warms_up_alone_and_leaves_the_student_as_it_was():
+    from training.distill import buffer_losses, train_aux_head
+
+    student = make_student(dict(SMALL, aux_weight=1.0))
+    buf = ChunkBuffer(capacity_samples=32, chunk_len=4, hidden=SMALL["hidden"])
+    rng = np.random.default_rng(0)
+    buf.add(*_chunks(rng, 8, 4), aux=rng.normal(size=(8, 4, 9)).astype(np.float32))
+    before = {k: v.clone() for k, v in student.state_dict().items()}
+    l0 = buffer_losses(student, buf)
+    res = train_aux_head(student, buf, 20, 4, rng, lr=1e-2)
+    l1 = buffer_losses(student, buf)
+    assert l1["aux"] < 0.7 * l0["aux"] and np.isfinite(res["aux_loss"])
+    assert l1["label"] == pytest.approx(l0["label"])
+    after = student.state_dict()
+    assert all(torch.equal(after[k], v) for k, v in before.items() if not k.startswith("aux_head."))
+    assert any(not torch.equal(after[k], v) for k, v in before.items() if k.startswith("aux_head."))
+    assert all(p.requires_grad for p in student.parameters())  # unfrozen again for the joint training
+    with pytest.raises(ValueError, match="no auxiliary head"):
+        train_aux_head(make_student(dict(SMALL)), buf, 1, 4, rng)

@@ -190,6 +190,11 @@ class DistillArgs:
     body frame, :func:`training.student.gap_moments`, from the privileged gap points) and its mean square
     error joins the loss with this weight: a lesson in where the gap is for the encoder and the GRU.
     The head is not exported (the deployed graph is the same). 0: no head"""
+    aux_warmup_epochs: int = 2
+    """with ``aux_weight``: epochs of the auxiliary head alone (the student frozen) over the first
+    collection, before the two train together. Session 27: a new head's first errors (~0.3) times
+    0.02 outweighed the label loss (~0.0004) and one behaviour-cloning epoch took the student from
+    86% to 58% of its episodes"""
     seed: int = 0
     out: str = "runs/student"
     torch_threads: int = 2
@@ -605,6 +610,26 @@ def train_on_buffer(student: PixelPolicy, opt: torch.optim.Optimizer, buffer: Ch
             "samples_per_s": samples / max(wall, 1e-9)}
 
 
+def train_aux_head(student: PixelPolicy, buffer: ChunkBuffer, epochs: int, batch: int, rng: np.random.Generator,
+                   lr: float = 1e-3, max_grad_norm: float = 1.0, chunks: np.ndarray | None = None,
+                   opt: torch.optim.Optimizer | None = None) -> dict:
+    """Fit only the student's auxiliary head (``opt``, or a new Adam at ``lr``, over the head's
+    parameters) for ``epochs`` passes, the rest of the network frozen and left exactly as it was (a
+    probe of what its GRU state holds, or a new head's warm-up before it trains the network).
+    Returns :func:`train_on_buffer`'s statistics."""
+    if student.aux_head is None:
+        raise ValueError("the student has no auxiliary head to train")
+    was = {n: p.requires_grad for n, p in student.named_parameters()}
+    try:
+        for n, p in student.named_parameters():
+            p.requires_grad_(n.startswith("aux_head."))
+        opt = torch.optim.Adam(student.aux_head.parameters(), lr=lr) if opt is None else opt
+        return train_on_buffer(student, opt, buffer, epochs, batch, rng, max_grad_norm, chunks=chunks, aux_weight=1.0)
+    finally:
+        for n, p in student.named_parameters():
+            p.requires_grad_(was[n])
+
+
 @torch.no_grad()
 def buffer_losses(student: PixelPolicy, buffer: ChunkBuffer, batch: int = 16, chunks: np.ndarray | None = None) -> dict:
     """Losses over the whole buffer (or only its slots ``chunks``), without training: "label", the mean
@@ -916,6 +941,10 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
                                bc_T if it == 0 else it_T, beta)
         counters["env_steps"] += st["samples"]
         student.update_norms(torch.from_numpy(buffer.proprio[st["slots"]]))
+        if it == 0 and args.aux_weight > 0 and args.aux_warmup_epochs > 0:
+            wu = train_aux_head(student, buffer, args.aux_warmup_epochs, args.batch, rng, max_grad_norm=args.max_grad_norm)
+            log(f"the auxiliary head alone, {args.aux_warmup_epochs} epoch(s): its loss {wu['aux_loss']:.4f} "
+                f"({wu['wall_s']:.0f} s)")
         # ---- train on the aggregated buffer ----
         tr = train_on_buffer(student, opt, buffer, args.bc_epochs if it == 0 else args.epochs, args.batch, rng,
                              args.max_grad_norm, ema, aux_weight=args.aux_weight)
@@ -1104,6 +1133,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="give the student an auxiliary head that predicts the gap's centre and covariance in the body "
                         "frame (from the privileged gap points) and add W x its mean square error to the loss; the "
                         "head is not exported (default 0: none)")
+    p.add_argument("--aux-warmup-epochs", dest="aux_warmup_epochs", type=int, default=d.aux_warmup_epochs, metavar="E",
+                   help="with --aux-weight: epochs of the auxiliary head alone over the first collection before it "
+                        f"trains the student's network (default {d.aux_warmup_epochs}; 0: none, and a new head's first "
+                        "errors then reach the network at full size)")
     p.add_argument("--max-episode-steps", dest="max_episode_steps", type=int, default=d.max_episode_steps,
                    help=f"episode time limit in control steps (default {d.max_episode_steps})")
     p.add_argument("--seed", type=int, default=d.seed, help=f"seed (default {d.seed})")
