@@ -39,7 +39,7 @@ from training.onnx_import import pixel_student_from_onnx
 
 
 MOMENTS = ("cx", "cy", "cz", "xx", "xy", "xz", "yy", "yz", "zz")
-DISTANCE_BINS_M = ((0.5, 1.5), (1.5, 3.0), (3.0, 9.0))  # of the gap's centre ahead of the vehicle (body x)
+DISTANCE_BINS_M = ((0.3, 1.0), (1.0, 2.0), (2.0, 4.0))  # of the gap's centre ahead of the vehicle (body x; starts: 1.5-3 m)
 
 
 @torch.no_grad()
@@ -57,8 +57,10 @@ def aux_r2(student, buffer: ChunkBuffer, chunks: np.ndarray, batch: int = 16) ->
     pred, tgt = np.concatenate(pred), np.concatenate(tgt)
     ahead = tgt[:, 0] * GAP_CENTRE_SCALE_M
 
-    def r2(m):
-        return {k: round(float(v), 3) for k, v in zip(MOMENTS, 1 - ((pred[m] - tgt[m]) ** 2).mean(0) / tgt[m].var(0))}
+    def r2(m):  # NaN where the moment does not vary over the samples
+        var = tgt[m].var(0)
+        err = ((pred[m] - tgt[m]) ** 2).mean(0)
+        return {k: round(float(1 - e / v), 3) if v > 0 else float("nan") for k, e, v in zip(MOMENTS, err, var)}
 
     out = {"all": {"samples": int(len(tgt)), **r2(slice(None))}}
     for lo, hi in DISTANCE_BINS_M:
@@ -82,7 +84,7 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
         raise FileNotFoundError(f"{run}: no kept buffer (the run was started with --buffer-in-ram)")
     if not 0.0 < held_out < 1.0:
         raise ValueError(f"--held-out must be in (0, 1), got {held_out}")
-    buffer = ChunkBuffer.reopen(run / "buffer", ck["buffer"], a["hidden"])
+    buffer = ChunkBuffer.reopen(run / "buffer", ck["buffer"], a["hidden"], add_aux_file=False)  # only read
     rng = np.random.default_rng(seed)
     chunks = rng.permutation(buffer.held())
     n_val = max(1, int(round(len(chunks) * held_out)))
@@ -114,6 +116,8 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
     except (KeyError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
         raise ValueError(f"--init-from {init_from}: not a student of this run's network ({type(e).__name__}: {e})"
                          ) from None
+    if probe:  # a fresh head, also where the source has one of its own: what the state holds, not what a head learnt
+        student.aux_head = make_student({**a, "aux_weight": 1.0}).aux_head
     opt = torch.optim.Adam(student.aux_head.parameters() if probe else student.parameters(), lr=lr)
 
     def row(ep: int, wall: float) -> dict:

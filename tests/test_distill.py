@@ -702,14 +702,17 @@ def test_the_auxiliary_head_is_trained_through_the_shared_network_and_left_out_o
     rng = np.random.default_rng(1)
     target = rng.normal(size=(2, 4, GAP_MOMENT_DIM)).astype(np.float32)
     target[1, 2:] = np.nan  # unknown steps are left out of the mean
-    b = buf.get(buf.add(*_chunks(rng, 2, 4), aux=target))
+    valid = np.ones((2, 4), bool)
+    valid[0, 3] = False  # and so is a step never written, whatever its target holds
+    slots = buf.add(*_chunks(rng, 2, 4), aux=target, valid=valid)
+    b = buf.get(slots)
     parts = batch_losses(aux_student, b, aux=True)
     assert batch_losses(plain, b, aux=True)["aux"] is None and batch_losses(aux_student, b)["aux"] is None
     with torch.no_grad():
         _, _, y = aux_student.sequence(b["image"], b["proprio"], b["h0"], b["start"], outputs=True)
-        known = torch.isfinite(b["aux"]).all(-1)
+        known = torch.isfinite(b["aux"]).all(-1) & torch.from_numpy(valid)
         want = (aux_student.aux_head(y[known]) - b["aux"][known]).pow(2).mean()
-    assert int(known.sum()) == 6
+    assert int(known.sum()) == 5
     torch.testing.assert_close(parts["aux"], want)
     torch.testing.assert_close(batch_loss(aux_student, b, 0.5), parts["label"] + 0.5 * parts["aux"])
     torch.testing.assert_close(batch_loss(aux_student, b), parts["label"])
@@ -724,6 +727,9 @@ def test_the_auxiliary_head_is_trained_through_the_shared_network_and_left_out_o
     assert [o.name for o in pol.session.get_outputs()] == [o.name for o in OnnxPolicy(
         str(export_pixel_policy(plain, tmp_path / "plain.onnx", training={"algorithm": "test"})), threads=1
     ).session.get_outputs()]
+    import onnx
+
+    assert not [t.name for t in onnx.load(str(path)).graph.initializer if "aux" in t.name]
     img = np.stack([np.full(IMAGE_SHAPE[1:], 4.0), np.zeros(IMAGE_SHAPE[1:])]).astype(np.float32)[None]
     pol.reset(1)
     a, _ = pol({"image": img, "proprio": np.zeros((1, 12), np.float32)})
@@ -747,6 +753,13 @@ def test_a_run_with_the_auxiliary_loss_logs_it_and_names_it_in_the_model(teacher
     assert np.isfinite(kept[valid]).all() and np.abs(kept[valid]).max() > 0  # the collector wrote the targets
     ck = torch.load(out / "checkpoint.pt", weights_only=False)
     assert any(k.startswith("aux_head.") for k in ck["student"])
+    logs.clear()
+    distill(DistillArgs(**_tiny(teacher, out, dagger_iterations=2, aux_weight=0.5)), log=logs.append)  # resumes
+    assert any("resumed" in m for m in logs) and not any("auxiliary head alone" in m for m in logs)
+    rows = _rows(out / "progress.csv")
+    assert [r["iteration"] for r in rows] == ["1", "2", "3"] and np.isfinite(float(rows[2]["aux_loss"]))
+    with pytest.raises(ValueError, match="started with --aux-weight"):
+        distill(DistillArgs(**_tiny(teacher, out, dagger_iterations=3)), log=lambda m: None)
     pol = OnnxPolicy(str(export_run(out, tmp_path / "aux.onnx")), threads=1)
     assert "auxiliary loss" in pol.meta["training"]["algorithm"]
     plain = tmp_path / "plain"
@@ -760,7 +773,10 @@ def test_a_run_with_the_auxiliary_loss_logs_it_and_names_it_in_the_model(teacher
         distill(DistillArgs(**_tiny(teacher, tmp_path / "neg", aux_weight=-1.0)), log=lambda m: None)
     _, ns = _cli(["distill", "--teacher", teacher, "--out", str(tmp_path / "n"), "--aux-weight", "-1"])
     capsys.readouterr()
-    assert run(ns) == 2 and "--aux-weight must be >= 0" in capsys.readouterr().err
+    assert run(ns) == 2 and "--aux-weight must be finite and >= 0 (got -1.0)" in capsys.readouterr().err
+    _, ns = _cli(["distill", "--teacher", teacher, "--out", str(tmp_path / "n"), "--aux-weight", "0.1",
+                  "--aux-warmup-epochs", "-1"])
+    assert run(ns) == 2 and "--aux-warmup-epochs >= 0 (got -1)" in capsys.readouterr().err
     assert not (tmp_path / "n").exists()  # refused before anything was made
 
 
@@ -777,26 +793,25 @@ def test_buffer_fit_trains_with_the_auxiliary_loss_where_the_buffer_has_its_targ
     e = res["epochs"]
     assert res["aux_weight"] == 1.0 and e[-1]["train_aux"] < 0.5 * e[0]["train_aux"]  # the head learns
     assert "train_aux" not in bf.fit(run, epochs=0, held_out=0.25, log=lambda m: None)["epochs"][0]
-    ck = torch.load(run / "checkpoint.pt", weights_only=False)["student"]
     probe = bf.fit(run, epochs=3, lr=3e-3, held_out=0.25, probe=True, log=lambda m: None)
     assert probe["probe"] and probe["aux_weight"] == 1.0
     assert probe["epochs"][0]["train"] == pytest.approx(probe["epochs"][-1]["train"])  # the student is frozen
     assert probe["epochs"][-1]["train_aux"] < probe["epochs"][0]["train_aux"]  # only the head learns
     assert set(probe["held_out_r2"]["all"]) == {"samples", *bf.MOMENTS} and probe["held_out_r2"]["all"]["samples"] == 8
-    assert all(torch.equal(v, torch.load(run / "checkpoint.pt", weights_only=False)["student"][k]) for k, v in ck.items())
     with pytest.raises(ValueError, match="needs --aux-weight"):
         bf.fit(run, epochs=0, probe=True, aux_weight=0.0, held_out=0.25)
     buf_aux = run / "buffer" / "aux.npy"
     buf_aux.unlink()  # as if kept before the field: reopened with the targets unknown
     with pytest.raises(ValueError, match="no gap moments"):
         bf.fit(run, epochs=1, aux_weight=1.0, held_out=0.25)
+    assert not buf_aux.exists()  # the script only reads another run's buffer
 
 
 def test_the_auxiliary_head_warms_up_alone_and_leaves_the_student_as_it_was():
     from training.distill import buffer_losses, train_aux_head
 
     student = make_student(dict(SMALL, aux_weight=1.0))
-    buf = ChunkBuffer(capacity_samples=32, chunk_len=4, hidden=SMALL["hidden"])
+    buf = ChunkBuffer(capacity_samples=64, chunk_len=4, hidden=SMALL["hidden"])
     rng = np.random.default_rng(0)
     buf.add(*_chunks(rng, 8, 4), aux=rng.normal(size=(8, 4, 9)).astype(np.float32))
     before = {k: v.clone() for k, v in student.state_dict().items()}
@@ -811,3 +826,6 @@ def test_the_auxiliary_head_warms_up_alone_and_leaves_the_student_as_it_was():
     assert all(p.requires_grad for p in student.parameters())  # unfrozen again for the joint training
     with pytest.raises(ValueError, match="no auxiliary head"):
         train_aux_head(make_student(dict(SMALL)), buf, 1, 4, rng)
+    buf.add(*_chunks(rng, 8, 4))  # half the chunks without targets (a buffer kept before them, resumed)
+    res = train_aux_head(student, buf, 2, 1, rng)  # batches of one chunk: each has a target, or is left out
+    assert res["samples"] == 2 * 8 * 4

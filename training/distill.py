@@ -189,7 +189,8 @@ class DistillArgs:
     """> 0: the student gains an auxiliary head (GRU output -> the gap's centre and covariance in the
     body frame, :func:`training.student.gap_moments`, from the privileged gap points) and its mean square
     error joins the loss with this weight: a lesson in where the gap is for the encoder and the GRU.
-    The head is not exported (the deployed graph is the same). 0: no head"""
+    The targets are the present pose from the clean gap points even when the student's sensors are
+    noisy or delayed (like the teacher's labels). The head is not exported (the deployed graph is the same). 0: no head"""
     aux_warmup_epochs: int = 2
     """with ``aux_weight``: epochs of the auxiliary head alone (the student frozen) over the first
     collection, before the two train together. Session 27: a new head's first errors (~0.3) times
@@ -339,24 +340,31 @@ class ChunkBuffer:
         """Write a disk-backed buffer's changed pages out (before a checkpoint names its state)."""
         if self.path is not None:
             for name in self.ARRAYS:
-                getattr(self, name).flush()
+                arr = getattr(self, name)
+                if isinstance(arr, np.memmap):
+                    arr.flush()
 
     @classmethod
-    def reopen(cls, path: str | Path, state: dict, hidden: int) -> "ChunkBuffer":
+    def reopen(cls, path: str | Path, state: dict, hidden: int, add_aux_file: bool = True) -> "ChunkBuffer":
         """The disk-backed buffer at ``path`` as a checkpoint's :meth:`state_dict` left it.
 
         Chunks written after that checkpoint (a run killed during its next collection) lie in the
         slots the resumed collection reserves first (with the same --steps-per-iter: all of them),
         so they are overwritten before training reads them; every step marked valid was written
-        whole, so what training reads is never half a sample either way. Raises ``FileNotFoundError`` / ``ValueError`` for missing or mismatched files."""
+        whole, so what training reads is never half a sample either way. A buffer kept before the
+        gap moments were (no ``aux.npy``) has them unknown (NaN): in a new ``aux.npy`` beside the
+        others (``add_aux_file``; 36 bytes per sample), else in RAM and nothing is written.
+        Raises ``FileNotFoundError`` / ``ValueError`` for other missing or mismatched files."""
         buf = cls.__new__(cls)
         buf.L, buf.capacity, buf.path = int(state["chunk_len"]), int(state["capacity"]), Path(path)
         for name, (shape, dtype) in buf._layout(hidden).items():
             f = buf.path / f"{name}.npy"
             if name == "aux" and not f.exists():  # kept by a run older than the field: targets unknown
-                arr = np.lib.format.open_memmap(f, mode="w+", dtype=dtype, shape=shape)
+                arr = np.lib.format.open_memmap(f, mode="w+", dtype=dtype, shape=shape) if add_aux_file \
+                    else np.empty(shape, dtype)
                 arr[:] = np.nan
-                arr.flush()
+                setattr(buf, name, arr)
+                continue
             if not f.exists():
                 raise FileNotFoundError(f"{f}: missing from the kept buffer")
             arr = np.lib.format.open_memmap(f, mode="r+")
@@ -570,7 +578,11 @@ def batch_losses(student: PixelPolicy, b: dict, aux: bool = False) -> dict:
 def batch_loss(student: PixelPolicy, b: dict, aux_weight: float = 0.0) -> torch.Tensor:
     """The loss training minimises on a batch: the label loss, plus ``aux_weight`` x the auxiliary
     gap-moment loss (where the student has the head and the batch's targets are known)."""
-    parts = batch_losses(student, b, aux=aux_weight > 0)
+    return total_loss(batch_losses(student, b, aux=aux_weight > 0), aux_weight)
+
+
+def total_loss(parts: dict, aux_weight: float) -> torch.Tensor:
+    """``parts["label"]`` + ``aux_weight`` x ``parts["aux"]`` (the label loss alone without an auxiliary term)."""
     return parts["label"] if parts["aux"] is None else parts["label"] + aux_weight * parts["aux"]
 
 
@@ -591,10 +603,11 @@ def train_on_buffer(student: PixelPolicy, opt: torch.optim.Optimizer, buffer: Ch
         for i in range(0, len(perm), batch):
             b = buffer.get(perm[i:i + batch])
             parts = batch_losses(student, b, aux=aux_weight > 0)
-            loss = parts["label"]
+            loss = total_loss(parts, aux_weight)
             if parts["aux"] is not None:
-                loss = loss + aux_weight * parts["aux"]
                 aux_losses.append(parts["aux"].item())
+            if not loss.requires_grad:  # nothing to learn here (the head alone, and no known target in the batch)
+                continue
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(student.parameters(), max_grad_norm)
@@ -619,6 +632,8 @@ def train_aux_head(student: PixelPolicy, buffer: ChunkBuffer, epochs: int, batch
     Returns :func:`train_on_buffer`'s statistics."""
     if student.aux_head is None:
         raise ValueError("the student has no auxiliary head to train")
+    held = buffer.held() if chunks is None else np.asarray(chunks)
+    chunks = held[(buffer.valid[held] & np.isfinite(buffer.aux[held]).all(-1)).any(axis=1)]  # those with a target
     was = {n: p.requires_grad for n, p in student.named_parameters()}
     try:
         for n, p in student.named_parameters():
@@ -843,8 +858,9 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
         raise ValueError(f"--drive-mean must be >= 1 snapshot, got {args.drive_mean}")
     if not 0.0 <= args.ema_decay < 1.0:
         raise ValueError(f"--ema-decay must be in [0, 1), got {args.ema_decay}")
-    if not args.aux_weight >= 0:
-        raise ValueError(f"--aux-weight must be >= 0, got {args.aux_weight}")
+    if not (0 <= args.aux_weight < math.inf and args.aux_warmup_epochs >= 0):
+        raise ValueError(f"--aux-weight must be finite and >= 0 (got {args.aux_weight}), --aux-warmup-epochs >= 0 "
+                         f"(got {args.aux_warmup_epochs})")
     groups = make_groups(args)
     N, L = args.num_envs, args.chunk_len
     bc_T, it_T = args.steps_per_env(args.bc_steps), args.steps_per_env(args.steps_per_iter)
@@ -875,6 +891,11 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
         ck = torch.load(ckpt_path, weights_only=False, map_location="cpu")
         if "student" not in ck:
             raise ValueError(f"{ckpt_path} is not a distillation checkpoint")
+        had = float(ck["args"].get("aux_weight") or 0.0) > 0
+        if had != (args.aux_weight > 0):
+            raise ValueError(f"{ckpt_path}: the run was started {'with' if had else 'without'} --aux-weight (its student "
+                             f"{'has' if had else 'has no'} auxiliary head); resume it "
+                             f"{'with one > 0' if had else 'without'}, or start a new run with --init-from {out}")
         student.load_state_dict(ck["student"])
         opt.load_state_dict(ck["opt"])
         start_iter = int(ck["iteration"])
@@ -1166,8 +1187,9 @@ def run(ns: argparse.Namespace) -> int:
     if not 0.0 <= args.ema_decay < 1.0:
         print(f"error: --ema-decay must be in [0, 1), got {args.ema_decay}", file=sys.stderr)
         return 2
-    if not args.aux_weight >= 0:
-        print(f"error: --aux-weight must be >= 0, got {args.aux_weight}", file=sys.stderr)
+    if not (0 <= args.aux_weight < math.inf and args.aux_warmup_epochs >= 0):
+        print(f"error: --aux-weight must be finite and >= 0 (got {args.aux_weight}), --aux-warmup-epochs >= 0 "
+              f"(got {args.aux_warmup_epochs})", file=sys.stderr)
         return 2
     if args.teacher_cem and (args.teacher_cem < 3 or args.teacher_lookahead > 1 or args.noise
                              or min(args.cem_replan_every, args.cem_knots, args.cem_knot_steps, args.cem_rounds,

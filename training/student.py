@@ -34,7 +34,7 @@ from .networks import RunningNorm, mlp
 
 GAP_MOMENT_DIM = 9
 GAP_CENTRE_SCALE_M = 2.0  # the centre's coordinates are divided by this
-GAP_SPREAD_SCALE_M2 = 0.03  # the second moments by this (the hard gaps' largest: ~0.01-0.05 m^2)
+GAP_SPREAD_SCALE_M2 = 0.03  # the second moments by this (the hard gaps' 32 points: largest eigenvalue 0.025-0.054 m^2)
 _UPPER = np.triu_indices(3)
 
 
