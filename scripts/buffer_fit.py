@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from training.distill import ChunkBuffer, buffer_losses, load_student_weights, make_student, train_aux_head, train_on_buffer
-from training.student import GAP_CENTRE_SCALE_M
+from training.student import GAP_CENTRE_SCALE_M, count_parameters, grow_student
 from training.onnx_import import pixel_student_from_onnx
 
 
@@ -72,11 +72,13 @@ def aux_r2(student, buffer: ChunkBuffer, chunks: np.ndarray, batch: int = 16) ->
 
 def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, lr: float = 3e-5,
         held_out: float = 0.2, seed: int = 0, aux_weight: float | None = None, probe: bool = False,
-        log=print) -> dict:
+        grow: dict | None = None, log=print) -> dict:
     """Train on the run's buffer less a held-out share of its chunks; the losses before and after each epoch.
     ``aux_weight``: the auxiliary gap-moment loss's weight (None: the run's own; > 0 needs a buffer
     with the gap moments, i.e. one written since they are kept). ``probe``: train only an auxiliary
-    head on the frozen student (weight 1 unless given) and report its held-out R^2 per moment."""
+    head on the frozen student (weight 1 unless given) and report its held-out R^2 per moment.
+    ``grow``: {"channels", "feature_dim", "hidden"} (None: as the source's) of a wider student grown
+    from the loaded one with its function kept (:func:`training.student.grow_student`), which trains instead."""
     run = Path(run)
     ck = torch.load(run / "checkpoint.pt", weights_only=False, map_location="cpu")
     a = ck["args"]
@@ -116,6 +118,10 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
     except (KeyError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
         raise ValueError(f"--init-from {init_from}: not a student of this run's network ({type(e).__name__}: {e})"
                          ) from None
+    if grow:
+        n0 = count_parameters(student)
+        student = grow_student(student, grow.get("channels"), grow.get("feature_dim"), grow.get("hidden"))
+        log(f"grown from {n0:,} to {count_parameters(student):,} parameters, its function kept")
     if probe:  # a fresh head, also where the source has one of its own: what the state holds, not what a head learnt
         student.aux_head = make_student({**a, "aux_weight": 1.0}).aux_head
     opt = torch.optim.Adam(student.aux_head.parameters() if probe else student.parameters(), lr=lr)
@@ -147,6 +153,7 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
         for k, v in r2.items():
             log(f"held-out R^2 ({k}, {v['samples']} samples): " + " ".join(f"{m} {v[m]:.2f}" for m in MOMENTS))
     return {"run": str(run), "init_from": source, "lr": lr, "aux_weight": aux_weight, "probe": probe,
+            "parameters": count_parameters(student), **({"grow": grow} if grow else {}),
             **({"held_out_r2": r2} if r2 is not None else {}),
             "chunks": int(len(chunks)), "held_out_chunks": int(n_val),
             "chunk_len": int(a["chunk_len"]), "epochs": rows,
@@ -170,6 +177,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--probe", action="store_true",
                    help="train only an auxiliary head on the frozen student and report its held-out R^2 per gap "
                         "moment: how much of the gap's pose the student's state holds")
+    p.add_argument("--channels", type=int, nargs="+", default=None, metavar="C",
+                   help="grow the student to these CNN channels per layer (as many layers, each >= the source's), "
+                        "its function kept, and train that instead (capacity: does a wider network fit held-out "
+                        "chunks better?)")
+    p.add_argument("--feature-dim", type=int, default=None, help="grow the encoder's features to this many")
+    p.add_argument("--hidden", type=int, default=None, help="grow the GRU to this many units")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object at the end")
     args = p.parse_args(argv)
@@ -179,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(args.seed)
     try:
         res = fit(args.run, args.init_from, args.epochs, args.lr, args.held_out, args.seed, args.aux_weight, args.probe,
+                  {"channels": args.channels, "feature_dim": args.feature_dim, "hidden": args.hidden}
+                  if (args.channels or args.feature_dim or args.hidden) else None,
                   log=(lambda m: print(m, file=sys.stderr, flush=True)) if args.json else print)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -829,3 +829,57 @@ def test_the_auxiliary_head_warms_up_alone_and_leaves_the_student_as_it_was():
     buf.add(*_chunks(rng, 8, 4))  # half the chunks without targets (a buffer kept before them, resumed)
     res = train_aux_head(student, buf, 2, 1, rng)  # batches of one chunk: each has a target, or is left out
     assert res["samples"] == 2 * 8 * 4
+
+
+# --- a wider student grown from a narrower one (--grow) ------------------------------------------
+def test_a_grown_student_computes_what_its_source_does_and_its_new_weights_learn():
+    from training.student import chunk_losses, grow_student
+
+    torch.manual_seed(0)
+    src = make_student(dict(SMALL, aux_weight=1.0))
+    for prm in src.parameters():  # not the near-zero output layer of a fresh network: a function worth keeping
+        prm.data.normal_(0, 0.3)
+    src.proprio_norm.mean.normal_()
+    img = torch.rand(2, 5, *IMAGE_SHAPE) * 4
+    img[:, :, 1] = (img[:, :, 1] > 2).float()
+    pro, starts = torch.randn(2, 5, 12), torch.zeros(2, 5, dtype=torch.bool)
+    starts[1, 2] = True
+    h0 = torch.randn(1, 2, SMALL["hidden"]) * 0.5
+    big = grow_student(src, (12, 16, 24, 20), 40, 24)
+    assert big.hidden == 24 and big.encoder.out_dim == 40 and big.aux_head is not None
+    with torch.no_grad():
+        want, _, y_src = src.sequence(img, pro, h0, starts, outputs=True)
+        got, _, y_big = big.sequence(img, pro, h0, starts, outputs=True)  # h0 of the narrow one: padded with zeros
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(big.aux_head(y_big), src.aux_head(y_src), atol=1e-5, rtol=1e-5)
+        assert y_big[..., SMALL["hidden"]:].abs().sum() > 0  # the new units are alive ...
+    torch.testing.assert_close(big.proprio_norm.mean, src.proprio_norm.mean)
+    loss = chunk_losses(big, img, pro, torch.zeros(2, 5, 4), starts, torch.ones(2, 5, dtype=torch.bool), h0)["label"]
+    loss.backward()
+    g = big.gru.weight_hh_l0.grad  # ... and what the old units hear from them has a gradient
+    assert g[:SMALL["hidden"], SMALL["hidden"]:].abs().sum() > 0
+    assert big.head[0].weight.grad[:, SMALL["hidden"]:].abs().sum() > 0
+    assert torch.equal(grow_student(src).state_dict()["gru.weight_hh_l0"], src.state_dict()["gru.weight_hh_l0"])
+    with pytest.raises(ValueError, match="at least the source's"):
+        grow_student(src, (4, 16, 16, 16))
+
+
+def test_init_from_a_narrower_student_grows_it_with_grow_and_refuses_it_without(teacher, tmp_path):
+    from training.student import count_parameters
+
+    small = tmp_path / "small"
+    distill(DistillArgs(**_tiny(teacher, small, dagger_iterations=0)), log=lambda m: None)
+    wide = dict(_tiny(teacher, tmp_path / "wide", dagger_iterations=0, init_from=str(small)),
+                channels=(8, 16, 24, 24), feature_dim=48, hidden=24)
+    with pytest.raises(ValueError, match="pass --grow"):
+        distill(DistillArgs(**wide), log=lambda m: None)
+    logs = []
+    distill(DistillArgs(**wide, grow=True), log=logs.append)
+    ck = torch.load(tmp_path / "wide" / "checkpoint.pt", weights_only=False)
+    assert ck["init_from"]["grown_from"] == {"hidden": 16, "channels": [8, 16, 16, 16], "feature_dim": 32, "head": [32]}
+    assert ck["student"]["gru.weight_hh_l0"].shape == (3 * 24, 24)
+    grown = make_student(ck["args"])
+    assert count_parameters(grown) > count_parameters(make_student(dict(SMALL)))
+    narrower = dict(wide, out=str(tmp_path / "narrow"), init_from=str(tmp_path / "wide"), hidden=8, grow=True)
+    with pytest.raises(ValueError, match="pass e.g. --hidden 24"):  # grow only widens
+        distill(DistillArgs(**narrower), log=lambda m: None)

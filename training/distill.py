@@ -68,7 +68,7 @@ from sim_bridge.rewards import RewardConfig
 from .averaging import WeightEMA, average_checkpoints, snapshot_files
 from .onnx_import import is_onnx, pixel_student_from_onnx
 from .runlog import checkpoint_file
-from .student import GAP_MOMENT_DIM, PixelPolicy, chunk_losses, gap_moments
+from .student import GAP_MOMENT_DIM, PixelPolicy, chunk_losses, gap_moments, grow_student
 
 
 # --- arguments -------------------------------------------------------------------------------
@@ -126,6 +126,10 @@ class DistillArgs:
     exported pixel policy (.onnx) whose student (weights and norm statistics) starts this run instead of a fresh network,
     e.g. to re-distil the shipped student from a better teacher; its architecture must match.
     Ignored on resume (the run's own checkpoint holds the student)"""
+    grow: bool = False
+    """with ``init_from``: a source narrower than this run's network (``channels``, ``feature_dim``,
+    ``hidden``; the same head) is grown to it with its function kept (random weights into the new
+    units, zero out of them: training.student.grow_student) instead of refused"""
 
     def label_weight(self, xg: np.ndarray) -> np.ndarray:
         """Loss weight [N] of samples whose vehicle is at ``xg`` (m along the wall normal, < 0 in front)."""
@@ -747,55 +751,59 @@ def load_student(run_dir: str | Path) -> tuple[PixelPolicy, dict]:
 ARCH_FIELDS = ("hidden", "channels", "feature_dim", "head")
 
 
+def student_arch(student: PixelPolicy) -> dict:
+    """The :data:`ARCH_FIELDS` of a student network, read from its layers."""
+    return {"hidden": student.hidden,
+            "channels": tuple(int(c.out_channels) for c in student.encoder.conv if isinstance(c, torch.nn.Conv2d)),
+            "feature_dim": student.encoder.out_dim,
+            "head": tuple(int(m.out_features) for m in student.head if isinstance(m, torch.nn.Linear))[:-1]}
+
+
 def init_student(student: PixelPolicy, args: DistillArgs) -> dict:
     """Load ``args.init_from``'s student into ``student`` (weights and proprioception norm
     statistics); return its lineage for the new run's checkpoints: the source's path, its
     teachers, iterations, env steps, wall time, the snapshots it averages and its own
     ``init_from``. An ONNX file (``models/pixel.onnx``: run directories stay out of git) gives its
     graph's weights (:func:`training.onnx_import.pixel_student_from_onnx`) and its metadata's
-    lineage. Raises ``FileNotFoundError`` / ``ValueError`` for a missing file, a checkpoint that
-    holds no student, or a different architecture."""
-
-    def arch(a: dict) -> dict:
-        return {k: tuple(a[k]) if isinstance(a[k], (list, tuple)) else a[k] for k in ARCH_FIELDS}
-
-    def check_arch(src: dict, where) -> None:
-        mine = arch(asdict(args))
-        if src != mine:
-            raise ValueError(f"--init-from {where}: its student is {src}, this run's is {mine} (pass e.g. --hidden "
-                             f"{src['hidden']})")
-
+    lineage. With ``args.grow`` a source narrower than ``student`` is first grown to its widths with
+    its function kept (:func:`training.student.grow_student`; the lineage says from what). Raises
+    ``FileNotFoundError`` / ``ValueError`` for a missing file, a checkpoint that holds no student,
+    or a different architecture (one that cannot be grown into this one, with ``grow``)."""
+    mine = student_arch(student)
     if is_onnx(args.init_from):
         path = Path(args.init_from)
         if not path.is_file():
             raise FileNotFoundError(f"--init-from {path}: no such file")
         src, tr = pixel_student_from_onnx(path)
-        check_arch({"hidden": src.hidden, "channels": tuple(int(c.out_channels) for c in src.encoder.conv
-                                                             if isinstance(c, torch.nn.Conv2d)),
-                    "feature_dim": src.encoder.out_dim,
-                    "head": tuple(int(m.out_features) for m in src.head if isinstance(m, torch.nn.Linear))[:-1]},
-                   path)
-        load_student_weights(student, src.state_dict())
         lineage = {"path": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
                    "teachers": tr.get("teachers", []), "iterations": int(tr.get("iterations", 0)),
                    "env_steps": int(tr.get("env_steps", 0)), "wall_s": round(float(tr.get("wall_s", 0.0)), 1)}
-        for k in ("averaged_from", "init_from"):
-            if tr.get(k):
-                lineage[k] = tr[k]
-        return lineage
-    path = checkpoint_file(args.init_from)
-    if not path.is_file():
-        raise FileNotFoundError(f"--init-from {args.init_from}: no distillation checkpoint there")
-    ck = torch.load(path, weights_only=False, map_location="cpu")
-    if not isinstance(ck, dict) or "student" not in ck:
-        raise ValueError(f"--init-from {path}: not a distillation checkpoint (no student in it)")
-    check_arch(arch(ck["args"]), path)
-    load_student_weights(student, ck["student"])
-    lineage = {"path": str(path), "teachers": ck.get("teachers", []), "iterations": int(ck["iteration"]),
-               "env_steps": int(ck["env_steps"]), "wall_s": round(float(ck["wall_s"]), 1)}
+    else:
+        path = checkpoint_file(args.init_from)
+        if not path.is_file():
+            raise FileNotFoundError(f"--init-from {args.init_from}: no distillation checkpoint there")
+        tr = torch.load(path, weights_only=False, map_location="cpu")
+        if not isinstance(tr, dict) or "student" not in tr:
+            raise ValueError(f"--init-from {path}: not a distillation checkpoint (no student in it)")
+        src = make_student(tr["args"])
+        load_student_weights(src, tr["student"])
+        lineage = {"path": str(path), "teachers": tr.get("teachers", []), "iterations": int(tr["iteration"]),
+                   "env_steps": int(tr["env_steps"]), "wall_s": round(float(tr["wall_s"]), 1)}
+    theirs = student_arch(src)
+    if theirs != mine:
+        fits = (theirs["head"] == mine["head"] and len(theirs["channels"]) == len(mine["channels"])
+                and all(a <= b for a, b in zip(theirs["channels"], mine["channels"]))
+                and theirs["feature_dim"] <= mine["feature_dim"] and theirs["hidden"] <= mine["hidden"])
+        if not (args.grow and fits):
+            raise ValueError(f"--init-from {path}: its student is {theirs}, this run's is {mine} ("
+                             + ("pass --grow to grow it into this one" if fits else
+                                f"pass e.g. --hidden {theirs['hidden']}") + ")")
+        src = grow_student(src, mine["channels"], mine["feature_dim"], mine["hidden"])
+        lineage["grown_from"] = {k: list(v) if isinstance(v, tuple) else v for k, v in theirs.items()}
+    load_student_weights(student, src.state_dict())
     for k in ("averaged_from", "init_from"):
-        if ck.get(k):
-            lineage[k] = ck[k]
+        if tr.get(k):
+            lineage[k] = tr[k]
     return lineage
 
 
@@ -1150,6 +1158,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="with --noise: the teacher labels from the student's noisy, delayed sensors instead of the "
                         "clean ones (for a teacher trained with the noise, `teacher --noise`)")
     p.add_argument("--hidden", type=int, default=d.hidden, help=f"GRU hidden size (default {d.hidden})")
+    p.add_argument("--channels", type=int, nargs=4, default=d.channels, metavar="C",
+                   help=f"CNN channels of the four conv layers (default {' '.join(map(str, d.channels))})")
+    p.add_argument("--feature-dim", dest="feature_dim", type=int, default=d.feature_dim,
+                   help=f"image features out of the CNN (default {d.feature_dim})")
+    p.add_argument("--grow", action="store_true",
+                   help="with --init-from: a source narrower than --channels / --feature-dim / --hidden is grown to "
+                        "them with its function kept (new units: random weights in, zero out) instead of refused")
     p.add_argument("--aux-weight", dest="aux_weight", type=float, default=d.aux_weight, metavar="W",
                    help="give the student an auxiliary head that predicts the gap's centre and covariance in the body "
                         "frame (from the privileged gap points) and add W x its mean square error to the loss; the "

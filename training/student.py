@@ -138,7 +138,8 @@ class PixelPolicy(nn.Module):
                  starts: torch.Tensor | None = None, outputs: bool = False):
         """Run chunks: image [B, T, 2, H, W], proprio [B, T, 12], h0 [1, B, hidden] (None: zeros),
         starts [B, T] bool (True: step t is the first of an episode, the state is zeroed
-        before it; None: no resets). Returns (pre-squash action [B, T, 4], h_T [1, B, hidden]),
+        before it; None: no resets; an ``h0`` narrower than ``hidden``, stored for the student this
+        one was grown from, is padded with zeros). Returns (pre-squash action [B, T, 4], h_T [1, B, hidden]),
         and with ``outputs`` also the GRU outputs [B, T, hidden] (what the heads read).
 
         The CNN runs once over all B*T frames; the GRU runs over the longest stretches
@@ -150,6 +151,8 @@ class PixelPolicy(nn.Module):
         x = self.features(frames, proprio.reshape(B * T, -1))
         x = x.reshape(B, T, -1).transpose(0, 1)  # [T, B, F]
         h = self.initial_state(B).to(x) if h0 is None else h0
+        if h.shape[-1] < self.hidden:  # the state of the narrower student this one was grown from: new units at 0
+            h = torch.nn.functional.pad(h, (0, self.hidden - h.shape[-1]))
         if starts is None:
             y, h = self.gru(x, h)
         else:
@@ -167,6 +170,63 @@ class PixelPolicy(nn.Module):
         if outputs:
             return pre.transpose(0, 1), h, y.transpose(0, 1)
         return pre.transpose(0, 1), h
+
+
+@torch.no_grad()
+def grow_student(src: PixelPolicy, channels: tuple[int, ...] | None = None, feature_dim: int | None = None,
+                 hidden: int | None = None) -> PixelPolicy:
+    """A wider copy of ``src`` that computes exactly what ``src`` does: more CNN channels per layer
+    (``channels``, as many layers), encoder features (``feature_dim``) and GRU units (``hidden``),
+    each at least ``src``'s (None: the same). The head keeps its widths (only its input widens).
+
+    Every new unit takes fresh (orthogonal) weights from all of its inputs and sends zero weights to
+    the old units and the head, so its activity changes nothing at first, yet the weights out of it
+    get gradients (random in, zero out): the extra capacity is trained from the function ``src`` was.
+    Proprioception statistics, the hover bias and an auxiliary head (its input widened) carry over."""
+    old_ch = tuple(int(m.out_channels) for m in src.encoder.conv if isinstance(m, nn.Conv2d))
+    channels = old_ch if channels is None else tuple(int(c) for c in channels)
+    F0, H0 = src.encoder.out_dim, src.hidden
+    F, H = F0 if feature_dim is None else int(feature_dim), H0 if hidden is None else int(hidden)
+    if len(channels) != len(old_ch) or any(c < o for c, o in zip(channels, old_ch)) or F < F0 or H < H0:
+        raise ValueError(f"grow_student: the new network ({channels}, features {F}, hidden {H}) must be at least "
+                         f"the source's ({old_ch}, features {F0}, hidden {H0}) in every layer, with as many layers")
+    head = tuple(int(m.out_features) for m in src.head if isinstance(m, nn.Linear))[:-1]
+    new = PixelPolicy(H, channels, F, head, aux_dim=src.aux_dim)
+    ar = torch.arange
+    gates = lambda n_old, n_new: torch.cat([g * n_new + ar(n_old) for g in range(3)])  # noqa: E731  (r, z, n)
+    convs = [n for n, m in new.encoder.conv.named_children() if isinstance(m, nn.Conv2d)]
+    spatial = new.encoder.fc.in_features // channels[-1]
+    maps = {}  # parameter name -> (new indices of the old outputs, new indices of the old inputs or None)
+    c_in = (ar(IMAGE_SHAPE[0]),)
+    for name, c_old in zip(convs, old_ch):
+        maps[f"encoder.conv.{name}"] = (ar(c_old), c_in[0])
+        c_in = (ar(c_old),)
+    maps["encoder.fc"] = (ar(F0), ar(old_ch[-1] * spatial))  # channel-major flatten: the old channels come first
+    maps["gru.weight_ih_l0"] = (gates(H0, H), torch.cat([ar(F0), F + ar(PROPRIO_DIM)]))
+    maps["gru.weight_hh_l0"] = (gates(H0, H), ar(H0))
+    maps["gru.bias_ih_l0"] = maps["gru.bias_hh_l0"] = (gates(H0, H), None)
+    lin = [n for n, m in new.head.named_children() if isinstance(m, nn.Linear)]
+    maps[f"head.{lin[0]}"] = (ar(new.head[int(lin[0])].out_features), ar(H0))
+    if new.aux_head is not None:
+        first = next(n for n, m in new.aux_head.named_children() if isinstance(m, nn.Linear))
+        maps[f"aux_head.{first}"] = (ar(new.aux_head[int(first)].out_features), ar(H0))
+    old_state = src.state_dict()
+    state = new.state_dict()
+    for key, t in state.items():
+        o = old_state[key]
+        if o.shape == t.shape:  # not widened (every map is the identity then)
+            t.copy_(o)
+            continue
+        base, _, kind = key.rpartition(".")
+        rows, cols = maps.get(key) or maps[base]
+        if kind == "bias" or cols is None:
+            t[rows] = o
+        else:
+            t[rows] = 0.0  # the old units hear nothing from the new ones ...
+            t[rows[:, None], cols] = o  # ... and what they heard before
+    new.load_state_dict(state)
+    new.eval()
+    return new
 
 
 def chunk_losses(student: PixelPolicy, image: torch.Tensor, proprio: torch.Tensor, label: torch.Tensor,
