@@ -14,7 +14,7 @@ With ``--probe`` only an auxiliary head on the frozen student's GRU output is tr
 the gap's centre and covariance in the body frame (:func:`training.student.gap_moments`); the
 held-out R^2 of each of the nine moments says how much of where the gap is the student's state holds.
 
-    python scripts/buffer_fit.py runs/student_s27c28 --init-from runs/pixel_s26.onnx --probe --epochs 6 --lr 1e-3 --json
+    python scripts/buffer_fit.py runs/student_s27c28 --init-from runs/pixel_s26.onnx --probe --epochs 4 --lr 1e-3 --json
 
 Session 26 (docs/teacher-experiments.md), on runs/student_s25t3's buffer: the held-out loss of session
 25's student rose from 0.000894 to 0.001003 after one pass at the runs' lr 1.5e-4 and went 0.000894 ->
@@ -97,6 +97,8 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
     aux_weight = (1.0 if probe else float(a.get("aux_weight") or 0.0)) if aux_weight is None else float(aux_weight)
     if probe and not aux_weight > 0:
         raise ValueError("--probe trains the auxiliary head: it needs --aux-weight > 0")
+    if probe and grow:
+        raise ValueError("--probe reads the student as it is: not with --channels / --feature-dim / --hidden")
     if not aux_weight >= 0:
         raise ValueError(f"--aux-weight must be >= 0, got {aux_weight}")
     if aux_weight > 0 and not np.isfinite(buffer.aux[train]).all(-1)[buffer.valid[train]].any():

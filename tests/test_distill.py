@@ -880,6 +880,39 @@ def test_init_from_a_narrower_student_grows_it_with_grow_and_refuses_it_without(
     assert ck["student"]["gru.weight_hh_l0"].shape == (3 * 24, 24)
     grown = make_student(ck["args"])
     assert count_parameters(grown) > count_parameters(make_student(dict(SMALL)))
+    # the grown start computes what its source does, from a checkpoint and from an exported ONNX file alike
+    from training.distill import init_student, load_student
+    from training.export import export_run
+
+    src, _ = load_student(small)
+    onnx_src = export_run(small, tmp_path / "small.onnx")
+    img = torch.rand(2, 3, *IMAGE_SHAPE) * 4
+    pro = torch.randn(2, 3, 12)
+    for origin in (str(small), str(onnx_src)):
+        start = make_student(DistillArgs(**dict(wide, init_from=origin), grow=True))
+        lineage = init_student(start, DistillArgs(**dict(wide, init_from=origin), grow=True))
+        assert lineage["grown_from"]["hidden"] == 16 and start.hidden == 24
+        with torch.no_grad():
+            torch.testing.assert_close(start.sequence(img, pro)[0], src.sequence(img, pro)[0], atol=1e-5, rtol=1e-5)
     narrower = dict(wide, out=str(tmp_path / "narrow"), init_from=str(tmp_path / "wide"), hidden=8, grow=True)
-    with pytest.raises(ValueError, match="pass e.g. --hidden 24"):  # grow only widens
+    with pytest.raises(ValueError, match="only widens.*pass e.g. --hidden 24"):  # grow only widens
         distill(DistillArgs(**narrower), log=lambda m: None)
+    # buffer_fit trains the grown network from the same losses
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("buffer_fit", Path(__file__).resolve().parents[1] / "scripts" / "buffer_fit.py")
+    bf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bf)
+    plain = bf.fit(small, epochs=0, held_out=0.5, log=lambda m: None)
+    wider = bf.fit(small, epochs=1, held_out=0.5, grow={"channels": (8, 16, 24, 24), "hidden": 24}, log=lambda m: None)
+    assert wider["epochs"][0]["held_out"] == pytest.approx(plain["epochs"][0]["held_out"], rel=1e-4)
+    assert wider["parameters"] > plain["parameters"] and len(wider["epochs"]) == 2
+    with pytest.raises(ValueError, match="--probe reads the student as it is"):
+        bf.fit(small, epochs=0, held_out=0.5, probe=True, grow={"hidden": 24})
+
+
+def test_grow_without_a_source_is_refused(teacher, tmp_path, capsys):
+    _, ns = _cli(["distill", "--teacher", teacher, "--out", str(tmp_path / "g"), "--grow", "--hidden", "256"])
+    assert run(ns) == 2 and "--grow grows the student of --init-from" in capsys.readouterr().err
+    assert not (tmp_path / "g").exists()

@@ -797,7 +797,9 @@ def init_student(student: PixelPolicy, args: DistillArgs) -> dict:
         if not (args.grow and fits):
             raise ValueError(f"--init-from {path}: its student is {theirs}, this run's is {mine} ("
                              + ("pass --grow to grow it into this one" if fits else
-                                f"pass e.g. --hidden {theirs['hidden']}") + ")")
+                                ("--grow only widens, with the same head: " if args.grow else "")
+                                + f"pass e.g. --hidden {theirs['hidden']} --channels "
+                                  f"{' '.join(map(str, theirs['channels']))} --feature-dim {theirs['feature_dim']}") + ")")
         src = grow_student(src, mine["channels"], mine["feature_dim"], mine["hidden"])
         lineage["grown_from"] = {k: list(v) if isinstance(v, tuple) else v for k, v in theirs.items()}
     load_student_weights(student, src.state_dict())
@@ -913,7 +915,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     elif args.init_from:
         init_from = init_student(student, args)
         log(f"student initialised from {init_from['path']} ({init_from['iterations']} iterations, "
-            f"{init_from['env_steps']:,} env steps, teachers {[t.get('path') for t in init_from['teachers']]})")
+            f"{init_from['env_steps']:,} env steps, teachers {[t.get('path') for t in init_from['teachers']]})"
+            + (f", grown from {init_from['grown_from']}" if init_from.get("grown_from") else ""))
     (out / "args.json").write_text(json.dumps(asdict(args), indent=2))
     teachers = _teacher_info(groups)
     ema = None
@@ -1201,6 +1204,9 @@ def run(ns: argparse.Namespace) -> int:
         return 2
     if not 0.0 <= args.ema_decay < 1.0:
         print(f"error: --ema-decay must be in [0, 1), got {args.ema_decay}", file=sys.stderr)
+        return 2
+    if args.grow and not args.init_from:
+        print("error: --grow grows the student of --init-from: pass one", file=sys.stderr)
         return 2
     if not (0 <= args.aux_weight < math.inf and args.aux_warmup_epochs >= 0):
         print(f"error: --aux-weight must be finite and >= 0 (got {args.aux_weight}), --aux-warmup-epochs >= 0 "

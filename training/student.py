@@ -179,7 +179,7 @@ def grow_student(src: PixelPolicy, channels: tuple[int, ...] | None = None, feat
     (``channels``, as many layers), encoder features (``feature_dim``) and GRU units (``hidden``),
     each at least ``src``'s (None: the same). The head keeps its widths (only its input widens).
 
-    Every new unit takes fresh (orthogonal) weights from all of its inputs and sends zero weights to
+    Every new unit takes fresh weights (its layer's own initialisation) from all of its inputs and sends zero weights to
     the old units and the head, so its activity changes nothing at first, yet the weights out of it
     get gradients (random in, zero out): the extra capacity is trained from the function ``src`` was.
     Proprioception statistics, the hover bias and an auxiliary head (its input widened) carry over."""
