@@ -179,9 +179,10 @@ def grow_student(src: PixelPolicy, channels: tuple[int, ...] | None = None, feat
     (``channels``, as many layers), encoder features (``feature_dim``) and GRU units (``hidden``),
     each at least ``src``'s (None: the same). The head keeps its widths (only its input widens).
 
-    Every new unit takes fresh weights (its layer's own initialisation) from all of its inputs and sends zero weights to
-    the old units and the head, so its activity changes nothing at first, yet the weights out of it
-    get gradients (random in, zero out): the extra capacity is trained from the function ``src`` was.
+    Every new unit takes fresh weights (its layer's own initialisation) from all of its inputs and
+    sends zero weights to the old units and the head, so its activity changes nothing at first, yet
+    the weights out of it get gradients (random in, zero out): the extra capacity is trained from the
+    function ``src`` was.
     Proprioception statistics, the hover bias and an auxiliary head (its input widened) carry over."""
     old_ch = tuple(int(m.out_channels) for m in src.encoder.conv if isinstance(m, nn.Conv2d))
     channels = old_ch if channels is None else tuple(int(c) for c in channels)
@@ -197,10 +198,10 @@ def grow_student(src: PixelPolicy, channels: tuple[int, ...] | None = None, feat
     convs = [n for n, m in new.encoder.conv.named_children() if isinstance(m, nn.Conv2d)]
     spatial = new.encoder.fc.in_features // channels[-1]
     maps = {}  # parameter name -> (new indices of the old outputs, new indices of the old inputs or None)
-    c_in = (ar(IMAGE_SHAPE[0]),)
+    c_in = ar(IMAGE_SHAPE[0])
     for name, c_old in zip(convs, old_ch):
-        maps[f"encoder.conv.{name}"] = (ar(c_old), c_in[0])
-        c_in = (ar(c_old),)
+        maps[f"encoder.conv.{name}"] = (ar(c_old), c_in)
+        c_in = ar(c_old)
     maps["encoder.fc"] = (ar(F0), ar(old_ch[-1] * spatial))  # channel-major flatten: the old channels come first
     maps["gru.weight_ih_l0"] = (gates(H0, H), torch.cat([ar(F0), F + ar(PROPRIO_DIM)]))
     maps["gru.weight_hh_l0"] = (gates(H0, H), ar(H0))
