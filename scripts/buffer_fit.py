@@ -124,6 +124,8 @@ def fit(run: str | Path, init_from: str | Path | None = None, epochs: int = 3, l
         n0 = count_parameters(student)
         student = grow_student(student, grow.get("channels"), grow.get("feature_dim"), grow.get("hidden"))
         log(f"grown from {n0:,} to {count_parameters(student):,} parameters, its function kept")
+        if student.hidden > buffer.h0.shape[1]:  # the chunks' stored states, in RAM, padded: the new units at rest
+            buffer.h0 = np.pad(buffer.h0, ((0, 0), (0, student.hidden - buffer.h0.shape[1])))
     if probe:  # a fresh head, also where the source has one of its own: what the state holds, not what a head learnt
         student.aux_head = make_student({**a, "aux_weight": 1.0}).aux_head
     opt = torch.optim.Adam(student.aux_head.parameters() if probe else student.parameters(), lr=lr)

@@ -849,12 +849,13 @@ def test_a_grown_student_computes_what_its_source_does_and_its_new_weights_learn
     assert big.hidden == 24 and big.encoder.out_dim == 40 and big.aux_head is not None
     with torch.no_grad():
         want, _, y_src = src.sequence(img, pro, h0, starts, outputs=True)
-        got, _, y_big = big.sequence(img, pro, h0, starts, outputs=True)  # h0 of the narrow one: padded with zeros
+        h0_big = torch.nn.functional.pad(h0, (0, 24 - SMALL["hidden"]))  # the narrow state, the new units at rest
+        got, _, y_big = big.sequence(img, pro, h0_big, starts, outputs=True)
         torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(big.aux_head(y_big), src.aux_head(y_src), atol=1e-5, rtol=1e-5)
         assert y_big[..., SMALL["hidden"]:].abs().sum() > 0  # the new units are alive ...
     torch.testing.assert_close(big.proprio_norm.mean, src.proprio_norm.mean)
-    loss = chunk_losses(big, img, pro, torch.zeros(2, 5, 4), starts, torch.ones(2, 5, dtype=torch.bool), h0)["label"]
+    loss = chunk_losses(big, img, pro, torch.zeros(2, 5, 4), starts, torch.ones(2, 5, dtype=torch.bool), h0_big)["label"]
     loss.backward()
     g = big.gru.weight_hh_l0.grad  # ... and what the old units hear from them has a gradient
     assert g[:SMALL["hidden"], SMALL["hidden"]:].abs().sum() > 0

@@ -138,8 +138,7 @@ class PixelPolicy(nn.Module):
                  starts: torch.Tensor | None = None, outputs: bool = False):
         """Run chunks: image [B, T, 2, H, W], proprio [B, T, 12], h0 [1, B, hidden] (None: zeros),
         starts [B, T] bool (True: step t is the first of an episode, the state is zeroed
-        before it; None: no resets; an ``h0`` narrower than ``hidden``, stored for the student this
-        one was grown from, is padded with zeros). Returns (pre-squash action [B, T, 4], h_T [1, B, hidden]),
+        before it; None: no resets). Returns (pre-squash action [B, T, 4], h_T [1, B, hidden]),
         and with ``outputs`` also the GRU outputs [B, T, hidden] (what the heads read).
 
         The CNN runs once over all B*T frames; the GRU runs over the longest stretches
@@ -151,8 +150,6 @@ class PixelPolicy(nn.Module):
         x = self.features(frames, proprio.reshape(B * T, -1))
         x = x.reshape(B, T, -1).transpose(0, 1)  # [T, B, F]
         h = self.initial_state(B).to(x) if h0 is None else h0
-        if h.shape[-1] < self.hidden:  # the state of the narrower student this one was grown from: new units at 0
-            h = torch.nn.functional.pad(h, (0, self.hidden - h.shape[-1]))
         if starts is None:
             y, h = self.gru(x, h)
         else:
@@ -182,7 +179,8 @@ def grow_student(src: PixelPolicy, channels: tuple[int, ...] | None = None, feat
     Every new unit takes fresh weights (its layer's own initialisation) from all of its inputs and
     sends zero weights to the old units and the head, so its activity changes nothing at first, yet
     the weights out of it get gradients (random in, zero out): the extra capacity is trained from the
-    function ``src`` was.
+    function ``src`` was. A state of ``src`` (e.g. a stored chunk's h0) is one of the grown student
+    padded with zeros: the new units at rest.
     Proprioception statistics, the hover bias and an auxiliary head (its input widened) carry over."""
     old_ch = tuple(int(m.out_channels) for m in src.encoder.conv if isinstance(m, nn.Conv2d))
     channels = old_ch if channels is None else tuple(int(c) for c in channels)
