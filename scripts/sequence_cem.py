@@ -23,7 +23,7 @@ that ships; its passing flights are candidates for informed-reset data and demon
 
 usage: scripts/sequence_cem.py [--episodes 300] [--seed 1] [--population 128] [--iterations 8]
            [--knots 16] [--knot-steps 5] [--sigma 0.1] [--min-tilt-deg DEG]
-           [--replan-every N --replan-iterations R --replan-sigma S] [--json]
+           [--replan-every N --replan-iterations R --replan-sigma S] [--stop-clearance M] [--json]
 """
 from __future__ import annotations
 
@@ -75,11 +75,17 @@ def main(argv=None) -> int:
                    help="penalty per mean squared offset / sigma^2 in the choice, traded against the score "
                         "(small offsets win ties; at 1.0 it gives up passes: training/sequence_cem.py)")
     p.add_argument("--cem-seed", type=int, default=d.seed, help="seed of the CEM's draws")
+    p.add_argument("--stop-clearance", type=float, default=d.stop_clearance_m, metavar="M",
+                   help=f"an episode is done once its best flight passes with this clearance, m (default "
+                        f"{d.stop_clearance_m:g}; at >= {d.margin_scale_m:g}, where the score saturates, only "
+                        "the rounds end a search)")
     p.add_argument("--save-plans", metavar="FILE.npz", help="write each episode's last plan [episodes, knots, 4]")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if a.episodes < 1 or a.batch < 1:
         p.error("--episodes and --batch must be >= 1")
+    if a.stop_clearance < 0:
+        p.error("--stop-clearance must be >= 0")
 
     from gaprt.policy import OnnxPolicy
     from sim_bridge.gapset import load_gapset
@@ -90,7 +96,7 @@ def main(argv=None) -> int:
     cfg = CEMConfig(population=a.population, iterations=a.iterations, elites=a.elites, knots=a.knots,
                     knot_steps=a.knot_steps, sigma=a.sigma, smoothing=a.smoothing,
                     replan_every=a.replan_every, replan_iterations=a.replan_iterations, replan_sigma=a.replan_sigma,
-                    w_effort=a.w_effort, seed=a.cem_seed)
+                    w_effort=a.w_effort, stop_clearance_m=a.stop_clearance, seed=a.cem_seed)
     try:
         pol = RecordedCEM(lambda obs: teacher(obs)[0], cfg)
     except ValueError as e:

@@ -498,6 +498,8 @@ def test_the_model_card_says_where_the_labels_came_from():
     ck["args"].update(cem_rounds=12, cem_replan_rounds=3)
     assert "1 knot(s) of 80 steps, 12 rounds per first plan and 3 per re-plan)" in \
         training_metadata(ck, "runs/x")["algorithm"]
+    ck["args"].update(cem_stop_clearance_m=0.02)
+    assert "3 per re-plan, done at 2 cm of clearance)" in training_metadata(ck, "runs/x")["algorithm"]
 
 
 def test_the_cem_teacher_labels_with_the_settings_asked(teacher, tmp_path, capsys):
@@ -514,9 +516,14 @@ def test_the_cem_teacher_labels_with_the_settings_asked(teacher, tmp_path, capsy
                   "--cem-rounds", "12", "--cem-replan-rounds", "3"])
     g = make_groups(args_from_namespace(ns))[0]
     assert (g.teacher.search.cfg.iterations, g.teacher.search.cfg.replan_iterations) == (12, 3)
+    assert g.teacher.search.cfg.stop_clearance_m == 0.01
+    _, ns = _cli(["distill", "--teacher", teacher, "--out", str(tmp_path / "z"), "--teacher-cem", "16",
+                  "--cem-stop-clearance", "0.02"])
+    assert make_groups(args_from_namespace(ns))[0].teacher.search.cfg.stop_clearance_m == 0.02
     for bad in (["--teacher-cem", "2"], ["--teacher-cem", "16", "--cem-replan-every", "0"],
                 ["--teacher-cem", "16", "--cem-knots", "0"], ["--teacher-cem", "16", "--cem-knot-steps", "0"],
                 ["--teacher-cem", "16", "--cem-rounds", "0"], ["--teacher-cem", "16", "--cem-replan-rounds", "0"],
+                ["--teacher-cem", "16", "--cem-stop-clearance", "-0.01"],
                 ["--teacher-cem", "16", "--teacher-lookahead", "8"]):
         _, ns = _cli(["distill", "--teacher", teacher, "--out", str(tmp_path / "x"), *bad])
         assert run(ns) == 2 and "--teacher-cem needs" in capsys.readouterr().err

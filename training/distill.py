@@ -157,6 +157,10 @@ class DistillArgs:
     passed 94.7% of 300 seed-1 `hard` episodes against 92-93% at 64 x 8 / 2: session 21)"""
     cem_replan_rounds: int = 2
     """with ``teacher_cem``: CEM rounds of each re-plan, started from the rest of the last plan"""
+    cem_stop_clearance_m: float = 0.01
+    """with ``teacher_cem``: a (re-)plan is done once its best flight passes with this clearance (m);
+    at >= 2 cm, where the search's score saturates, only its rounds end it (session 28: 2.4x the cost
+    of 1 cm, offsets 1.7x larger, the same passes)"""
     lookahead_near_m: float = 1.5
     """with ``teacher_lookahead``: the search labels the states at most this far in front of the
     wall's centre plane, m (1.5: 89.3%, 3.0: 91.0% of 300 seed-1 `hard` episodes, ~3x the search)"""
@@ -282,7 +286,8 @@ def make_groups(args: DistillArgs) -> list[Group]:
             teacher = SequenceCEMTeacher(teacher, env, CEMConfig(
                 population=args.teacher_cem, elites=max(1, args.teacher_cem // 8), sigma=0.05,
                 replan_every=args.cem_replan_every, knots=args.cem_knots, knot_steps=args.cem_knot_steps,
-                iterations=args.cem_rounds, replan_iterations=args.cem_replan_rounds, seed=args.seed + start))
+                iterations=args.cem_rounds, replan_iterations=args.cem_replan_rounds,
+                stop_clearance_m=args.cem_stop_clearance_m, seed=args.seed + start))
         groups.append(Group(gap_label(gaps), env, teacher, slice(start, start + n)))
         start += n
     if len(groups) == 2 and groups[0].label == groups[1].label:
@@ -824,7 +829,9 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
               + (f", {a.get('cem_knots')} knot(s) of {a.get('cem_knot_steps')} steps"
                  if (a.get("cem_knots", 16), a.get("cem_knot_steps", 5)) != (16, 5) else "")
               + (f", {a.get('cem_rounds')} rounds per first plan and {a.get('cem_replan_rounds')} per re-plan"
-                 if (a.get("cem_rounds", 8), a.get("cem_replan_rounds", 2)) != (8, 2) else "") + ")"
+                 if (a.get("cem_rounds", 8), a.get("cem_replan_rounds", 2)) != (8, 2) else "")
+              + (f", done at {100 * a['cem_stop_clearance_m']:g} cm of clearance"
+                 if a.get("cem_stop_clearance_m", 0.01) != 0.01 else "") + ")"
               if cem > 2 else "teacher-labelled")
     if float(a.get("aux_weight") or 0.0) > 0:
         labels += f"; an auxiliary loss on the gap's centre and covariance, weight {float(a['aux_weight']):g}"
@@ -1139,6 +1146,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "session 21: 128 x 12 rounds, 3 per re-plan, passed 94.7%% of hard against 92-93%% at 64 x 8 / 2)")
     p.add_argument("--cem-replan-rounds", dest="cem_replan_rounds", type=int, default=d.cem_replan_rounds,
                    metavar="R", help=f"with --teacher-cem: CEM rounds of each re-plan (default {d.cem_replan_rounds})")
+    p.add_argument("--cem-stop-clearance", dest="cem_stop_clearance_m", type=float, default=d.cem_stop_clearance_m,
+                   metavar="M", help="with --teacher-cem: a (re-)plan is done once its best flight passes with this "
+                                     f"clearance, m (default {d.cem_stop_clearance_m:g}; from 0.02, where the score "
+                                     "saturates, only the rounds end it)")
     p.add_argument("--lookahead-near-m", dest="lookahead_near_m", type=float, default=d.lookahead_near_m,
                    metavar="M",
                    help=f"with --teacher-lookahead: search the states at most M metres in front of the wall "
@@ -1214,9 +1225,9 @@ def run(ns: argparse.Namespace) -> int:
         return 2
     if args.teacher_cem and (args.teacher_cem < 3 or args.teacher_lookahead > 1 or args.noise
                              or min(args.cem_replan_every, args.cem_knots, args.cem_knot_steps, args.cem_rounds,
-                                    args.cem_replan_rounds) < 1):
+                                    args.cem_replan_rounds) < 1 or args.cem_stop_clearance_m < 0):
         print("error: --teacher-cem needs P >= 3, --cem-replan-every, --cem-knots, --cem-knot-steps, --cem-rounds "
-              "and --cem-replan-rounds >= 1, "
+              "and --cem-replan-rounds >= 1, --cem-stop-clearance >= 0, "
               "clean sensors and no --teacher-lookahead", file=sys.stderr)
         return 2
     if args.teacher_lookahead > 1 and args.noise:
