@@ -302,3 +302,68 @@ def test_action_gap_is_zero_for_the_driver_itself_and_not_for_another_model(caps
     for k in (1, 4, 5):  # the moving average is np.convolve's 'same' along each flight
         want = np.apply_along_axis(lambda v: np.convolve(v, np.ones(k) / k, mode="same"), 0, x)
         np.testing.assert_allclose(ag.moving_average(x, k), want, atol=1e-12)
+
+
+def test_sequence_cem_stop_clearance_passes_through_and_a_higher_one_searches_at_least_as_long(capsys):
+    """At 2 cm (where the score saturates) only the rounds end a search, so it runs at least the
+    rounds that stopping at 1 cm does on the same episodes and draws; a negative one is refused."""
+    import json
+
+    m = _script("sequence_cem")
+    common = ["--episodes", "4", "--seed", "3", "--population", "4", "--elites", "2", "--iterations", "2",
+              "--knots", "1", "--knot-steps", "80", "--json"]
+    rounds = {}
+    for sc in ("0.01", "0.02"):
+        assert m.main([*common, "--stop-clearance", sc]) == 0
+        res = json.loads(capsys.readouterr().out)
+        assert res["config"]["stop_clearance_m"] == float(sc)
+        rounds[sc] = res["mean_rounds"]
+    assert rounds["0.02"] >= rounds["0.01"]
+    with pytest.raises(SystemExit):
+        m.main([*common, "--stop-clearance", "-0.01"])
+
+
+def test_failure_anatomy_finds_where_each_failed_flight_was_lost():
+    """The point of loss is the last step at which a plan made from the driver's state passed; a
+    failed episode with no such plan counts as 'never'; the label gap is split by outcome."""
+    m = _script("failure_anatomy")
+    T, n = 6, 3
+    alive = np.ones((T, n), bool)
+    alive[4:, 2] = False  # episode 2 ends at step 3
+    xg = np.tile(np.linspace(-2.5, -0.1, T)[:, None], (1, n))  # [-2.5, -2.02, -1.54, -1.06, -0.58, -0.1]
+    fresh = np.zeros((T, n), bool)
+    fresh[::2] = True  # re-planned at steps 0, 2, 4
+    score = np.full((T, n), 1.3)
+    score[2:, 1] = 0.5  # episode 1: the plan at step 0 passes, from step 2 on none does
+    score[:, 2] = 0.2  # episode 2: no plan ever passes
+    score[3, 0] = 0.1  # not a re-plan step: ignored
+    driver = np.zeros((T, n, 4))
+    label = np.zeros((T, n, 4))
+    label[:, 1, 0] = 0.1  # episode 1's driver is 0.1 off in thrust at every step
+    f = {"alive": alive, "xg": xg, "score": score, "fresh": fresh, "driver": driver, "label": label,
+         "ok": np.array([True, False, False])}
+    r = m.summarise(f, np.array([10.0, 50.0, 80.0]))
+    assert r["failed"] == 2 and r["success_rate"] == pytest.approx(1 / 3, abs=1e-4)
+    assert r["failed_by_tilt_deg"] == {"0-15": 0, "15-30": 0, "30-45": 0, "45-60": 1, "60-75": 0, "75-90": 1}
+    assert r["failed_lost_at"]["never"] == 1 and r["failed_lost_at"]["[-inf, -2) m"] == 1
+    assert sum(r["failed_lost_at"].values()) == 2
+    assert r["failed_lost_at_median_m"] == pytest.approx(-2.5)
+    assert r["failed_steps_after_loss_mean"] == pytest.approx(5 / 2)  # episode 1: steps 1-5; episode 2: none
+    assert r["passed_plans_passing_share"] == 1.0
+    gap = r["label_gap_by_wall_distance"]
+    assert gap["passed"]["[-1, -0.5) m"] == 0.0
+    assert gap["failed"]["[-1, -0.5) m"] == pytest.approx(0.01)  # episode 1 only (episode 2 had ended)
+    assert gap["failed"]["[-inf, -2) m"] == pytest.approx(0.01 / 2)  # episodes 1 and 2 at -2.5 and -2.02
+
+
+def test_failure_anatomy_flies_and_accounts_for_every_failure(capsys):
+    import json
+
+    m = _script("failure_anatomy")
+    assert m.main(["--driver", "models/point_hard.onnx", "--teacher", "models/point_hard.onnx", "--episodes", "6",
+                   "--seed", "3", "--population", "4", "--rounds", "1", "--replan-rounds", "1", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert sum(r["failed_by_tilt_deg"].values()) == r["failed"] == sum(r["failed_lost_at"].values())
+    assert r["failed"] == round(6 * (1 - r["success_rate"]))
+    with pytest.raises(SystemExit):
+        m.main(["--driver", "models/point_hard.onnx", "--population", "2"])
