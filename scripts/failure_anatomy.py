@@ -60,43 +60,51 @@ def fly(driver: OnnxEvalPolicy, expert: SequenceCEM, env: GapVecEnv, tasks) -> d
     return {**{k: np.stack(v) for k, v in rec.items()}, "ok": ok}
 
 
+def episode_losses(f: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Per episode: the last step at which a plan made from the driver's state passed (-1: none),
+    and the wall distance there (m; NaN: none)."""
+    alive, xg, score = f["alive"], f["xg"], f["score"]
+    passing = alive & f["fresh"] & (score > 1.0)  # a plan made at this step from the driver's state passes
+    T = np.arange(len(alive))[:, None]
+    last = np.where(passing, T, -1).max(0)
+    lost_xg = np.where(last >= 0, xg[np.maximum(last, 0), np.arange(xg.shape[1])], np.nan)
+    return last, lost_xg
+
+
 def summarise(f: dict, tilt_deg: np.ndarray) -> dict:
     """The point of loss of each failed episode by wall distance, and the driver-label gap."""
-    alive, xg, score, ok = f["alive"], f["xg"], f["score"], f["ok"]
+    alive, xg, ok = f["alive"], f["xg"], f["ok"]
     names = bin_names()
     planned = alive & f["fresh"]
-    passing = planned & (score > 1.0)  # a plan made at this step from the driver's state passes
+    last, lost_xg = episode_losses(f)
     T = np.arange(len(alive))[:, None]
-    last = np.where(passing, T, -1).max(0)  # the last step with a passing plan, -1: none
     fail = ~ok
+    never, lost = fail & (last < 0), fail & (last >= 0)
     loss_at = {k: 0 for k in [*names, "never"]}
-    loss_xg = []
-    for i in np.flatnonzero(fail):
-        if last[i] < 0:
-            loss_at["never"] += 1
-            continue
-        x = xg[last[i], i]
-        loss_xg.append(float(x))
+    loss_at["never"] = int(never.sum())
+    for x in lost_xg[lost]:
         loss_at[names[int(np.searchsorted(EDGES_M, x, side="right")) - 1]] += 1
     d2 = ((f["driver"] - f["label"]) ** 2).sum(-1)
     gap = {}
-    for label, sel_ep in (("passed", ok), ("failed", fail)):
-        m = alive & sel_ep[None]
+    # the lost flights up to their last passing plan (after it the labels come from searches that failed)
+    for label, m in (("passed", alive & ok[None]), ("lost, before the point of loss", alive & lost[None] & (T <= last[None])),
+                     ("never passable", alive & never[None])):
         row = {}
         for name, lo, hi in zip(names, EDGES_M[:-1], EDGES_M[1:]):
             s = m & (xg >= lo) & (xg < hi)
             row[name] = round(float(d2[s].mean()), 6) if s.any() else None
         gap[label] = row
-    # failed episodes after their point of loss: the steps flown after the last passing plan
-    after = alive & fail[None] & (T > last[None]) & (last[None] >= 0)
+    after = alive & lost[None] & (T > last[None])  # the steps a lost flight flew after its last passing plan
     tilt_edges = np.arange(0, 91, 15)
     tb = np.clip(np.digitize(tilt_deg, tilt_edges) - 1, 0, 5)
+    by_tilt = lambda sel: {f"{lo}-{lo + 15}": int((sel & (tb == k)).sum()) for k, lo in enumerate(tilt_edges[:-1])}  # noqa: E731
     return {"episodes": int(len(ok)), "success_rate": round(float(ok.mean()), 4), "failed": int(fail.sum()),
-            "failed_by_tilt_deg": {f"{lo}-{lo + 15}": int((fail & (tb == k)).sum()) for k, lo in enumerate(tilt_edges[:-1])},
+            "failed_by_tilt_deg": by_tilt(fail), "never_by_tilt_deg": by_tilt(never),
             "failed_lost_at": loss_at,
-            "failed_lost_at_median_m": round(float(np.median(loss_xg)), 3) if loss_xg else None,
-            "failed_steps_after_loss_mean": round(float(after.sum() / max(fail.sum(), 1)), 1),
-            "passed_plans_passing_share": round(float(passing[:, ok].sum() / max(planned[:, ok].sum(), 1)), 4),
+            "failed_lost_at_median_m": round(float(np.median(lost_xg[lost])), 3) if lost.any() else None,
+            "lost_steps_after_loss_mean": round(float(after.sum() / lost.sum()), 1) if lost.any() else None,
+            "passed_plans_passing_share": round(float((planned & (f["score"] > 1.0))[:, ok].sum()
+                                                      / max(planned[:, ok].sum(), 1)), 4),
             "label_gap_by_wall_distance": gap}
 
 
@@ -113,12 +121,19 @@ def main(argv=None) -> int:
     ap.add_argument("--replan-every", type=int, default=5)
     ap.add_argument("--knots", type=int, default=1)
     ap.add_argument("--knot-steps", type=int, default=80)
+    ap.add_argument("--stop-clearance", type=float, default=CEMConfig.stop_clearance_m, metavar="M",
+                    help="a (re-)plan is done once its best flight passes with this clearance, m (as distill's "
+                         "--cem-stop-clearance)")
     ap.add_argument("--cem-seed", type=int, default=0)
+    ap.add_argument("--save", metavar="FILE.npz", help="write per episode: success, bank needed (deg), the step and "
+                                                        "wall distance of the last passing plan (-1 / NaN: none)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     if a.episodes < 1 or a.population < 3 or min(a.rounds, a.replan_rounds, a.replan_every, a.knots, a.knot_steps) < 1:
         ap.error("--episodes >= 1, --population >= 3, and the CEM's rounds, knots and steps >= 1")
+    if not 0 <= a.stop_clearance <= CEMConfig.margin_scale_m:
+        ap.error(f"--stop-clearance must be in [0, {CEMConfig.margin_scale_m:g}] m (the score saturates there)")
     from gaprt.policy import OnnxPolicy
 
     t0 = time.perf_counter()
@@ -128,15 +143,17 @@ def main(argv=None) -> int:
     expert = SequenceCEM(lambda obs: np.asarray(teacher(obs)[0], dtype=np.float64), CEMConfig(
         population=a.population, elites=max(1, a.population // 8), sigma=0.05, replan_every=a.replan_every,
         knots=a.knots, knot_steps=a.knot_steps, iterations=a.rounds, replan_iterations=a.replan_rounds,
-        seed=a.cem_seed))
+        stop_clearance_m=a.stop_clearance, seed=a.cem_seed))
     env = GapVecEnv(a.episodes, load_gapset(a.gaps), config=EnvConfig(informed_reset_prob=0.0), autoreset=False,
                     pixels=driver.pixels)
     tasks = env.tasks.sample(np.random.default_rng(a.seed), a.episodes)
     f = fly(driver, expert, env, tasks)
     tilt = np.degrees(env.task_tilt_rad(tasks.gap_index, tasks.roll_rad))
+    if a.save:
+        last, lost_xg = episode_losses(f)
+        np.savez_compressed(a.save, success=f["ok"], tilt_deg=tilt, last_pass_step=last, last_pass_xg_m=lost_xg)
     res = {"driver": a.driver, "teacher": a.teacher, "gaps": a.gaps, "seed": a.seed,
-           "cem": {"population": a.population, "rounds": a.rounds, "replan_rounds": a.replan_rounds,
-                   "replan_every": a.replan_every, "knots": a.knots, "knot_steps": a.knot_steps},
+           "cem": {k: v for k, v in expert.cfg.__dict__.items()},
            **summarise(f, tilt), "wall_s": round(time.perf_counter() - t0, 1)}
     if a.json:
         print(json.dumps(res))
@@ -144,6 +161,8 @@ def main(argv=None) -> int:
         print(f"{a.driver} flew {res['episodes']} seed-{a.seed} {a.gaps} episodes: {res['success_rate']:.1%} passed; "
               f"of the {res['failed']} failed, the expert last held a pass at {res['failed_lost_at']} "
               f"(median {res['failed_lost_at_median_m']} m); label gap {res['label_gap_by_wall_distance']}")
+    if a.save:
+        print(f"wrote {a.save}", file=sys.stderr)
     return 0
 
 

@@ -77,15 +77,15 @@ def main(argv=None) -> int:
     p.add_argument("--cem-seed", type=int, default=d.seed, help="seed of the CEM's draws")
     p.add_argument("--stop-clearance", type=float, default=d.stop_clearance_m, metavar="M",
                    help=f"an episode is done once its best flight passes with this clearance, m (default "
-                        f"{d.stop_clearance_m:g}; at >= {d.margin_scale_m:g}, where the score saturates, only "
-                        "the rounds end a search)")
+                        f"{d.stop_clearance_m:g}; at most {d.margin_scale_m:g}, where the score saturates: a search "
+                        "then ends on a flight with that clearance or when its rounds run out)")
     p.add_argument("--save-plans", metavar="FILE.npz", help="write each episode's last plan [episodes, knots, 4]")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if a.episodes < 1 or a.batch < 1:
         p.error("--episodes and --batch must be >= 1")
-    if a.stop_clearance < 0:
-        p.error("--stop-clearance must be >= 0")
+    if not 0 <= a.stop_clearance <= d.margin_scale_m:
+        p.error(f"--stop-clearance must be in [0, {d.margin_scale_m:g}] m (the score saturates there)")
 
     from gaprt.policy import OnnxPolicy
     from sim_bridge.gapset import load_gapset

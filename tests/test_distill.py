@@ -524,6 +524,7 @@ def test_the_cem_teacher_labels_with_the_settings_asked(teacher, tmp_path, capsy
                 ["--teacher-cem", "16", "--cem-knots", "0"], ["--teacher-cem", "16", "--cem-knot-steps", "0"],
                 ["--teacher-cem", "16", "--cem-rounds", "0"], ["--teacher-cem", "16", "--cem-replan-rounds", "0"],
                 ["--teacher-cem", "16", "--cem-stop-clearance", "-0.01"],
+                ["--teacher-cem", "16", "--cem-stop-clearance", "0.03"], ["--teacher-cem", "16", "--cem-stop-clearance", "nan"],
                 ["--teacher-cem", "16", "--teacher-lookahead", "8"]):
         _, ns = _cli(["distill", "--teacher", teacher, "--out", str(tmp_path / "x"), *bad])
         assert run(ns) == 2 and "--teacher-cem needs" in capsys.readouterr().err

@@ -304,13 +304,13 @@ def test_action_gap_is_zero_for_the_driver_itself_and_not_for_another_model(caps
         np.testing.assert_allclose(ag.moving_average(x, k), want, atol=1e-12)
 
 
-def test_sequence_cem_stop_clearance_passes_through_and_a_higher_one_searches_at_least_as_long(capsys):
-    """At 2 cm (where the score saturates) only the rounds end a search, so it runs at least the
-    rounds that stopping at 1 cm does on the same episodes and draws; a negative one is refused."""
+def test_sequence_cem_stop_clearance_passes_through_and_a_higher_one_searches_longer(capsys):
+    """At 2 cm (where the score saturates) a search goes on past the flights that pass with 1 cm, so on
+    these episodes it runs more rounds; beyond 2 cm, or below 0, it is refused."""
     import json
 
     m = _script("sequence_cem")
-    common = ["--episodes", "4", "--seed", "3", "--population", "4", "--elites", "2", "--iterations", "2",
+    common = ["--episodes", "6", "--seed", "3", "--population", "4", "--elites", "2", "--iterations", "3",
               "--knots", "1", "--knot-steps", "80", "--json"]
     rounds = {}
     for sc in ("0.01", "0.02"):
@@ -318,52 +318,82 @@ def test_sequence_cem_stop_clearance_passes_through_and_a_higher_one_searches_at
         res = json.loads(capsys.readouterr().out)
         assert res["config"]["stop_clearance_m"] == float(sc)
         rounds[sc] = res["mean_rounds"]
-    assert rounds["0.02"] >= rounds["0.01"]
-    with pytest.raises(SystemExit):
-        m.main([*common, "--stop-clearance", "-0.01"])
+    assert rounds["0.02"] > rounds["0.01"]
+    for bad in ("-0.01", "0.03", "nan"):
+        with pytest.raises(SystemExit):
+            m.main([*common, "--stop-clearance", bad])
 
 
 def test_failure_anatomy_finds_where_each_failed_flight_was_lost():
-    """The point of loss is the last step at which a plan made from the driver's state passed; a
-    failed episode with no such plan counts as 'never'; the label gap is split by outcome."""
+    """The point of loss is the last re-plan from the driver's state that passed; a failed episode
+    with none counts as 'never'; the label gap is split by outcome, a lost flight's only up to its
+    point of loss."""
     m = _script("failure_anatomy")
     T, n = 6, 3
     alive = np.ones((T, n), bool)
     alive[4:, 2] = False  # episode 2 ends at step 3
     xg = np.tile(np.linspace(-2.5, -0.1, T)[:, None], (1, n))  # [-2.5, -2.02, -1.54, -1.06, -0.58, -0.1]
+    xg[2, 1] = -2.0  # on a bin edge: [-2, -1)
     fresh = np.zeros((T, n), bool)
     fresh[::2] = True  # re-planned at steps 0, 2, 4
     score = np.full((T, n), 1.3)
-    score[2:, 1] = 0.5  # episode 1: the plan at step 0 passes, from step 2 on none does
-    score[:, 2] = 0.2  # episode 2: no plan ever passes
+    score[3:, 1] = 0.5  # episode 1: the plans at steps 0 and 2 pass, from step 3 on none does
+    score[:4, 2] = 0.2  # episode 2: no plan passes while it flies (a stale pass after its end is ignored)
     score[3, 0] = 0.1  # not a re-plan step: ignored
     driver = np.zeros((T, n, 4))
     label = np.zeros((T, n, 4))
     label[:, 1, 0] = 0.1  # episode 1's driver is 0.1 off in thrust at every step
+    label[:, 2, 1] = 0.2  # episode 2's 0.2 off in roll rate
     f = {"alive": alive, "xg": xg, "score": score, "fresh": fresh, "driver": driver, "label": label,
          "ok": np.array([True, False, False])}
+    last, lost_xg = m.episode_losses(f)
+    np.testing.assert_array_equal(last, [4, 2, -1])
+    assert lost_xg[1] == -2.0 and np.isnan(lost_xg[2])
     r = m.summarise(f, np.array([10.0, 50.0, 80.0]))
     assert r["failed"] == 2 and r["success_rate"] == pytest.approx(1 / 3, abs=1e-4)
     assert r["failed_by_tilt_deg"] == {"0-15": 0, "15-30": 0, "30-45": 0, "45-60": 1, "60-75": 0, "75-90": 1}
-    assert r["failed_lost_at"]["never"] == 1 and r["failed_lost_at"]["[-inf, -2) m"] == 1
+    assert r["never_by_tilt_deg"]["75-90"] == 1 and sum(r["never_by_tilt_deg"].values()) == 1
+    assert r["failed_lost_at"]["never"] == 1 and r["failed_lost_at"]["[-2, -1) m"] == 1
     assert sum(r["failed_lost_at"].values()) == 2
-    assert r["failed_lost_at_median_m"] == pytest.approx(-2.5)
-    assert r["failed_steps_after_loss_mean"] == pytest.approx(5 / 2)  # episode 1: steps 1-5; episode 2: none
-    assert r["passed_plans_passing_share"] == 1.0
+    assert r["failed_lost_at_median_m"] == pytest.approx(-2.0)
+    assert r["lost_steps_after_loss_mean"] == pytest.approx(3.0)  # episode 1: steps 3-5
+    assert r["passed_plans_passing_share"] == 1.0  # episode 0: its re-plans at steps 0, 2 and 4 pass
     gap = r["label_gap_by_wall_distance"]
     assert gap["passed"]["[-1, -0.5) m"] == 0.0
-    assert gap["failed"]["[-1, -0.5) m"] == pytest.approx(0.01)  # episode 1 only (episode 2 had ended)
-    assert gap["failed"]["[-inf, -2) m"] == pytest.approx(0.01 / 2)  # episodes 1 and 2 at -2.5 and -2.02
+    lost = gap["lost, before the point of loss"]
+    assert lost["[-inf, -2) m"] == pytest.approx(0.01) and lost["[-2, -1) m"] == pytest.approx(0.01)
+    assert lost["[-1, -0.5) m"] is None  # after the point of loss
+    assert gap["never passable"]["[-inf, -2) m"] == pytest.approx(0.04)
+    assert gap["never passable"]["[-1, -0.5) m"] is None  # episode 2 had ended
 
 
-def test_failure_anatomy_flies_and_accounts_for_every_failure(capsys):
+def test_failure_anatomy_flies_and_records_each_re_plan(capsys):
+    """With the teacher as the driver, a plan from the start includes the teacher alone, i.e. the
+    driver's own flight: every episode it passes scores a pass there. Re-plans come every
+    --replan-every steps while an episode flies."""
     import json
 
+    from gaprt.policy import OnnxPolicy
+    from sim_bridge.env import EnvConfig, GapVecEnv
+    from sim_bridge.gapset import load_gapset
+    from training.evaluate import OnnxEvalPolicy
+
     m = _script("failure_anatomy")
+    teacher = OnnxPolicy("models/point_hard.onnx")
+    expert = m.SequenceCEM(lambda obs: np.asarray(teacher(obs)[0], dtype=np.float64), m.CEMConfig(
+        population=4, elites=2, sigma=0.05, replan_every=5, knots=1, knot_steps=80, iterations=1,
+        replan_iterations=1))
+    env = GapVecEnv(6, load_gapset("hard"), config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    f = m.fly(OnnxEvalPolicy("models/point_hard.onnx", 1), expert, env,
+              env.tasks.sample(np.random.default_rng(3), 6))
+    steps = np.arange(len(f["alive"]))[:, None]
+    np.testing.assert_array_equal(f["fresh"] & f["alive"], f["alive"] & (steps % 5 == 0))
+    assert np.all(f["score"][0][f["ok"]] > 1.0)
     assert m.main(["--driver", "models/point_hard.onnx", "--teacher", "models/point_hard.onnx", "--episodes", "6",
                    "--seed", "3", "--population", "4", "--rounds", "1", "--replan-rounds", "1", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
+    assert r["success_rate"] == pytest.approx(f["ok"].mean(), abs=1e-4)  # the same flights, run again
     assert sum(r["failed_by_tilt_deg"].values()) == r["failed"] == sum(r["failed_lost_at"].values())
-    assert r["failed"] == round(6 * (1 - r["success_rate"]))
-    with pytest.raises(SystemExit):
-        m.main(["--driver", "models/point_hard.onnx", "--population", "2"])
+    for bad in (["--population", "2"], ["--stop-clearance", "0.03"]):
+        with pytest.raises(SystemExit):
+            m.main(["--driver", "models/point_hard.onnx", *bad])

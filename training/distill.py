@@ -68,6 +68,7 @@ from sim_bridge.rewards import RewardConfig
 from .averaging import WeightEMA, average_checkpoints, snapshot_files
 from .onnx_import import is_onnx, pixel_student_from_onnx
 from .runlog import checkpoint_file
+from .sequence_cem import CEMConfig
 from .student import GAP_MOMENT_DIM, PixelPolicy, chunk_losses, gap_moments, grow_student
 
 
@@ -158,9 +159,9 @@ class DistillArgs:
     cem_replan_rounds: int = 2
     """with ``teacher_cem``: CEM rounds of each re-plan, started from the rest of the last plan"""
     cem_stop_clearance_m: float = 0.01
-    """with ``teacher_cem``: a (re-)plan is done once its best flight passes with this clearance (m);
-    at >= 2 cm, where the search's score saturates, only its rounds end it (session 28: 2.4x the cost
-    of 1 cm, offsets 1.7x larger, the same passes)"""
+    """with ``teacher_cem``: a (re-)plan is done once its best flight passes with this clearance (m), at
+    most 2 cm, where the search's score saturates (there a search ends on a flight with 2 cm or when its
+    rounds run out; session 28: 2.1x the rounds of 1 cm, offsets 1.7x larger, the same passes)"""
     lookahead_near_m: float = 1.5
     """with ``teacher_lookahead``: the search labels the states at most this far in front of the
     wall's centre plane, m (1.5: 89.3%, 3.0: 91.0% of 300 seed-1 `hard` episodes, ~3x the search)"""
@@ -281,7 +282,7 @@ def make_groups(args: DistillArgs) -> list[Group]:
                                                                      near_m=args.lookahead_near_m,
                                                                      seed=args.seed + start))
         elif args.teacher_cem > 2:
-            from .sequence_cem import CEMConfig, SequenceCEMTeacher
+            from .sequence_cem import SequenceCEMTeacher
 
             teacher = SequenceCEMTeacher(teacher, env, CEMConfig(
                 population=args.teacher_cem, elites=max(1, args.teacher_cem // 8), sigma=0.05,
@@ -1148,8 +1149,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    metavar="R", help=f"with --teacher-cem: CEM rounds of each re-plan (default {d.cem_replan_rounds})")
     p.add_argument("--cem-stop-clearance", dest="cem_stop_clearance_m", type=float, default=d.cem_stop_clearance_m,
                    metavar="M", help="with --teacher-cem: a (re-)plan is done once its best flight passes with this "
-                                     f"clearance, m (default {d.cem_stop_clearance_m:g}; from 0.02, where the score "
-                                     "saturates, only the rounds end it)")
+                                     f"clearance, m (default {d.cem_stop_clearance_m:g}; at most 0.02, where the score "
+                                     "saturates: a search then ends on a flight with 2 cm or when its rounds run out)")
     p.add_argument("--lookahead-near-m", dest="lookahead_near_m", type=float, default=d.lookahead_near_m,
                    metavar="M",
                    help=f"with --teacher-lookahead: search the states at most M metres in front of the wall "
@@ -1225,9 +1226,10 @@ def run(ns: argparse.Namespace) -> int:
         return 2
     if args.teacher_cem and (args.teacher_cem < 3 or args.teacher_lookahead > 1 or args.noise
                              or min(args.cem_replan_every, args.cem_knots, args.cem_knot_steps, args.cem_rounds,
-                                    args.cem_replan_rounds) < 1 or args.cem_stop_clearance_m < 0):
+                                    args.cem_replan_rounds) < 1
+                             or not 0 <= args.cem_stop_clearance_m <= CEMConfig.margin_scale_m):
         print("error: --teacher-cem needs P >= 3, --cem-replan-every, --cem-knots, --cem-knot-steps, --cem-rounds "
-              "and --cem-replan-rounds >= 1, --cem-stop-clearance >= 0, "
+              "and --cem-replan-rounds >= 1, --cem-stop-clearance in [0, 0.02], "
               "clean sensors and no --teacher-lookahead", file=sys.stderr)
         return 2
     if args.teacher_lookahead > 1 and args.noise:
