@@ -153,7 +153,7 @@ def main(argv=None) -> int:
         last, lost_xg = episode_losses(f)
         np.savez_compressed(a.save, success=f["ok"], tilt_deg=tilt, last_pass_step=last, last_pass_xg_m=lost_xg)
     res = {"driver": a.driver, "teacher": a.teacher, "gaps": a.gaps, "seed": a.seed,
-           "cem": {k: v for k, v in expert.cfg.__dict__.items()},
+           "cem": dict(expert.cfg.__dict__),
            **summarise(f, tilt), "wall_s": round(time.perf_counter() - t0, 1)}
     if a.json:
         print(json.dumps(res))
