@@ -76,7 +76,7 @@ def main(argv=None) -> int:
                         "(small offsets win ties; at 1.0 it gives up passes: training/sequence_cem.py)")
     p.add_argument("--cem-seed", type=int, default=d.seed, help="seed of the CEM's draws")
     p.add_argument("--stop-clearance", type=float, default=d.stop_clearance_m, metavar="M",
-                   help=f"an episode is done once its best flight passes with this clearance, m (default "
+                   help=f"a (re-)plan is done once its best flight passes with this clearance, m (default "
                         f"{d.stop_clearance_m:g}; at most {d.margin_scale_m:g}, where the score saturates: a search "
                         "then ends on a flight with that clearance or when its rounds run out)")
     p.add_argument("--save-plans", metavar="FILE.npz", help="write each episode's last plan [episodes, knots, 4]")

@@ -158,7 +158,7 @@ class DistillArgs:
     passed 94.7% of 300 seed-1 `hard` episodes against 92-93% at 64 x 8 / 2: session 21)"""
     cem_replan_rounds: int = 2
     """with ``teacher_cem``: CEM rounds of each re-plan, started from the rest of the last plan"""
-    cem_stop_clearance_m: float = 0.01
+    cem_stop_clearance_m: float = CEMConfig.stop_clearance_m
     """with ``teacher_cem``: a (re-)plan is done once its best flight passes with this clearance (m), at
     most 2 cm, where the search's score saturates (there a search ends on a flight with 2 cm or when its
     rounds run out; session 28: 2.1x the rounds of 1 cm, offsets 1.7x larger, the same passes)"""
@@ -1149,8 +1149,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    metavar="R", help=f"with --teacher-cem: CEM rounds of each re-plan (default {d.cem_replan_rounds})")
     p.add_argument("--cem-stop-clearance", dest="cem_stop_clearance_m", type=float, default=d.cem_stop_clearance_m,
                    metavar="M", help="with --teacher-cem: a (re-)plan is done once its best flight passes with this "
-                                     f"clearance, m (default {d.cem_stop_clearance_m:g}; at most 0.02, where the score "
-                                     "saturates: a search then ends on a flight with 2 cm or when its rounds run out)")
+                                     f"clearance, m (default {d.cem_stop_clearance_m:g}; at most {CEMConfig.margin_scale_m:g}, where "
+                                     "the score saturates: a search then ends on a flight with that clearance or when "
+                                     "its rounds run out)")
     p.add_argument("--lookahead-near-m", dest="lookahead_near_m", type=float, default=d.lookahead_near_m,
                    metavar="M",
                    help=f"with --teacher-lookahead: search the states at most M metres in front of the wall "
@@ -1229,7 +1230,8 @@ def run(ns: argparse.Namespace) -> int:
                                     args.cem_replan_rounds) < 1
                              or not 0 <= args.cem_stop_clearance_m <= CEMConfig.margin_scale_m):
         print("error: --teacher-cem needs P >= 3, --cem-replan-every, --cem-knots, --cem-knot-steps, --cem-rounds "
-              "and --cem-replan-rounds >= 1, --cem-stop-clearance in [0, 0.02], "
+              "and --cem-replan-rounds >= 1, "
+              f"--cem-stop-clearance in [0, {CEMConfig.margin_scale_m:g}], "
               "clean sensors and no --teacher-lookahead", file=sys.stderr)
         return 2
     if args.teacher_lookahead > 1 and args.noise:
