@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sim_bridge.env import EnvConfig, GapVecEnv  # noqa: E402
 from sim_bridge.gapset import load_gapset  # noqa: E402
-from training.evaluate import OnnxEvalPolicy  # noqa: E402
+from training.evaluate import OnnxEvalPolicy, tilt_bins  # noqa: E402
 from training.lookahead import settle_episodes  # noqa: E402
 from training.sequence_cem import CEMConfig, SequenceCEM  # noqa: E402
 
@@ -95,9 +95,8 @@ def summarise(f: dict, tilt_deg: np.ndarray) -> dict:
             row[name] = round(float(d2[s].mean()), 6) if s.any() else None
         gap[label] = row
     after = alive & lost[None] & (T > last[None])  # the steps a lost flight flew after its last passing plan
-    tilt_edges = np.arange(0, 91, 15)
-    tb = np.clip(np.digitize(tilt_deg, tilt_edges) - 1, 0, 5)
-    by_tilt = lambda sel: {f"{lo}-{lo + 15}": int((sel & (tb == k)).sum()) for k, lo in enumerate(tilt_edges[:-1])}  # noqa: E731
+    tb, tilt_names = tilt_bins(tilt_deg)
+    by_tilt = lambda sel: {name: int((sel & (tb == k)).sum()) for k, name in enumerate(tilt_names)}  # noqa: E731
     return {"episodes": int(len(ok)), "success_rate": round(float(ok.mean()), 4), "failed": int(fail.sum()),
             "failed_by_tilt_deg": by_tilt(fail), "never_by_tilt_deg": by_tilt(never),
             "failed_lost_at": loss_at,
