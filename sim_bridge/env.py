@@ -502,6 +502,25 @@ class GapVecEnv:
             setattr(self, name, np.ascontiguousarray(getattr(src, name)[idx]))
         return self._observe()
 
+    def snapshot(self, idx: np.ndarray) -> dict:
+        """Copies of envs ``idx``'s episode state (the body, its task and the episode so far), rows
+        in the order of ``idx``, for :meth:`restore`."""
+        idx = np.asarray(idx, dtype=np.int64)
+        return {name: getattr(self, name)[idx].copy() for name in self._EPISODE_STATE}
+
+    def restore(self, idx: np.ndarray, state: dict) -> dict:
+        """Put envs ``idx`` back into the episode states of a :meth:`snapshot` (row i into env
+        ``idx[i]``, of this env or another on the same gap set and scales) and return their
+        observations (of ``idx`` only, like a reset's: a latency buffer is refilled with the
+        present). The episodes go on from there: step count, return so far and outcome."""
+        idx = np.asarray(idx, dtype=np.int64)
+        for name in self._EPISODE_STATE:
+            v = state[name]
+            if len(v) != len(idx):
+                raise ValueError(f"restore: {len(v)} rows of {name!r} for {len(idx)} envs")
+            getattr(self, name)[idx] = v
+        return self._observe(idx)
+
     def freeze(self, mask: np.ndarray) -> None:
         """Stop simulating the envs in ``mask`` (their state stays as it is) until they reset.
         Used by evaluation without autoreset, so finished episodes cost nothing."""

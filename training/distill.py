@@ -68,6 +68,7 @@ from sim_bridge.rewards import RewardConfig
 from .averaging import WeightEMA, average_checkpoints, snapshot_files
 from .onnx_import import is_onnx, pixel_student_from_onnx
 from .runlog import checkpoint_file
+from .self_reset import PoolEntry, StatePool, stack_states
 from .sequence_cem import CEMConfig
 from .student import GAP_MOMENT_DIM, PixelPolicy, chunk_losses, gap_moments, grow_student
 
@@ -119,6 +120,23 @@ class DistillArgs:
     centre plane (m, 0 from there on; 0 = every label alike)"""
     near_gap_scale_m: float = 0.5
     """length scale of near_gap_weight's decay, m"""
+    fail_weight: float = 1.0
+    """the loss weight of the samples of every student-driven episode that fails (crash, out of the
+    box or time-out) is multiplied by this, from the episode's start (or the collection's, if it
+    began in an earlier one) to its end: more say for the flights the student loses. 1: off"""
+    self_reset_prob: float = 0.0
+    """the student's own informed reset: an episode the student drives is snapshotted (the env's state
+    and the student's GRU state) once it is ``self_reset_m`` in front of the wall; when it then fails,
+    the snapshot joins a pool, and an env that finishes an episode is, with this probability, put
+    back into a pool state from an earlier collection (at the next chunk boundary, so the GRU state
+    travels as the chunk's h0), for the student of now to fly again from there. 0: off"""
+    self_reset_m: tuple[float, float] = (0.5, 1.5)
+    """with ``self_reset_prob``: the snapshot distance in front of the wall's centre plane, m, drawn
+    uniformly per episode from this range (session 28: the last passable state of a lost flight
+    was a median 0.78 m out, 16 of 19 beyond 0.5 m)"""
+    self_reset_uses: int = 2
+    """with ``self_reset_prob``: times a pool state is flown again at most (a restored flight that
+    fails once more puts its state back until then)"""
     tilt_weights: tuple[float, ...] | None = None
     """weights of the six bank-angle bins (0-15 ... 75-90 deg) in the episodes' task draw
     (GapVecEnv.set_tilt_weights); None: the gap set's distribution as is"""
@@ -466,8 +484,19 @@ class Collector:
     persist across calls (the envs keep running between iterations)."""
 
     def __init__(self, groups: list[Group], hidden: int, rng: np.random.Generator,
-                 label_weight: Callable[[np.ndarray], np.ndarray] | None = None, teacher_sees_noise: bool = False):
+                 label_weight: Callable[[np.ndarray], np.ndarray] | None = None, teacher_sees_noise: bool = False,
+                 fail_weight: float = 1.0, self_reset_prob: float = 0.0,
+                 self_reset_m: tuple[float, float] = (0.5, 1.5), self_reset_uses: int = 2):
         self.groups = groups
+        self.fail_weight = float(fail_weight)  # DistillArgs.fail_weight
+        self.sr_prob, self.sr_m, self.sr_uses = float(self_reset_prob), tuple(self_reset_m), int(self_reset_uses)
+        # DistillArgs.self_reset_*: the pool, and per env its snapshot (a PoolEntry or None) and whether
+        # its episode came from the pool; None: off (and the rng draws exactly what it drew without)
+        self.pool = (StatePool(len(groups), 4 * max(g.env.num_envs for g in groups))
+                     if self.sr_prob > 0 else None)
+        self.collections = 0  # collect() calls so far: a pool entry is flown only by a later one
+        # the pool's draws from a stream of their own: the drivers' draws stay those of a run without
+        self.sr_rng = np.random.Generator(rng.bit_generator.jumped()) if self.pool is not None else None
         self.teacher_suffix = "" if teacher_sees_noise else "_clean"  # which observation the teacher reads
         self.label_weight = label_weight  # x^g [N] (m) -> loss weight [N]; None: 1
         self.N = sum(g.env.num_envs for g in groups)
@@ -480,6 +509,83 @@ class Collector:
         for g in groups:
             self._time_render(g.env)
         self.obs = None
+        self.ep_t0 = np.zeros(self.N, np.int64)  # the step of this collection its episode started at
+        self._clear_snapshots(np.ones(self.N, bool))
+
+    def _clear_snapshots(self, mask: np.ndarray) -> None:
+        """Forget envs ``mask``'s snapshots (their episodes ended) and draw the next ones' distances."""
+        if self.pool is None:
+            return
+        if not hasattr(self, "snap"):
+            self.snap: list = [None] * self.N
+            self.restored = np.zeros(self.N, bool)
+            self.want = np.zeros(self.N, bool)  # put back into a pool state at the next chunk boundary
+            self.snap_at = np.zeros(self.N)
+        for e in np.flatnonzero(mask):
+            self.snap[e] = None
+        self.restored[mask] = False
+        self.snap_at[mask] = self.sr_rng.uniform(*self.sr_m, int(mask.sum()))
+
+    def _take_snapshots(self) -> None:
+        """Snapshot the student-driven envs that came within their distance of the wall."""
+        has = np.array([s is not None for s in self.snap])
+        due = self.student_drives & ~has & (self._xg() >= -self.snap_at)
+        for g in self.groups:
+            loc = np.flatnonzero(due[g.sl])
+            if not len(loc):
+                continue
+            state = g.env.snapshot(loc)
+            for r, e in enumerate(g.sl.start + loc):
+                self.snap[e] = PoolEntry({k: v[r] for k, v in state.items()}, self.h[0, e].numpy().copy(),
+                                         made=-1, uses=0)
+
+    def _pool_failures(self, failed: np.ndarray) -> None:
+        """Add the snapshots of the failed envs ``failed`` to the pool (a restored one while it has uses left)."""
+        for e in np.flatnonzero(failed):
+            entry = self.snap[e]
+            if entry is None or (self.restored[e] and entry.uses >= self.sr_uses):
+                continue
+            entry.made = self.collections
+            self.pool.add(int(self.group_of[e]), entry)
+
+    def _restore(self, t: int) -> int:
+        """Put the envs that want it into pool states; returns how many were."""
+        n = 0
+        for i, g in enumerate(self.groups):
+            loc = np.flatnonzero(self.want[g.sl])
+            got = self.pool.take(i, len(loc), self.collections, self.sr_rng) if len(loc) else []
+            if not got:
+                continue
+            loc = loc[:len(got)]
+            state, h = stack_states(got)
+            fresh = g.env.restore(loc, state)
+            for key, v in fresh.items():
+                self.obs[i][key][loc] = v
+            glob = g.sl.start + loc
+            self.h[0, torch.from_numpy(glob)] = torch.from_numpy(h)
+            self.start[glob] = False  # the GRU state goes on (the chunk's h0), not zeroed
+            self.student_drives[glob] = True
+            self.restored[glob] = True
+            self.ep_t0[glob] = t
+            for e, entry in zip(glob, got):
+                entry.uses += 1
+                self.snap[e] = entry
+            forget = getattr(g.teacher, "forget", None)  # a planning teacher plans the restored envs afresh
+            if forget is not None:
+                mask = np.zeros(g.env.num_envs, bool)
+                mask[loc] = True
+                forget(mask)
+            n += len(loc)
+        self.want[:] = False
+        return n
+
+    def _weight_failed(self, buffer: "ChunkBuffer", slots: np.ndarray, failed: np.ndarray, t: int) -> None:
+        """Multiply the weights of the failed envs' episodes (their steps of this collection up to ``t``)."""
+        L = buffer.L
+        for e in np.flatnonzero(failed):
+            ts = np.arange(self.ep_t0[e], t + 1)
+            rows, cols = slots[ts // L, e], ts % L
+            buffer.weight[rows, cols] = buffer.weight[rows, cols] * self.fail_weight
 
     def _time_render(self, env: GapVecEnv) -> None:
         orig, acc = env.render, self.render
@@ -498,6 +604,10 @@ class Collector:
         self.start[:] = True
         self.h.zero_()
         self.student_drives[:] = self.rng.random(self.N) >= beta
+        self.ep_t0[:] = 0
+        if self.pool is not None:
+            self._clear_snapshots(np.ones(self.N, bool))
+            self.want[:] = False
 
     def _xg(self) -> np.ndarray:
         """[N] every env's distance along its wall normal now (m, < 0 in front)."""
@@ -517,7 +627,9 @@ class Collector:
             raise RuntimeError("Collector.reset() first")
         student.eval()
         slots = buffer.reserve(N * steps_per_env // L).reshape(-1, N)  # [chunks per env, N]
-        ep = {"outcome": [], "nret": [], "student": [], "group": []}
+        ep = {"outcome": [], "nret": [], "student": [], "group": [], "restored": []}
+        self.ep_t0[:] = 0  # episodes in flight started, as far as this collection's samples go, at its start
+        n_restored = 0
         se_all = se_student = 0.0
         n_student = 0
         t_teacher = t_student = 0.0
@@ -527,6 +639,10 @@ class Collector:
             k, j = divmod(t, L)
             if self.start.any():
                 self.h[:, torch.from_numpy(self.start)] = 0.0
+            if self.pool is not None:
+                if j == 0 and self.want.any():
+                    n_restored += self._restore(t)
+                self._take_snapshots()
             if j == 0:
                 buffer.h0[slots[k]] = self.h[0].numpy()
             image, proprio = self._cat("image"), self._cat("proprio")
@@ -551,6 +667,7 @@ class Collector:
             n_student += int(self.student_drives.sum())
             act = np.where(self.student_drives[:, None], a_s, a_t)
             done = np.zeros(N, bool)
+            failed = np.zeros(N, bool)  # student-driven episodes that ended other than through the gap
             for i, g in enumerate(self.groups):
                 obs, _, term, trunc, info = g.env.step(act[g.sl])
                 self.obs[i] = obs
@@ -562,15 +679,28 @@ class Collector:
                     ep["nret"].append(e["normalized_return"][d])
                     ep["student"].append(self.student_drives[g.sl][d])
                     ep["group"].append(np.full(int(d.sum()), i))
+                    ep["restored"].append(self.restored[g.sl][d] if self.pool is not None
+                                          else np.zeros(int(d.sum()), bool))
+                    failed[g.sl] = d & (info["outcome"] != SUCCESS) & self.student_drives[g.sl]
             self.h = h_next
             self.start = done
-            if done.any():  # the next episode's driver
+            if done.any():
+                if self.fail_weight != 1.0 and failed.any():
+                    self._weight_failed(buffer, slots, failed, t)
+                if self.pool is not None:
+                    self._pool_failures(failed)
+                    self._clear_snapshots(done)
+                    self.want[done] = self.sr_rng.random(int(done.sum())) < self.sr_prob
+                self.ep_t0[done] = t + 1
+                # the next episode's driver
                 self.student_drives[done] = self.rng.random(int(done.sum())) >= beta
         wall = time.perf_counter() - t0
         cat = lambda k, dt: np.concatenate(ep[k]) if ep[k] else np.zeros(0, dt)  # noqa: E731
         frames = self.render[1] - render0[1]
+        self.collections += 1
         return {"outcome": cat("outcome", np.int64), "nret": cat("nret", float), "student": cat("student", bool),
-                "group": cat("group", np.int64), "samples": N * steps_per_env, "wall_s": wall,
+                "group": cat("group", np.int64), "restored": cat("restored", bool), "restores": n_restored,
+                "pool": len(self.pool) if self.pool is not None else 0, "samples": N * steps_per_env, "wall_s": wall,
                 "label_mse": se_all / (N * steps_per_env),
                 "label_mse_student": se_student / n_student if n_student else float("nan"),
                 "render_s": self.render[0] - render0[0], "frames": frames,
@@ -834,6 +964,12 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
               + (f", done at {100 * a['cem_stop_clearance_m']:g} cm of clearance"
                  if a.get("cem_stop_clearance_m", 0.01) != 0.01 else "") + ")"
               if cem > 2 else "teacher-labelled")
+    if float(a.get("fail_weight") or 1.0) != 1.0:
+        labels += f"; the samples of failed student flights weighted x{float(a['fail_weight']):g}"
+    if float(a.get("self_reset_prob") or 0.0) > 0:
+        lo, hi = a["self_reset_m"]
+        labels += (f"; the student's own informed reset (p {float(a['self_reset_prob']):g}, from {lo:g}-{hi:g} m "
+                   f"before the wall, each state up to {a['self_reset_uses']} times)")
     if float(a.get("aux_weight") or 0.0) > 0:
         labels += f"; an auxiliary loss on the gap's centre and covariance, weight {float(a['aux_weight']):g}"
     return {"algorithm": f"online distillation: behaviour cloning + DAgger ({labels})",
@@ -938,7 +1074,9 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
 
     rng = np.random.default_rng([args.seed, start_iter])
     collector = Collector(groups, args.hidden, rng, label_weight=args.label_weight,
-                          teacher_sees_noise=args.teacher_sees_noise)
+                          teacher_sees_noise=args.teacher_sees_noise, fail_weight=args.fail_weight,
+                          self_reset_prob=args.self_reset_prob, self_reset_m=args.self_reset_m,
+                          self_reset_uses=args.self_reset_uses)
     collector.reset(args.seed + 1000 * start_iter, args.beta(start_iter))
 
     csv_path = out / "progress.csv"
@@ -951,6 +1089,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
         fields_ += [f"success_rate_{g.label}" for g in groups] + [f"normalized_return_{g.label}" for g in groups]
     if args.aux_weight > 0:  # only then: the columns of older runs' files stay as they were
         fields_ += ["aux_loss"]
+    if args.self_reset_prob > 0:
+        fields_ += ["restores", "restored_episodes", "restored_success_rate", "pool"]
     new_file = not csv_path.exists()
     csv_f = open(csv_path, "a", newline="")
     writer = csv.DictWriter(csv_f, fieldnames=fields_)
@@ -995,7 +1135,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
                      ("train_s", tr["wall_s"]), ("steps", st["samples"]), ("collect_s", st["wall_s"])):
             totals[k] += v
         # ---- log ----
-        s, te = st["student"], ~st["student"]
+        # the student's success rate is of the episodes it flew from a task's start; restored ones apart
+        s, te = st["student"] & ~st["restored"], ~st["student"]
         outc, nret = st["outcome"], st["nret"]
         row = {"iteration": it + 1, "phase": phase, "beta": round(beta, 4), "env_steps": counters["env_steps"],
                "buffer_samples": buffer.samples, "wall_s": round(wall, 1),
@@ -1018,6 +1159,10 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
                 row[f"normalized_return_{g.label}"] = float(nret[m].mean()) if m.any() else float("nan")
         if args.aux_weight > 0:
             row["aux_loss"] = tr["aux_loss"]
+        if args.self_reset_prob > 0:
+            r = st["restored"]
+            row.update(restores=st["restores"], restored_episodes=int(r.sum()),
+                       restored_success_rate=_rate(outc[r], SUCCESS), pool=st["pool"])
         writer.writerow(row)
         csv_f.flush()
         last = row
@@ -1026,7 +1171,9 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
                 f"buffer {row['buffer_samples']:,} | student SR {row['success_rate']:.3f} ret "
                 f"{row['normalized_return']:.3f} (n={row['episodes']}) teacher SR {row['teacher_success_rate']:.3f} "
                 f"(n={row['teacher_episodes']}) | label mse {row['label_mse']:.4f} train loss {tr['loss']:.4f}"
-                + (f" aux {tr['aux_loss']:.4f}" if args.aux_weight > 0 else "") + " | "
+                + (f" aux {tr['aux_loss']:.4f}" if args.aux_weight > 0 else "")
+                + (f" | restored {row['restores']} SR {row['restored_success_rate']:.3f} pool {row['pool']}"
+                   if args.self_reset_prob > 0 else "") + " | "
                 f"{row['env_steps_per_s']:,} steps/s, render {row['render_fps']:,} fps, train "
                 f"{row['train_samples_per_s']:,} samples/s | collect {row['collect_s']}s train {row['train_s']}s")
         buffer.flush()  # the files hold what the checkpoint's ring position describes
@@ -1115,6 +1262,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "distance in front of the wall (m); the last metres decide a pass (default 0: all alike)")
     p.add_argument("--near-gap-scale", dest="near_gap_scale_m", type=float, default=d.near_gap_scale_m,
                    help=f"decay length of --near-gap-weight, m (default {d.near_gap_scale_m})")
+    p.add_argument("--fail-weight", dest="fail_weight", type=float, default=d.fail_weight, metavar="W",
+                   help="multiply the loss weight of every student-driven episode that fails (its samples of "
+                        "the collection it ends in) by W (default 1: off)")
+    p.add_argument("--self-reset", dest="self_reset_prob", type=float, default=d.self_reset_prob, metavar="P",
+                   help="the student's own informed reset: snapshot each student flight at --self-reset-m before "
+                        "the wall (env and GRU state); a flight that then fails leaves its snapshot in a pool, and "
+                        "an env whose episode ends is, with probability P, put back into a pool state from an "
+                        "earlier collection at the next chunk boundary, for the student to fly again from there "
+                        "(not in the success rate logged; its own columns). Not kept on resume (default 0: off)")
+    p.add_argument("--self-reset-m", dest="self_reset_m", type=float, nargs=2, default=d.self_reset_m,
+                   metavar=("LO", "HI"), help=f"the snapshot distance in front of the wall, m, drawn uniformly per "
+                                              f"episode (default {d.self_reset_m[0]:g} {d.self_reset_m[1]:g})")
+    p.add_argument("--self-reset-uses", dest="self_reset_uses", type=int, default=d.self_reset_uses, metavar="K",
+                   help=f"times a pool state is flown again at most (default {d.self_reset_uses})")
     p.add_argument("--tilt-weights", dest="tilt_weights", type=float, nargs=6, metavar="W",
                    help="weights of the bank-angle bins 0-15 ... 75-90 deg in the task draw, e.g. 1 1 1 2 2 2 to fly "
                         "the steep gaps twice as often (default: the gap set as is)")
@@ -1233,6 +1394,13 @@ def run(ns: argparse.Namespace) -> int:
               "and --cem-replan-rounds >= 1, "
               f"--cem-stop-clearance in [0, {CEMConfig.margin_scale_m:g}], "
               "clean sensors and no --teacher-lookahead", file=sys.stderr)
+        return 2
+    lo, hi = args.self_reset_m
+    if not (0 < args.fail_weight < math.inf and 0 <= args.self_reset_prob <= 1 and 0 < lo <= hi < math.inf
+            and args.self_reset_uses >= 1):
+        print(f"error: --fail-weight must be finite and > 0 (got {args.fail_weight}), --self-reset in [0, 1] "
+              f"(got {args.self_reset_prob}), --self-reset-m LO HI with 0 < LO <= HI (got {lo:g} {hi:g}) and "
+              f"--self-reset-uses >= 1 (got {args.self_reset_uses})", file=sys.stderr)
         return 2
     if args.teacher_lookahead > 1 and args.noise:
         print("error: --teacher-lookahead needs clean sensors (the search flies copies of the env, which do not "

@@ -210,3 +210,7 @@ class SequenceCEMTeacher:
 
     def __call__(self, obs: dict) -> tuple[np.ndarray, None]:
         return self.search.act_and_label(obs, self.env)[1].astype(np.float32), None
+
+    def forget(self, mask: np.ndarray) -> None:
+        """Drop the plans of envs ``mask`` [N] (put into another state mid-episode): planned afresh next."""
+        self.search.reset(self.env.num_envs, np.asarray(mask, dtype=bool))
