@@ -18,6 +18,7 @@ def _one_thread(one_torch_thread):
 
 
 from gaprt.contract import CAMERA, HOVER_ACTION, IMAGE_SHAPE  # noqa: E402
+from sim_bridge.env import SUCCESS  # noqa: E402
 from training.distill import (  # noqa: E402
     ChunkBuffer,
     Collector,
@@ -185,6 +186,89 @@ def test_near_gap_labels_weigh_more(teacher):
     first = buf.weight[st["slots"].reshape(-1, 2)[0], 0]  # step 0 of each env's first chunk
     np.testing.assert_allclose(first, args.label_weight(xg0), rtol=1e-6)
     assert np.all(buf.get(st["slots"])["weight"].numpy() >= 1.0)
+
+
+def _per_env(buf: ChunkBuffer, slots: np.ndarray, name: str, n: int) -> np.ndarray:
+    """``buf.<name>`` of a collection's ``slots`` as [env, step] (chunks tile each env's stream)."""
+    a = getattr(buf, name)[slots.reshape(-1, n)]  # [chunk k, env, L, ...]
+    return np.swapaxes(a, 0, 1).reshape(n, -1, *a.shape[3:])
+
+
+def test_failed_student_flights_weigh_more(teacher):
+    """fail_weight: every sample of a student-driven episode that fails (6-step episodes: all time out
+    or crash) weighs W; the episode still in flight when the collection ends, and teacher-driven
+    failures, weigh 1."""
+    args = DistillArgs(teacher=teacher, num_envs=2, chunk_len=4, max_episode_steps=6, **SMALL)
+    groups = make_groups(args)
+    for beta, w_failed in ((0.0, 3.0), (1.0, 1.0)):
+        buf = ChunkBuffer(64, 4, args.hidden)
+        col = Collector(groups, args.hidden, np.random.default_rng(0), fail_weight=3.0)
+        col.reset(0, beta=beta)
+        st = col.collect(make_student(args), buf, 16, beta=beta)
+        assert len(st["outcome"]) >= 4 and not (st["outcome"] == SUCCESS).any()
+        w, start = _per_env(buf, st["slots"], "weight", 2), _per_env(buf, st["slots"], "start", 2)
+        for n in range(2):
+            cuts = list(np.flatnonzero(start[n])) + [16]
+            assert len(cuts) >= 3  # at least one episode ended inside the collection
+            for a, b in zip(cuts[:-2], cuts[1:-1]):  # whole episodes: failed
+                assert np.all(w[n, a:b] == w_failed), (beta, n, a, b, w[n])
+            assert np.all(w[n, cuts[-2]:] == 1.0)  # the one in flight
+
+
+def test_the_students_own_informed_reset_flies_failed_flights_again():
+    """self_reset: failed student flights leave their snapshots in the pool; the next collection
+    puts envs back into them at chunk boundaries, with the GRU state of then as the chunk's h0 (not
+    an episode start), observing what the flight saw there; a restored flight that fails again is
+    pooled again only while it has uses left; the drivers' draws are those of a run without.
+    The shipped student flies (it reaches 1.4-1.5 m out, where the snapshots are taken, after ~35
+    steps) and its 45-step episodes time out."""
+    from training.onnx_import import pixel_student_from_onnx
+
+    student, _ = pixel_student_from_onnx("models/pixel.onnx")
+    args = DistillArgs(teacher="models/point_hard.onnx", num_envs=2, chunk_len=4, max_episode_steps=45)
+    groups = make_groups(args)
+    buf = ChunkBuffer(512, 4, student.hidden)
+    col = Collector(groups, student.hidden, np.random.default_rng(0), self_reset_prob=1.0,
+                    self_reset_m=(1.4, 1.5), self_reset_uses=1)
+    col.reset(0, beta=0.0)
+    st0 = col.collect(student, buf, 64, beta=0.0)
+    assert st0["restores"] == 0 and not st0["restored"].any()  # nothing from an earlier collection yet
+    assert not (st0["outcome"] == SUCCESS).any() and st0["pool"] == len(st0["outcome"]) >= 2
+    entries = [e for pool in col.pool.entries for e in pool]
+    assert all(e.state["steps"] > 20 and np.any(e.h) for e in entries)  # mid-flight, the GRU warm
+    xg = -np.array([e.state["xg"] for e in entries])
+    assert np.all((xg >= 1.35) & (xg <= 1.5))  # taken once the flight came within its distance
+    seen = {_per_env(buf, st0["slots"], "proprio", 2)[n, t].tobytes() for n in range(2) for t in range(64)}
+    st1 = col.collect(student, buf, 64, beta=0.0)
+    assert st1["restores"] == len(entries)
+    slots1 = st1["slots"].reshape(-1, 2)
+    h0, start, proprio = buf.h0[slots1], buf.start[slots1], buf.proprio[slots1]  # [k, env, ...]
+    restored = [(k, n) for k in range(len(slots1)) for n in range(2)
+                if any(np.array_equal(h0[k, n], e.h) for e in entries)]
+    assert len(restored) == len(entries)
+    for k, n in restored:
+        assert not start[k, n, 0]  # the GRU goes on from the pooled state
+        assert proprio[k, n, 0].tobytes() in seen  # what the failed flight observed there
+    assert st1["restored"].sum() == len(entries) and not (st1["outcome"][st1["restored"]] == SUCCESS).any()
+    assert all(e.uses == 0 for pool in col.pool.entries for e in pool)  # uses 1: the restored ones are not back
+
+    # the same draws of drivers with and without the pool
+    runs = []
+    for prob in (0.0, 1.0):
+        col = Collector(make_groups(args), student.hidden, np.random.default_rng(5), self_reset_prob=prob)
+        col.reset(0, beta=0.5)
+        runs.append(col.collect(student, ChunkBuffer(512, 4, student.hidden), 64, beta=0.5))
+    np.testing.assert_array_equal(runs[0]["student"], runs[1]["student"])
+    np.testing.assert_array_equal(runs[0]["outcome"], runs[1]["outcome"])
+
+
+def test_a_cem_teacher_forgets_the_plans_of_restored_envs(teacher):
+    g = make_groups(DistillArgs(teacher=teacher, num_envs=3, teacher_cem=8, cem_knots=1, cem_knot_steps=20))[0]
+    obs, _ = g.env.reset(seed=0)
+    g.teacher(obs)
+    assert g.teacher.search.planned.all()
+    g.teacher.forget(np.array([True, False, True]))
+    np.testing.assert_array_equal(g.teacher.search.planned, [False, True, False])
 
 
 def test_buffer_loss_is_the_label_weighted_mean():
@@ -478,6 +562,10 @@ def test_cli_help_json_and_bad_inputs(teacher, tmp_path, capsys):
     _, ns = _cli(["distill", "--teacher", teacher, "--noise", "colour=1", "--out", str(out)])
     with pytest.raises(ValueError, match="unknown noise"):
         run(ns)
+    for bad in (["--fail-weight", "0"], ["--fail-weight", "inf"], ["--self-reset", "1.5"], ["--self-reset", "-0.1"],
+                ["--self-reset-m", "1.0", "0.5"], ["--self-reset-m", "0", "1"], ["--self-reset-uses", "0"]):
+        _, ns = _cli(["distill", "--teacher", teacher, "--out", str(out), *bad])
+        assert run(ns) == 2 and "--fail-weight must be" in capsys.readouterr().err, bad
 
 
 def test_the_model_card_says_where_the_labels_came_from():
@@ -500,6 +588,9 @@ def test_the_model_card_says_where_the_labels_came_from():
         training_metadata(ck, "runs/x")["algorithm"]
     ck["args"].update(cem_stop_clearance_m=0.02)
     assert "3 per re-plan, done at 2 cm of clearance)" in training_metadata(ck, "runs/x")["algorithm"]
+    ck["args"].update(fail_weight=3.0, self_reset_prob=0.5, self_reset_m=[0.5, 1.5], self_reset_uses=4)
+    assert ("; the samples of failed student flights weighted x3; the student's own informed reset (p 0.5, "
+            "from 0.5-1.5 m before the wall, each state up to 4 times)") in training_metadata(ck, "runs/x")["algorithm"]
 
 
 def test_the_cem_teacher_labels_with_the_settings_asked(teacher, tmp_path, capsys):

@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from gaprt.contract import HOVER_ACTION
 from sim_bridge.env import SUCCESS, EnvConfig, GapVecEnv, NoiseConfig
 from training.evaluate import run_episodes
 from training.lookahead import LookaheadConfig, LookaheadPolicy
@@ -86,3 +87,42 @@ def test_lookahead_teacher_labels_near_the_wall_and_keeps_the_teacher_elsewhere(
     with pytest.raises(ValueError, match="noise"):
         make_groups(DistillArgs(teacher="models/point_hard.onnx", num_envs=2, teacher_lookahead=4,
                                 noise={"accel_m_s2": 0.2}))
+
+
+def test_a_restored_snapshot_flies_on_as_the_source_did(base):
+    """GapVecEnv.snapshot / restore: rows of one env's episode states put into other envs (of another
+    env on the same gap set) observe what the source saw and fly on as it flew, step count and
+    outcome included; the envs not restored are left alone."""
+    cfg = EnvConfig(informed_reset_prob=0.0)
+    src = GapVecEnv(12, "hard", config=cfg, autoreset=False, pixels=True)
+    obs, _ = src.reset(seed=3)
+    for _ in range(15):
+        obs, *_ = src.step(base(obs, src))
+    rows = np.array([3, 7, 10])
+    snap = src.snapshot(rows)
+    seen = {k: v[rows].copy() for k, v in obs.items()}
+    dst = GapVecEnv(5, "hard", config=cfg, autoreset=False, pixels=True)
+    dst.reset(seed=9)
+    p_other = dst.p[[1, 3]].copy()
+    into = np.array([4, 0, 2])
+    robs = dst.restore(into, snap)
+    for k in seen:
+        np.testing.assert_array_equal(robs[k], seen[k])
+    np.testing.assert_array_equal(dst.p[[1, 3]], p_other)
+    np.testing.assert_array_equal(dst.steps[into], 15)
+    act = np.tile(HOVER_ACTION, (5, 1))
+    done_src = np.zeros(12, bool)
+    for _ in range(150):
+        a = base(obs, src)
+        act[into] = a[rows]
+        obs, _, te, tr, info = src.step(a)
+        _, _, dte, dtr, dinfo = dst.step(act)
+        for name in ("p", "v", "q", "steps"):
+            np.testing.assert_array_equal(getattr(dst, name)[into], getattr(src, name)[rows])
+        np.testing.assert_array_equal(dinfo["outcome"][into], info["outcome"][rows])
+        done_src |= te | tr
+        src.freeze(te | tr)
+        dst.freeze(dte | dtr)
+    assert done_src[rows].all(), "the restored flights should reach the wall and end"
+    with pytest.raises(ValueError, match="rows"):
+        dst.restore(np.array([0, 1]), snap)
