@@ -262,6 +262,37 @@ def test_the_students_own_informed_reset_flies_failed_flights_again():
     np.testing.assert_array_equal(runs[0]["outcome"], runs[1]["outcome"])
 
 
+def test_the_own_informed_reset_from_the_last_pass_pools_the_point_of_loss(teacher):
+    """self_reset_from="last-pass": a failed flight's pooled state is the last one at which the teacher's
+    plan passed (here a scripted teacher whose plans 'pass' at steps 3 and 7 of env 0's episodes
+    only): the newer replaces the older, and a flight without one leaves nothing."""
+    args = DistillArgs(teacher=teacher, num_envs=2, chunk_len=4, max_episode_steps=10, **SMALL)
+    groups = make_groups(args)
+    g = groups[0]
+
+    class Scripted:
+        def __init__(self, inner, env):
+            self.inner, self.env = inner, env
+
+        def __call__(self, obs):
+            return self.inner(obs)
+
+        def passing_plans(self):
+            return np.isin(self.env.steps, [3, 7]) & (np.arange(self.env.num_envs) == 0)
+
+    g.teacher = Scripted(g.teacher, g.env)
+    col = Collector(groups, args.hidden, np.random.default_rng(0), self_reset_prob=1.0, self_reset_from="last-pass")
+    col.reset(0, beta=0.0)
+    st = col.collect(make_student(args), ChunkBuffer(256, 4, args.hidden), 24, beta=0.0)
+    assert len(st["outcome"]) >= 4 and not (st["outcome"] == SUCCESS).any()  # 10-step episodes time out
+    entries = col.pool.entries[0]
+    assert entries and all(int(e.state["steps"]) == 7 for e in entries)
+    assert len(entries) == 2  # env 0's two 10-step episodes; env 1's plans never passed
+    with pytest.raises(ValueError, match="CEM teacher"):
+        Collector(make_groups(args), args.hidden, np.random.default_rng(0), self_reset_prob=1.0,
+                  self_reset_from="last-pass")
+
+
 def test_a_cem_teacher_forgets_the_plans_of_restored_envs(teacher):
     g = make_groups(DistillArgs(teacher=teacher, num_envs=3, teacher_cem=8, cem_knots=1, cem_knot_steps=20))[0]
     obs, _ = g.env.reset(seed=0)
@@ -566,6 +597,8 @@ def test_cli_help_json_and_bad_inputs(teacher, tmp_path, capsys):
                 ["--self-reset-m", "1.0", "0.5"], ["--self-reset-m", "0", "1"], ["--self-reset-uses", "0"]):
         _, ns = _cli(["distill", "--teacher", teacher, "--out", str(out), *bad])
         assert run(ns) == 2 and "--fail-weight must be" in capsys.readouterr().err, bad
+    _, ns = _cli(["distill", "--teacher", teacher, "--out", str(out), "--self-reset", "1", "--self-reset-from", "last-pass"])
+    assert run(ns) == 2 and "last-pass needs --teacher-cem" in capsys.readouterr().err
 
 
 def test_the_model_card_says_where_the_labels_came_from():
@@ -591,6 +624,8 @@ def test_the_model_card_says_where_the_labels_came_from():
     ck["args"].update(fail_weight=3.0, self_reset_prob=0.5, self_reset_m=[0.5, 1.5], self_reset_uses=4)
     assert ("; the samples of failed student flights weighted x3; the student's own informed reset (p 0.5, "
             "from 0.5-1.5 m before the wall, each state up to 4 times)") in training_metadata(ck, "runs/x")["algorithm"]
+    ck["args"].update(self_reset_from="last-pass")
+    assert "informed reset (p 0.5, from the last state its plans passed from, each" in training_metadata(ck, "runs/x")["algorithm"]
 
 
 def test_the_cem_teacher_labels_with_the_settings_asked(teacher, tmp_path, capsys):

@@ -137,6 +137,11 @@ class DistillArgs:
     self_reset_uses: int = 2
     """with ``self_reset_prob``: times a pool state is flown again at most (a restored flight that
     fails once more puts its state back until then)"""
+    self_reset_from: str = "distance"
+    """with ``self_reset_prob``, which state of a failed flight is pooled: "distance", the one at
+    ``self_reset_m``; "last-pass", the last one from which the CEM teacher's (re-)plan scored a pass
+    (the point of loss of scripts/failure_anatomy.py; flights it never found a pass for leave none;
+    needs ``teacher_cem``; ``self_reset_m`` is not used)"""
     tilt_weights: tuple[float, ...] | None = None
     """weights of the six bank-angle bins (0-15 ... 75-90 deg) in the episodes' task draw
     (GapVecEnv.set_tilt_weights); None: the gap set's distribution as is"""
@@ -486,10 +491,17 @@ class Collector:
     def __init__(self, groups: list[Group], hidden: int, rng: np.random.Generator,
                  label_weight: Callable[[np.ndarray], np.ndarray] | None = None, teacher_sees_noise: bool = False,
                  fail_weight: float = 1.0, self_reset_prob: float = 0.0,
-                 self_reset_m: tuple[float, float] = (0.5, 1.5), self_reset_uses: int = 2):
+                 self_reset_m: tuple[float, float] = (0.5, 1.5), self_reset_uses: int = 2,
+                 self_reset_from: str = "distance"):
         self.groups = groups
         self.fail_weight = float(fail_weight)  # DistillArgs.fail_weight
         self.sr_prob, self.sr_m, self.sr_uses = float(self_reset_prob), tuple(self_reset_m), int(self_reset_uses)
+        if self_reset_from not in ("distance", "last-pass"):
+            raise ValueError(f"self_reset_from must be 'distance' or 'last-pass', got {self_reset_from!r}")
+        if self.sr_prob > 0 and self_reset_from == "last-pass" and not all(
+                hasattr(g.teacher, "passing_plans") for g in groups):
+            raise ValueError("the self-reset from the last pass needs a CEM teacher (teacher_cem), whose plans score passes")
+        self.sr_last_pass = self_reset_from == "last-pass"
         # DistillArgs.self_reset_*: the pool, and per env its snapshot (a PoolEntry or None) and whether
         # its episode came from the pool; None: off (and the rng draws exactly what it drew without)
         self.pool = (StatePool(len(groups), 4 * max(g.env.num_envs for g in groups))
@@ -527,17 +539,23 @@ class Collector:
         self.snap_at[mask] = self.sr_rng.uniform(*self.sr_m, int(mask.sum()))
 
     def _take_snapshots(self) -> None:
-        """Snapshot the student-driven envs that came within their distance of the wall."""
-        has = np.array([s is not None for s in self.snap])
-        due = self.student_drives & ~has & (self._xg() >= -self.snap_at)
+        """Snapshot the student-driven envs that came within their distance of the wall, or (last-pass)
+        whose teacher's plan made at this step passes (the newer snapshot replaces the older; a
+        restored flight's keeps its uses)."""
+        if self.sr_last_pass:
+            due = self.student_drives & np.concatenate([g.teacher.passing_plans() for g in self.groups])
+        else:
+            has = np.array([s is not None for s in self.snap])
+            due = self.student_drives & ~has & (self._xg() >= -self.snap_at)
         for g in self.groups:
             loc = np.flatnonzero(due[g.sl])
             if not len(loc):
                 continue
             state = g.env.snapshot(loc)
             for r, e in enumerate(g.sl.start + loc):
+                old = self.snap[e]
                 self.snap[e] = PoolEntry({k: v[r] for k, v in state.items()}, self.h[0, e].numpy().copy(),
-                                         made=-1, uses=0)
+                                         made=-1, uses=0 if old is None else old.uses)
 
     def _pool_failures(self, failed: np.ndarray) -> None:
         """Add the snapshots of the failed envs ``failed`` to the pool (a restored one while it has uses left)."""
@@ -642,7 +660,8 @@ class Collector:
             if self.pool is not None:
                 if j == 0 and self.want.any():
                     n_restored += self._restore(t)
-                self._take_snapshots()
+                if not self.sr_last_pass:
+                    self._take_snapshots()
             if j == 0:
                 buffer.h0[slots[k]] = self.h[0].numpy()
             image, proprio = self._cat("image"), self._cat("proprio")
@@ -658,6 +677,8 @@ class Collector:
                                   for g, o in zip(self.groups, self.obs)])
             t_teacher += time.perf_counter() - tt
             t_student += tt - ts
+            if self.pool is not None and self.sr_last_pass:  # the teacher has planned this step's states
+                self._take_snapshots()
             w = None if self.label_weight is None else self.label_weight(self._xg())
             aux = np.concatenate([gap_moments(o.get("gap_points_clean", o["gap_points"])) for o in self.obs])
             buffer.write(slots[k], j, image, proprio, a_t, self.start, w, aux)
@@ -968,8 +989,10 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
         labels += f"; the samples of failed student flights weighted x{float(a['fail_weight']):g}"
     if float(a.get("self_reset_prob") or 0.0) > 0:
         lo, hi = a["self_reset_m"]
-        labels += (f"; the student's own informed reset (p {float(a['self_reset_prob']):g}, from {lo:g}-{hi:g} m "
-                   f"before the wall, each state up to {a['self_reset_uses']} times)")
+        where = ("from the last state its plans passed from" if a.get("self_reset_from") == "last-pass"
+                 else f"from {lo:g}-{hi:g} m before the wall")
+        labels += (f"; the student's own informed reset (p {float(a['self_reset_prob']):g}, {where}, "
+                   f"each state up to {a['self_reset_uses']} times)")
     if float(a.get("aux_weight") or 0.0) > 0:
         labels += f"; an auxiliary loss on the gap's centre and covariance, weight {float(a['aux_weight']):g}"
     return {"algorithm": f"online distillation: behaviour cloning + DAgger ({labels})",
@@ -1076,7 +1099,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     collector = Collector(groups, args.hidden, rng, label_weight=args.label_weight,
                           teacher_sees_noise=args.teacher_sees_noise, fail_weight=args.fail_weight,
                           self_reset_prob=args.self_reset_prob, self_reset_m=args.self_reset_m,
-                          self_reset_uses=args.self_reset_uses)
+                          self_reset_uses=args.self_reset_uses, self_reset_from=args.self_reset_from)
     collector.reset(args.seed + 1000 * start_iter, args.beta(start_iter))
 
     csv_path = out / "progress.csv"
@@ -1276,6 +1299,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                                               f"episode (default {d.self_reset_m[0]:g} {d.self_reset_m[1]:g})")
     p.add_argument("--self-reset-uses", dest="self_reset_uses", type=int, default=d.self_reset_uses, metavar="K",
                    help=f"times a pool state is flown again at most (default {d.self_reset_uses})")
+    p.add_argument("--self-reset-from", dest="self_reset_from", choices=("distance", "last-pass"),
+                   default=d.self_reset_from,
+                   help="which state of a failed flight is pooled: the one at --self-reset-m (distance), or the "
+                        "last one from which the CEM teacher's plan passed, the point of loss (last-pass; needs "
+                        f"--teacher-cem; flights it never found a pass for leave none) (default {d.self_reset_from})")
     p.add_argument("--tilt-weights", dest="tilt_weights", type=float, nargs=6, metavar="W",
                    help="weights of the bank-angle bins 0-15 ... 75-90 deg in the task draw, e.g. 1 1 1 2 2 2 to fly "
                         "the steep gaps twice as often (default: the gap set as is)")
@@ -1401,6 +1429,10 @@ def run(ns: argparse.Namespace) -> int:
         print(f"error: --fail-weight must be finite and > 0 (got {args.fail_weight}), --self-reset in [0, 1] "
               f"(got {args.self_reset_prob}), --self-reset-m LO HI with 0 < LO <= HI (got {lo:g} {hi:g}) and "
               f"--self-reset-uses >= 1 (got {args.self_reset_uses})", file=sys.stderr)
+        return 2
+    if args.self_reset_prob > 0 and args.self_reset_from == "last-pass" and args.teacher_cem < 3:
+        print("error: --self-reset-from last-pass needs --teacher-cem (the CEM's plans say which states pass)",
+              file=sys.stderr)
         return 2
     if args.teacher_lookahead > 1 and args.noise:
         print("error: --teacher-lookahead needs clean sensors (the search flies copies of the env, which do not "

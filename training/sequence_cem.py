@@ -211,6 +211,11 @@ class SequenceCEMTeacher:
     def __call__(self, obs: dict) -> tuple[np.ndarray, None]:
         return self.search.act_and_label(obs, self.env)[1].astype(np.float32), None
 
+    def passing_plans(self) -> np.ndarray:
+        """[N] bool: the env's plan was made at its present step (after this step's call) and scores a pass."""
+        s = self.search
+        return s.planned & (s.t0 == self.env.steps) & (s.scores > 1.0)
+
     def forget(self, mask: np.ndarray) -> None:
         """Drop the plans of envs ``mask`` [N] (put into another state mid-episode): planned afresh next."""
         self.search.reset(self.env.num_envs, np.asarray(mask, dtype=bool))
