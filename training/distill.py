@@ -124,6 +124,10 @@ class DistillArgs:
     """the loss weight of the samples of every student-driven episode that fails (crash, out of the
     box or time-out) is multiplied by this, from the episode's start (or the collection's, if it
     began in an earlier one) to its end: more say for the flights the student loses. 1: off"""
+    hopeless_weight: float = 1.0
+    """with ``teacher_cem``: the loss weight of a sample whose label comes from a plan that does not pass
+    (the CEM found no passing flight from a state at most ``cem_replan_every`` steps back: a lost or
+    never-passable flight, whose labels are the best near miss) is multiplied by this. 1: off"""
     self_reset_prob: float = 0.0
     """the student's own informed reset: an episode the student drives is snapshotted (the env's state
     and the student's GRU state) once it is ``self_reset_m`` in front of the wall; when it then fails,
@@ -492,9 +496,12 @@ class Collector:
                  label_weight: Callable[[np.ndarray], np.ndarray] | None = None, teacher_sees_noise: bool = False,
                  fail_weight: float = 1.0, self_reset_prob: float = 0.0,
                  self_reset_m: tuple[float, float] = (0.5, 1.5), self_reset_uses: int = 2,
-                 self_reset_from: str = "distance"):
+                 self_reset_from: str = "distance", hopeless_weight: float = 1.0):
         self.groups = groups
         self.fail_weight = float(fail_weight)  # DistillArgs.fail_weight
+        self.hopeless_weight = float(hopeless_weight)  # DistillArgs.hopeless_weight
+        if self.hopeless_weight != 1.0 and not all(hasattr(g.teacher, "plan_passes") for g in groups):
+            raise ValueError("hopeless_weight needs a CEM teacher (teacher_cem), whose plans score passes")
         self.sr_prob, self.sr_m, self.sr_uses = float(self_reset_prob), tuple(self_reset_m), int(self_reset_uses)
         if self_reset_from not in ("distance", "last-pass"):
             raise ValueError(f"self_reset_from must be 'distance' or 'last-pass', got {self_reset_from!r}")
@@ -680,6 +687,9 @@ class Collector:
             if self.pool is not None and self.sr_last_pass:  # the teacher has planned this step's states
                 self._take_snapshots()
             w = None if self.label_weight is None else self.label_weight(self._xg())
+            if self.hopeless_weight != 1.0:
+                sure = np.concatenate([g.teacher.plan_passes() for g in self.groups])
+                w = (np.ones(N, np.float32) if w is None else w) * np.where(sure, 1.0, self.hopeless_weight).astype(np.float32)
             aux = np.concatenate([gap_moments(o.get("gap_points_clean", o["gap_points"])) for o in self.obs])
             buffer.write(slots[k], j, image, proprio, a_t, self.start, w, aux)
             se = ((a_s - a_t) ** 2).mean(axis=1)
@@ -985,6 +995,8 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
               + (f", done at {100 * a['cem_stop_clearance_m']:g} cm of clearance"
                  if a.get("cem_stop_clearance_m", 0.01) != 0.01 else "") + ")"
               if cem > 2 else "teacher-labelled")
+    if a.get("hopeless_weight", 1.0) != 1.0:
+        labels += f"; the labels of plans that do not pass weighted x{float(a['hopeless_weight']):g}"
     if float(a.get("fail_weight") or 1.0) != 1.0:
         labels += f"; the samples of failed student flights weighted x{float(a['fail_weight']):g}"
     if float(a.get("self_reset_prob") or 0.0) > 0:
@@ -1099,7 +1111,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     collector = Collector(groups, args.hidden, rng, label_weight=args.label_weight,
                           teacher_sees_noise=args.teacher_sees_noise, fail_weight=args.fail_weight,
                           self_reset_prob=args.self_reset_prob, self_reset_m=args.self_reset_m,
-                          self_reset_uses=args.self_reset_uses, self_reset_from=args.self_reset_from)
+                          self_reset_uses=args.self_reset_uses, self_reset_from=args.self_reset_from,
+                          hopeless_weight=args.hopeless_weight)
     collector.reset(args.seed + 1000 * start_iter, args.beta(start_iter))
 
     csv_path = out / "progress.csv"
@@ -1288,6 +1301,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--fail-weight", dest="fail_weight", type=float, default=d.fail_weight, metavar="W",
                    help="multiply the loss weight of every student-driven episode that fails (its samples of "
                         "the collection it ends in) by W (default 1: off)")
+    p.add_argument("--hopeless-weight", dest="hopeless_weight", type=float, default=d.hopeless_weight, metavar="W",
+                   help="with --teacher-cem: multiply the loss weight of the labels whose plan does not pass (no "
+                        "passing flight found from the state of the last re-plan: lost or never-passable flights) by W "
+                        "(default 1: off)")
     p.add_argument("--self-reset", dest="self_reset_prob", type=float, default=d.self_reset_prob, metavar="P",
                    help="the student's own informed reset: snapshot each student flight at --self-reset-m before "
                         "the wall (env and GRU state); a flight that then fails leaves its snapshot in a pool, and "
@@ -1429,6 +1446,10 @@ def run(ns: argparse.Namespace) -> int:
         print(f"error: --fail-weight must be finite and > 0 (got {args.fail_weight}), --self-reset in [0, 1] "
               f"(got {args.self_reset_prob}), --self-reset-m LO HI with 0 < LO <= HI (got {lo:g} {hi:g}) and "
               f"--self-reset-uses >= 1 (got {args.self_reset_uses})", file=sys.stderr)
+        return 2
+    if args.hopeless_weight != 1.0 and not (0 <= args.hopeless_weight < math.inf and args.teacher_cem >= 3):
+        print(f"error: --hopeless-weight needs --teacher-cem and a finite weight >= 0 (got {args.hopeless_weight})",
+              file=sys.stderr)
         return 2
     if args.self_reset_prob > 0 and args.self_reset_from == "last-pass" and args.teacher_cem < 3:
         print("error: --self-reset-from last-pass needs --teacher-cem (the CEM's plans say which states pass)",

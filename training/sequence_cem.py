@@ -211,6 +211,11 @@ class SequenceCEMTeacher:
     def __call__(self, obs: dict) -> tuple[np.ndarray, None]:
         return self.search.act_and_label(obs, self.env)[1].astype(np.float32), None
 
+    def plan_passes(self) -> np.ndarray:
+        """[N] bool: the env's plan in force (made at most ``replan_every`` steps back) scores a pass."""
+        s = self.search
+        return s.planned & (s.scores > 1.0)
+
     def passing_plans(self) -> np.ndarray:
         """[N] bool: the env's plan was made at its present step (after this step's call) and scores a pass."""
         s = self.search
