@@ -293,6 +293,47 @@ def test_the_own_informed_reset_from_the_last_pass_pools_the_point_of_loss(teach
                   self_reset_from="last-pass")
 
 
+def test_labels_of_plans_that_do_not_pass_weigh_less(teacher):
+    """hopeless_weight: a sample whose teacher's plan in force does not pass (here scripted: env 1
+    at odd steps) has its weight (the near-gap weight too) multiplied by W; the others keep theirs.
+    Refused without a teacher whose plans score passes."""
+    args = DistillArgs(teacher=teacher, num_envs=2, chunk_len=4, max_episode_steps=6, near_gap_weight=3.0, **SMALL)
+    groups = make_groups(args)
+    g = groups[0]
+
+    class Scripted:
+        def __init__(self, inner, env):
+            self.inner, self.env = inner, env
+
+        def __call__(self, obs):
+            return self.inner(obs)
+
+        def plan_passes(self):
+            return ~((np.arange(self.env.num_envs) == 1) & (self.env.steps % 2 == 1))
+
+    g.teacher = Scripted(g.teacher, g.env)
+    buf = ChunkBuffer(64, 4, args.hidden)
+    col = Collector(groups, args.hidden, np.random.default_rng(0), label_weight=args.label_weight, hopeless_weight=0.25)
+    col.reset(0, beta=0.0)
+    steps, xg = [], []
+    orig = g.env.step
+
+    def step(a):  # record each env's episode step and wall distance as the sample is written
+        steps.append(g.env.steps.copy())
+        xg.append(g.env.xg.copy())
+        return orig(a)
+
+    g.env.step = step
+    st = col.collect(make_student(args), buf, 16, beta=0.0)
+    w = _per_env(buf, st["slots"], "weight", 2)  # [env, t]
+    steps, xg = np.stack(steps).T, np.stack(xg).T
+    want = args.label_weight(xg.ravel()).reshape(2, -1) * np.where((np.arange(2)[:, None] == 1) & (steps % 2 == 1), 0.25, 1.0)
+    np.testing.assert_allclose(w, want, rtol=1e-6)
+    assert (w[1] < args.label_weight(xg[1])).sum() >= 6
+    with pytest.raises(ValueError, match="CEM teacher"):
+        Collector(make_groups(args), args.hidden, np.random.default_rng(0), hopeless_weight=0.5)
+
+
 def test_a_cem_teacher_forgets_the_plans_of_restored_envs(teacher):
     g = make_groups(DistillArgs(teacher=teacher, num_envs=3, teacher_cem=8, cem_knots=1, cem_knot_steps=20))[0]
     obs, _ = g.env.reset(seed=0)
@@ -599,6 +640,9 @@ def test_cli_help_json_and_bad_inputs(teacher, tmp_path, capsys):
         assert run(ns) == 2 and "--fail-weight must be" in capsys.readouterr().err, bad
     _, ns = _cli(["distill", "--teacher", teacher, "--out", str(out), "--self-reset", "1", "--self-reset-from", "last-pass"])
     assert run(ns) == 2 and "last-pass needs --teacher-cem" in capsys.readouterr().err
+    for bad in (["--hopeless-weight", "0.5"], ["--hopeless-weight", "-1", "--teacher-cem", "16"]):
+        _, ns = _cli(["distill", "--teacher", teacher, "--out", str(out), *bad])
+        assert run(ns) == 2 and "--hopeless-weight needs --teacher-cem" in capsys.readouterr().err, bad
 
 
 def test_the_model_card_says_where_the_labels_came_from():
@@ -624,6 +668,8 @@ def test_the_model_card_says_where_the_labels_came_from():
     ck["args"].update(fail_weight=3.0, self_reset_prob=0.5, self_reset_m=[0.5, 1.5], self_reset_uses=4)
     assert ("; the samples of failed student flights weighted x3; the student's own informed reset (p 0.5, "
             "from 0.5-1.5 m before the wall, each state up to 4 times)") in training_metadata(ck, "runs/x")["algorithm"]
+    ck["args"].update(hopeless_weight=0.0)
+    assert "; the labels of plans that do not pass weighted x0; the samples of failed" in training_metadata(ck, "runs/x")["algorithm"]
     ck["args"].update(self_reset_from="last-pass")
     assert "informed reset (p 0.5, from the last state its plans passed from, each" in training_metadata(ck, "runs/x")["algorithm"]
 
