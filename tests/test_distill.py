@@ -219,15 +219,30 @@ def test_the_students_own_informed_reset_flies_failed_flights_again():
     """self_reset: failed student flights leave their snapshots in the pool; the next collection
     puts envs back into them at chunk boundaries, with the GRU state of then as the chunk's h0 (not
     an episode start), observing what the flight saw there; a restored flight that fails again is
-    pooled again only while it has uses left; the drivers' draws are those of a run without.
-    The shipped student flies (it reaches 1.4-1.5 m out, where the snapshots are taken, after ~35
+    pooled again only while it has uses left; a planning teacher forgets the restored envs' plans;
+    the drivers' draws are those of a run without. Two gap sets (groups) of two envs each.
+    The shipped student flies (it reaches 1.4-1.5 m out, where the snapshots are taken, after 20-37
     steps) and its 45-step episodes time out."""
     from training.onnx_import import pixel_student_from_onnx
 
     student, _ = pixel_student_from_onnx("models/pixel.onnx")
-    args = DistillArgs(teacher="models/point_hard.onnx", num_envs=2, chunk_len=4, max_episode_steps=45)
+    args = DistillArgs(teacher="models/point_hard.onnx", teacher2="models/point_hard.onnx", gaps2="simple",
+                       num_envs=4, chunk_len=4, max_episode_steps=45)
     groups = make_groups(args)
-    buf = ChunkBuffer(512, 4, student.hidden)
+
+    class Forgetful:  # records what the collector asks a planning teacher to forget
+        def __init__(self, inner):
+            self.inner, self.forgot = inner, []
+
+        def __call__(self, obs):
+            return self.inner(obs)
+
+        def forget(self, mask):
+            self.forgot.append(np.flatnonzero(mask))
+
+    for g in groups:
+        g.teacher = Forgetful(g.teacher)
+    buf = ChunkBuffer(1024, 4, student.hidden)
     col = Collector(groups, student.hidden, np.random.default_rng(0), self_reset_prob=1.0,
                     self_reset_m=(1.4, 1.5), self_reset_uses=1)
     col.reset(0, beta=0.0)
@@ -235,20 +250,25 @@ def test_the_students_own_informed_reset_flies_failed_flights_again():
     assert st0["restores"] == 0 and not st0["restored"].any()  # nothing from an earlier collection yet
     assert not (st0["outcome"] == SUCCESS).any() and st0["pool"] == len(st0["outcome"]) >= 2
     entries = [e for pool in col.pool.entries for e in pool]
-    assert all(e.state["steps"] > 20 and np.any(e.h) for e in entries)  # mid-flight, the GRU warm
+    assert all(e.state["steps"] >= 10 and np.any(e.h) for e in entries)  # mid-flight, the GRU warm
     xg = -np.array([e.state["xg"] for e in entries])
     assert np.all((xg >= 1.35) & (xg <= 1.5))  # taken once the flight came within its distance
-    seen = {_per_env(buf, st0["slots"], "proprio", 2)[n, t].tobytes() for n in range(2) for t in range(64)}
+    assert all(len(p) >= 1 for p in col.pool.entries)  # both gap sets
+    pro0, dep0 = _per_env(buf, st0["slots"], "proprio", 4), _per_env(buf, st0["slots"], "depth", 4)
+    seen = {(n // 2, pro0[n, t].tobytes(), dep0[n, t].tobytes()) for n in range(4) for t in range(64)}
     st1 = col.collect(student, buf, 64, beta=0.0)
     assert st1["restores"] == len(entries)
-    slots1 = st1["slots"].reshape(-1, 2)
-    h0, start, proprio = buf.h0[slots1], buf.start[slots1], buf.proprio[slots1]  # [k, env, ...]
-    restored = [(k, n) for k in range(len(slots1)) for n in range(2)
+    slots1 = st1["slots"].reshape(-1, 4)
+    h0, start, proprio, depth = buf.h0[slots1], buf.start[slots1], buf.proprio[slots1], buf.depth[slots1]
+    restored = [(k, n) for k in range(len(slots1)) for n in range(4)
                 if any(np.array_equal(h0[k, n], e.h) for e in entries)]
     assert len(restored) == len(entries)
     for k, n in restored:
         assert not start[k, n, 0]  # the GRU goes on from the pooled state
-        assert proprio[k, n, 0].tobytes() in seen  # what the failed flight observed there
+        # what the failed flight observed there, image too, on its own gap set
+        assert (n // 2, proprio[k, n, 0].tobytes(), depth[k, n, 0].tobytes()) in seen
+    forgot = sorted(2 * i + int(x) for i, g in enumerate(groups) for m in g.teacher.forgot for x in m)
+    assert forgot == sorted(n for _, n in restored)
     assert st1["restored"].sum() == len(entries) and not (st1["outcome"][st1["restored"]] == SUCCESS).any()
     assert all(e.uses == 0 for pool in col.pool.entries for e in pool)  # uses 1: the restored ones are not back
 
@@ -257,7 +277,7 @@ def test_the_students_own_informed_reset_flies_failed_flights_again():
     for prob in (0.0, 1.0):
         col = Collector(make_groups(args), student.hidden, np.random.default_rng(5), self_reset_prob=prob)
         col.reset(0, beta=0.5)
-        runs.append(col.collect(student, ChunkBuffer(512, 4, student.hidden), 64, beta=0.5))
+        runs.append(col.collect(student, ChunkBuffer(1024, 4, student.hidden), 64, beta=0.5))
     np.testing.assert_array_equal(runs[0]["student"], runs[1]["student"])
     np.testing.assert_array_equal(runs[0]["outcome"], runs[1]["outcome"])
 
@@ -332,6 +352,19 @@ def test_labels_of_plans_that_do_not_pass_weigh_less(teacher):
     assert (w[1] < args.label_weight(xg[1])).sum() >= 6
     with pytest.raises(ValueError, match="CEM teacher"):
         Collector(make_groups(args), args.hidden, np.random.default_rng(0), hopeless_weight=0.5)
+
+
+def test_a_run_resumed_with_other_logged_options_keeps_its_files_columns(teacher, tmp_path):
+    """progress.csv: the self-reset's columns exist only with --self-reset; a run resumed with it on
+    (or off) writes rows under the header its file already has, not wider or narrower ones."""
+    out = tmp_path / "run"
+    kw = _tiny(teacher, out)
+    distill(DistillArgs(dagger_iterations=1, **kw), log=lambda m: None)
+    distill(DistillArgs(dagger_iterations=2, self_reset_prob=0.5, **kw), log=lambda m: None)
+    with open(out / "progress.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    assert len(rows) == 4 and "restores" not in rows[0]
+    assert {len(r) for r in rows} == {len(rows[0])}
 
 
 def test_a_cem_teacher_forgets_the_plans_of_restored_envs(teacher):

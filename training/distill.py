@@ -561,7 +561,7 @@ class Collector:
             state = g.env.snapshot(loc)
             for r, e in enumerate(g.sl.start + loc):
                 old = self.snap[e]
-                self.snap[e] = PoolEntry({k: v[r] for k, v in state.items()}, self.h[0, e].numpy().copy(),
+                self.snap[e] = PoolEntry({k: v[r].copy() for k, v in state.items()}, self.h[0, e].numpy().copy(),
                                          made=-1, uses=0 if old is None else old.uses)
 
     def _pool_failures(self, failed: np.ndarray) -> None:
@@ -725,6 +725,8 @@ class Collector:
                 self.ep_t0[done] = t + 1
                 # the next episode's driver
                 self.student_drives[done] = self.rng.random(int(done.sum())) >= beta
+                if self.pool is not None:  # only an episode the student drives is replaced: beta keeps its meaning
+                    self.want &= self.student_drives
         wall = time.perf_counter() - t0
         cat = lambda k, dt: np.concatenate(ep[k]) if ep[k] else np.zeros(0, dt)  # noqa: E731
         frames = self.render[1] - render0[1]
@@ -1127,9 +1129,12 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
         fields_ += ["aux_loss"]
     if args.self_reset_prob > 0:
         fields_ += ["restores", "restored_episodes", "restored_success_rate", "pool"]
-    new_file = not csv_path.exists()
+    new_file = not csv_path.exists() or csv_path.stat().st_size == 0
+    if not new_file:  # a resumed run keeps its file's columns (options that add some may differ on resume)
+        with open(csv_path, newline="") as f:
+            fields_ = next(csv.reader(f), fields_)
     csv_f = open(csv_path, "a", newline="")
-    writer = csv.DictWriter(csv_f, fieldnames=fields_)
+    writer = csv.DictWriter(csv_f, fieldnames=fields_, extrasaction="ignore")
     if new_file:
         writer.writeheader()
 
@@ -1306,11 +1311,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "passing flight found from the state of the last re-plan: lost or never-passable flights) by W "
                         "(default 1: off)")
     p.add_argument("--self-reset", dest="self_reset_prob", type=float, default=d.self_reset_prob, metavar="P",
-                   help="the student's own informed reset: snapshot each student flight at --self-reset-m before "
-                        "the wall (env and GRU state); a flight that then fails leaves its snapshot in a pool, and "
-                        "an env whose episode ends is, with probability P, put back into a pool state from an "
-                        "earlier collection at the next chunk boundary, for the student to fly again from there "
-                        "(not in the success rate logged; its own columns). Not kept on resume (default 0: off)")
+                   help="the student's own informed reset: snapshot each student flight (env and GRU state; where: "
+                        "--self-reset-from); a flight that then fails leaves its snapshot in a pool (4 x the envs per "
+                        "gap set, oldest dropped), and an env whose next episode the student drives is, with "
+                        "probability P, put back into a pool state from an earlier collection at the next chunk "
+                        "boundary (the steps and teacher plans of the fresh episode before it are spent), for the "
+                        "student to fly again from there (not in the success rate logged; its own columns). With "
+                        "latency the restored observations start from the present. Not kept on resume (default 0: off)")
     p.add_argument("--self-reset-m", dest="self_reset_m", type=float, nargs=2, default=d.self_reset_m,
                    metavar=("LO", "HI"), help=f"the snapshot distance in front of the wall, m, drawn uniformly per "
                                               f"episode (default {d.self_reset_m[0]:g} {d.self_reset_m[1]:g})")
