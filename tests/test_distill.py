@@ -194,6 +194,26 @@ def _per_env(buf: ChunkBuffer, slots: np.ndarray, name: str, n: int) -> np.ndarr
     return np.swapaxes(a, 0, 1).reshape(n, -1, *a.shape[3:])
 
 
+class _ScriptedTeacher:
+    """A teacher whose plans 'pass' where ``passes(env)`` [N] says (what a CEM teacher's passing_plans and
+    plan_passes report), labelling with ``inner``; it records what the collector asks it to forget."""
+
+    def __init__(self, inner, env, passes=None):
+        self.inner, self.env, self.passes, self.forgot = inner, env, passes, []
+
+    def __call__(self, obs):
+        return self.inner(obs)
+
+    def passing_plans(self):
+        return self.passes(self.env)
+
+    def plan_passes(self):
+        return self.passes(self.env)
+
+    def forget(self, mask):
+        self.forgot.append(np.flatnonzero(mask))
+
+
 def test_failed_student_flights_weigh_more(teacher):
     """fail_weight: every sample of a student-driven episode that fails (6-step episodes: all time out
     or crash) weighs W; the episode still in flight when the collection ends, and teacher-driven
@@ -230,18 +250,8 @@ def test_the_students_own_informed_reset_flies_failed_flights_again():
                        num_envs=4, chunk_len=4, max_episode_steps=45)
     groups = make_groups(args)
 
-    class Forgetful:  # records what the collector asks a planning teacher to forget
-        def __init__(self, inner):
-            self.inner, self.forgot = inner, []
-
-        def __call__(self, obs):
-            return self.inner(obs)
-
-        def forget(self, mask):
-            self.forgot.append(np.flatnonzero(mask))
-
     for g in groups:
-        g.teacher = Forgetful(g.teacher)
+        g.teacher = _ScriptedTeacher(g.teacher, g.env)
     buf = ChunkBuffer(1024, 4, student.hidden)
     col = Collector(groups, student.hidden, np.random.default_rng(0), self_reset_prob=1.0,
                     self_reset_m=(1.4, 1.5), self_reset_uses=1)
@@ -289,18 +299,7 @@ def test_the_own_informed_reset_from_the_last_pass_pools_the_point_of_loss(teach
     args = DistillArgs(teacher=teacher, num_envs=2, chunk_len=4, max_episode_steps=10, **SMALL)
     groups = make_groups(args)
     g = groups[0]
-
-    class Scripted:
-        def __init__(self, inner, env):
-            self.inner, self.env = inner, env
-
-        def __call__(self, obs):
-            return self.inner(obs)
-
-        def passing_plans(self):
-            return np.isin(self.env.steps, [3, 7]) & (np.arange(self.env.num_envs) == 0)
-
-    g.teacher = Scripted(g.teacher, g.env)
+    g.teacher = _ScriptedTeacher(g.teacher, g.env, lambda env: np.isin(env.steps, [3, 7]) & (np.arange(env.num_envs) == 0))
     col = Collector(groups, args.hidden, np.random.default_rng(0), self_reset_prob=1.0, self_reset_from="last-pass")
     col.reset(0, beta=0.0)
     st = col.collect(make_student(args), ChunkBuffer(256, 4, args.hidden), 24, beta=0.0)
@@ -320,18 +319,7 @@ def test_labels_of_plans_that_do_not_pass_weigh_less(teacher):
     args = DistillArgs(teacher=teacher, num_envs=2, chunk_len=4, max_episode_steps=6, near_gap_weight=3.0, **SMALL)
     groups = make_groups(args)
     g = groups[0]
-
-    class Scripted:
-        def __init__(self, inner, env):
-            self.inner, self.env = inner, env
-
-        def __call__(self, obs):
-            return self.inner(obs)
-
-        def plan_passes(self):
-            return ~((np.arange(self.env.num_envs) == 1) & (self.env.steps % 2 == 1))
-
-    g.teacher = Scripted(g.teacher, g.env)
+    g.teacher = _ScriptedTeacher(g.teacher, g.env, lambda env: ~((np.arange(env.num_envs) == 1) & (env.steps % 2 == 1)))
     buf = ChunkBuffer(64, 4, args.hidden)
     col = Collector(groups, args.hidden, np.random.default_rng(0), label_weight=args.label_weight, hopeless_weight=0.25)
     col.reset(0, beta=0.0)
