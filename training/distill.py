@@ -130,9 +130,9 @@ class DistillArgs:
     never-passable flight, whose labels are the best near miss) is multiplied by this. 1: off"""
     self_reset_prob: float = 0.0
     """the student's own informed reset: an episode the student drives is snapshotted (the env's state
-    and the student's GRU state) once it is ``self_reset_m`` in front of the wall; when it then fails,
-    the snapshot joins a pool, and an env that finishes an episode is, with this probability, put
-    back into a pool state from an earlier collection (at the next chunk boundary, so the GRU state
+    and the student's GRU state) where ``self_reset_from`` says; when it then fails, the snapshot joins
+    a pool, and an env that finishes an episode and whose next one the student drives is, with this
+    probability, put back into a pool state from an earlier collection (at the next chunk boundary, so the GRU state
     travels as the chunk's h0), for the student of now to fly again from there. 0: off"""
     self_reset_m: tuple[float, float] = (0.5, 1.5)
     """with ``self_reset_prob``: the snapshot distance in front of the wall's centre plane, m, drawn
@@ -529,17 +529,15 @@ class Collector:
             self._time_render(g.env)
         self.obs = None
         self.ep_t0 = np.zeros(self.N, np.int64)  # the step of this collection its episode started at
-        self._clear_snapshots(np.ones(self.N, bool))
-
-    def _clear_snapshots(self, mask: np.ndarray) -> None:
-        """Forget envs ``mask``'s snapshots (their episodes ended) and draw the next ones' distances."""
-        if self.pool is None:
-            return
-        if not hasattr(self, "snap"):
+        if self.pool is not None:
             self.snap: list = [None] * self.N
             self.restored = np.zeros(self.N, bool)
             self.want = np.zeros(self.N, bool)  # put back into a pool state at the next chunk boundary
             self.snap_at = np.zeros(self.N)
+            self._clear_snapshots(np.ones(self.N, bool))
+
+    def _clear_snapshots(self, mask: np.ndarray) -> None:
+        """Forget envs ``mask``'s snapshots (their episodes ended) and draw the next ones' distances."""
         for e in np.flatnonzero(mask):
             self.snap[e] = None
         self.restored[mask] = False

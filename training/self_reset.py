@@ -1,7 +1,7 @@
 """The student's own informed reset: a pool of mid-flight states the student went on to fail from.
 
 Distillation (training.distill) snapshots each student-driven episode once it is a set distance in
-front of the wall: the env's episode state (``GapVecEnv.snapshot``) and the student's GRU state
+front of the wall, or (last-pass) at each state from which the CEM teacher's plan passes: the env's episode state (``GapVecEnv.snapshot``) and the student's GRU state
 entering that step. When the episode then fails, the snapshot joins this pool. Later collections
 put envs back into pool states (``GapVecEnv.restore``) for the student of then to fly again, so the
 part of a flight the student loses (session 28: mostly 0.5-2 m out) is labelled again, from the
@@ -34,8 +34,6 @@ class StatePool:
             raise ValueError(f"pool capacity must be >= 1, got {capacity}")
         self.capacity = int(capacity)
         self.entries: list[list[PoolEntry]] = [[] for _ in range(groups)]
-        self.added = 0
-        self.dropped = 0
 
     def __len__(self) -> int:
         return sum(len(e) for e in self.entries)
@@ -43,10 +41,8 @@ class StatePool:
     def add(self, group: int, entry: PoolEntry) -> None:
         pool = self.entries[group]
         pool.append(entry)
-        self.added += 1
         if len(pool) > self.capacity:
             del pool[0]
-            self.dropped += 1
 
     def take(self, group: int, n: int, before: int, rng: np.random.Generator) -> list[PoolEntry]:
         """Remove and return up to ``n`` random entries of ``group`` made before collection ``before``."""
