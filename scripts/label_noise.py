@@ -95,8 +95,8 @@ def repeat(a) -> dict:
     class Recorded(SequenceCEM):
         """Keeps each batch's last plans and the mean of the passing candidates it flew."""
 
-        def _scores(self, env, idx, t0, seq):
-            raw = super()._scores(env, idx, t0, seq)
+        def _scores(self, env, idx, t0, seq, mirrored):
+            raw = super()._scores(env, idx, t0, seq, mirrored)
             ok = raw > 1.0
             if seq.shape[1] > 1 and ok.any():
                 np.add.at(self.pass_sum, idx, np.einsum("mk,mkjd->mjd", ok.astype(float), seq))

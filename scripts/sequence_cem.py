@@ -44,7 +44,7 @@ class RecordedCEM(SequenceCEM):
 
     def reset(self, n: int, mask=None) -> None:
         if mask is None and len(getattr(self, "planned", ())):
-            self.kept.append((self.scores.copy(), self.rounds.copy(), self.plan.copy()))
+            self.kept.append((self.scores.copy(), self.rounds.copy(), self.plan.copy(), self.mirrored.copy()))
         elif not hasattr(self, "kept"):
             self.kept = []
         super().reset(n, mask)
@@ -79,6 +79,9 @@ def main(argv=None) -> int:
                    help=f"a (re-)plan is done once its best flight passes with this clearance, m (default "
                         f"{d.stop_clearance_m:g}; at most {d.margin_scale_m:g}, where the score saturates: a search "
                         "then ends on a flight with that clearance or when its rounds run out)")
+    p.add_argument("--mirror", action="store_true",
+                   help="where a (re-)plan finds no pass, plan afresh around the teacher's mirror image and "
+                        "fly that side if it passes (session 30)")
     p.add_argument("--save-plans", metavar="FILE.npz", help="write each episode's last plan [episodes, knots, 4]")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
@@ -96,7 +99,8 @@ def main(argv=None) -> int:
     cfg = CEMConfig(population=a.population, iterations=a.iterations, elites=a.elites, knots=a.knots,
                     knot_steps=a.knot_steps, sigma=a.sigma, smoothing=a.smoothing,
                     replan_every=a.replan_every, replan_iterations=a.replan_iterations, replan_sigma=a.replan_sigma,
-                    w_effort=a.w_effort, stop_clearance_m=a.stop_clearance, seed=a.cem_seed)
+                    w_effort=a.w_effort, stop_clearance_m=a.stop_clearance, mirror=a.mirror,
+                    seed=a.cem_seed)
     try:
         pol = RecordedCEM(lambda obs: teacher(obs)[0], cfg)
     except ValueError as e:
@@ -115,9 +119,9 @@ def main(argv=None) -> int:
     rec = run_episodes(pol, gs, episodes=a.episodes, seed=a.seed, batch=a.batch, tasks=tasks)
     pol.reset(0)  # keeps the last batch's records
     s = rec.summary()
-    sc, rd, plans = (np.concatenate(x) for x in zip(*pol.kept))
+    sc, rd, plans, mir = (np.concatenate(x) for x in zip(*pol.kept))
     if a.save_plans:
-        np.savez_compressed(a.save_plans, plans=plans, success=rec.outcome == SUCCESS)
+        np.savez_compressed(a.save_plans, plans=plans, success=rec.outcome == SUCCESS, mirrored=mir)
     ok = rec.outcome == SUCCESS
     planned_pass = sc > 1.0
     res = {"model": a.model, "gaps": a.gaps, "episodes": len(rec.outcome), "seed": a.seed,
@@ -127,7 +131,8 @@ def main(argv=None) -> int:
            "per_geometry_tilt": s["per_geometry_tilt"],
            "planned_pass_rate": float(planned_pass.mean()),
            "replay_mismatches": int((planned_pass != ok).sum()),
-           "mean_rounds": float(rd.mean()), "plan_rms_offset": float(np.sqrt(np.mean(plans ** 2))),
+           "mean_rounds": float(rd.mean()), "switched_sides": pol.switched,
+           "ended_mirrored": int(mir.sum()), "plan_rms_offset": float(np.sqrt(np.mean(plans ** 2))),
            "wall_s": round(time.perf_counter() - t0, 1)}
     if a.json:
         print(json.dumps(res))

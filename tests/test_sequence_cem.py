@@ -85,7 +85,7 @@ def test_the_effort_penalty_picks_the_smallest_of_tied_passes_and_reports_the_ra
     seen = []
 
     class Tied(SequenceCEM):  # every correction passes equally well, the teacher alone fails
-        def _scores(self, env, idx, t0, seq):
+        def _scores(self, env, idx, t0, seq, mirrored):
             seen.append(seq.copy())
             return np.where(np.abs(seq).sum(axis=(-2, -1)) > 0, 1.2, 0.0)
 
@@ -100,3 +100,77 @@ def test_the_effort_penalty_picks_the_smallest_of_tied_passes_and_reports_the_ra
     for e in range(2):
         np.testing.assert_array_equal(pol.plan[e], cand[e, np.argmin(effort[e])])
     np.testing.assert_array_equal(pol.scores, [1.2, 1.2])  # the flight's score, not the penalised one
+
+
+def test_the_mirror_base_is_the_teacher_asked_about_the_reflected_task(teacher):
+    from training.symmetry import mirror_action, mirror_obs
+
+    env = GapVecEnv(4, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    obs, _ = env.reset(seed=5)
+    pol = SequenceCEM(lambda o: teacher(o)[0], CEMConfig(mirror=True))
+    side = np.array([False, True, False, True])
+    got = pol.base_actions(obs, env, side)
+    own = teacher(obs)[0]
+    gp, pr = mirror_obs(obs["gap_points"], obs["proprio"])
+    other = mirror_action(teacher({"gap_points": gp, "proprio": pr})[0])
+    np.testing.assert_allclose(got[~side], own[~side], atol=1e-6)
+    np.testing.assert_allclose(got[side], other[side], atol=1e-6)
+    assert np.abs(other - own).max() > 1e-3  # the two sides are different policies
+    env.freeze(np.array([False, False, False, True]))  # a frozen row costs nothing and gets zeros
+    got = pol.base_actions(obs, env, side)
+    np.testing.assert_array_equal(got[3], 0.0)
+    np.testing.assert_allclose(got[1], other[1], atol=1e-6)
+
+
+def test_an_episode_changes_side_only_where_its_own_finds_no_pass_and_the_other_does(teacher):
+    """The side rule, with the search stubbed: scores per (env, side)."""
+    own = np.array([1.2, 0.6, 0.6, 0.6])  # env 0 passes on the teacher's side
+    other = np.array([1.4, 1.3, 0.8, 1.1])  # env 2's other side is a closer miss, not a pass
+    calls = []
+
+    class Stubbed(SequenceCEM):
+        def _search(self, env, idx, warm_start, mirrored):
+            calls.append((idx.tolist(), mirrored.tolist()))
+            raw = np.where(mirrored, other[idx], own[idx])
+            return np.zeros((len(idx), 1, 4)), raw, np.ones(len(idx), np.int64), env.steps[idx].copy()
+
+    env = GapVecEnv(4, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    obs, _ = env.reset(seed=5)
+    pol = Stubbed(lambda o: teacher(o)[0], CEMConfig(mirror=True, knots=1, knot_steps=80, replan_every=5))
+    act = pol(obs, env)
+    np.testing.assert_array_equal(pol.mirrored, [False, True, False, True])
+    assert pol.switched == 2 and calls == [([0, 1, 2, 3], [False] * 4), ([1, 2, 3], [True] * 3)]
+    np.testing.assert_allclose(act, pol.base_actions(obs, env, pol.mirrored), atol=1e-12)  # zero offsets
+    np.testing.assert_allclose(pol.scores, [1.2, 1.3, 0.6, 1.1])
+    for _ in range(5):
+        obs, *_ = env.step(act)
+        calls.clear()
+        act = pol(obs, env)
+    # the re-plan searches each env on its side; env 2, still stuck, tries the other side again
+    assert calls == [([0, 1, 2, 3], [False, True, False, True]), ([2], [True])]
+    assert pol.switched == 2
+    obs, _ = env.reset(seed=6)  # new episodes start on the teacher's side
+    calls.clear()
+    pol(obs, env)
+    assert calls[0] == ([0, 1, 2, 3], [False] * 4)
+
+
+def test_the_mirror_passes_a_steep_task_that_only_the_teachers_mirror_image_flies_through(teacher):
+    """Two `hard` tasks needing >= 75 deg of bank (seed 1): the teacher alone fails the first and its mirror image
+    passes it; the second is the other way round. With sigma ~0 the search is the base alone."""
+    from sim_bridge.env import SUCCESS
+    from sim_bridge.gapset import load_gapset
+    from training.evaluate import run_episodes, sample_episodes
+
+    tasks = sample_episodes(load_gapset("hard"), 2000, 1).take(np.array([18, 31]))  # scripts/sequence_cem.py --min-tilt-deg 75: its 6th and 8th
+    results = {}
+    for mirror in (False, True):
+        cfg = CEMConfig(population=3, elites=1, iterations=1, sigma=1e-9, sigma_min=1e-9, knots=1, knot_steps=80,
+                        replan_every=5, replan_iterations=1, replan_sigma=1e-9, mirror=mirror)
+        pol = SequenceCEM(lambda o: teacher(o)[0], cfg)
+        rec = run_episodes(pol, "hard", episodes=2, seed=1, batch=2, tasks=tasks)
+        results[mirror] = (rec.outcome == SUCCESS, pol.mirrored.copy(), pol.switched)
+    np.testing.assert_array_equal(results[False][0], [False, True])
+    np.testing.assert_array_equal(results[True][0], [True, True])
+    np.testing.assert_array_equal(results[True][1], [True, False])
+    assert results[True][2] == 1 and results[False][2] == 0

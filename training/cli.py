@@ -280,7 +280,7 @@ def cmd_point_dagger(args) -> int:
                         episodes=args.episodes, expert_share=args.expert_share, expert=args.expert,
                         expert_model=args.expert_model,
                         candidates=args.candidates, cem_knots=args.cem_knots, cem_knot_steps=args.cem_knot_steps,
-                        sigma=args.sigma, near_m=args.near_m, rebase_every=args.rebase_every, capacity=args.capacity,
+                        cem_mirror=args.cem_mirror, sigma=args.sigma, near_m=args.near_m, rebase_every=args.rebase_every, capacity=args.capacity,
                         epochs=args.epochs, batch=args.batch, lr=args.lr, near_weight=args.near_weight,
                         eval_episodes=args.eval_episodes, eval_seed=args.eval_seed, seed=args.seed,
                         threads=args.threads, steep_fraction=args.steep_fraction, steep_deg=args.steep_deg)
@@ -292,6 +292,9 @@ def cmd_point_dagger(args) -> int:
         return 2
     if args.cem_knots < 1 or args.cem_knot_steps < 1:
         print("error: --cem-knots and --cem-knot-steps must be >= 1", file=sys.stderr)
+        return 2
+    if args.cem_mirror and args.expert != "cem":
+        print("error: --cem-mirror goes with --expert cem", file=sys.stderr)
         return 2
     if args.expert == "policy" and args.expert_model is None:
         print("error: point-dagger --expert policy needs --expert-model", file=sys.stderr)
@@ -788,6 +791,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(scripts/label_noise.py repeat, session 23)")
     p.add_argument("--cem-knot-steps", type=int, default=5,
                    help="with --expert cem: control steps each knot is held (default 5)")
+    p.add_argument("--cem-mirror", action="store_true",
+                   help="with --expert cem: where a (re-)plan finds no pass, plan afresh around the base's mirror "
+                        "image (it banks the other way near 90 deg) and fly that side if it passes")
     p.add_argument("--near-m", type=float, default=1.5,
                    help="the lookahead searches within this distance in front of the wall, m, and the samples there "
                         "weigh --near-weight (the CEM and policy experts label every step; default 1.5)")

@@ -27,7 +27,8 @@ import numpy as np
 
 from sim_bridge.env import EnvConfig, GapVecEnv
 
-from .lookahead import flight_scores, ghost_copies, on_active
+from .lookahead import flight_scores, ghost_copies
+from .symmetry import mirror_action, mirror_obs
 
 
 @dataclass
@@ -50,6 +51,8 @@ class CEMConfig:
     # not a multiple of knot_steps: each re-plan re-anchors the knot flown now, session 23's few long knots)
     replan_iterations: int = 2  # rounds of a re-plan, started from the rest of the last plan
     replan_sigma: float = 0.05  # the std a re-plan's Gaussian starts from
+    mirror: bool = False  # where a (re-)plan finds no pass, plan afresh around the teacher's mirror image
+    # (it flies the task's reflection y -> -y, training.symmetry) and fly that side from then on if it passes
     seed: int = 0
 
 
@@ -59,7 +62,14 @@ class SequenceCEM:
     With ``replan_every`` > 0 it is an MPC: every that many steps the rest of an episode's plan
     (shifted to start now) seeds ``replan_iterations`` more rounds from the current state, so it
     can label states that another policy flew into. ``scores`` holds each episode's last best
-    score (``flight_scores``: > 1 is a pass), ``rounds`` the rounds it was optimised in all."""
+    score (``flight_scores``: > 1 is a pass), ``rounds`` the rounds it was optimised in all.
+
+    With ``mirror`` there are two bases: the teacher, and its mirror image (the teacher asked about
+    the reflected observation, its action reflected back: ``training.symmetry``). Near 90 deg of bank
+    they bank opposite ways, and each passes steep gaps the other does not (session 30). An episode
+    starts on the teacher's side; wherever a (re-)plan finds no pass, the other side is planned
+    afresh from that state (``iterations`` rounds) and, if it finds a pass, the episode flies that
+    side from then on (``mirrored`` [n] says which; ``switched`` counts the changes)."""
 
     pixels = False
 
@@ -76,6 +86,7 @@ class SequenceCEM:
         self.rng = np.random.default_rng(c.seed)
         self.searched = 0  # (re-)plans made
         self.changed = 0  # of them, those where a sequence other than the incumbent won
+        self.switched = 0  # episodes put on the other side (with mirror)
         self.reset(0)
 
     def reset(self, n: int, mask=None) -> None:
@@ -85,9 +96,30 @@ class SequenceCEM:
             self.planned = np.zeros(n, dtype=bool)
             self.scores = np.full(n, np.nan)
             self.rounds = np.zeros(n, dtype=np.int64)
+            self.mirrored = np.zeros(n, dtype=bool)  # flying around the teacher's mirror image
         else:
             self.plan[mask], self.t0[mask], self.planned[mask] = 0.0, 0, False
-            self.scores[mask], self.rounds[mask] = np.nan, 0
+            self.scores[mask], self.rounds[mask], self.mirrored[mask] = np.nan, 0, False
+
+    def base_actions(self, obs: dict, env: GapVecEnv, mirrored: np.ndarray) -> np.ndarray:
+        """The base's actions [N, 4] on ``env``'s active rows (zeros elsewhere: a frozen copy's action
+        is never used, and the forward pass is most of a search's cost): the teacher's, or where
+        ``mirrored`` [N] its mirror image's, in one forward pass."""
+        live = np.flatnonzero(env._active)
+        out = np.zeros((env.num_envs, 4))
+        if not len(live):
+            return out
+        o = {k: v[live] for k, v in obs.items()} if len(live) < env.num_envs else dict(obs)
+        flip = np.flatnonzero(mirrored[live])
+        if len(flip):
+            gp, pr = mirror_obs(o["gap_points"][flip], o["proprio"][flip])
+            o["gap_points"], o["proprio"] = o["gap_points"].copy(), o["proprio"].copy()
+            o["gap_points"][flip], o["proprio"][flip] = gp, pr
+        a = np.asarray(self.act(o), dtype=np.float64)
+        if len(flip):
+            a[flip] = mirror_action(a[flip])
+        out[live] = a
+        return out
 
     def offsets_at(self, plan: np.ndarray, steps: np.ndarray) -> np.ndarray:
         """The offsets [n, 4] that ``plan`` [n, knots, 4] holds ``steps`` [n] control steps after it
@@ -110,24 +142,33 @@ class SequenceCEM:
         cold = np.flatnonzero(env._active & (~self.planned | (env.steps < self.t0) | (env.steps == 0)))
         fresh = np.zeros(len(self.planned), dtype=bool)
         fresh[cold] = True
+        self.mirrored[cold] = False  # a new episode starts on the teacher's side
         warm = (np.flatnonzero(env._active & ~fresh & (env.steps - self.t0 >= c.replan_every))
                 if c.replan_every else np.zeros(0, dtype=np.int64))
         per = max(1, c.max_copies // c.population)
         for idx, warm_start in ((cold, False), (warm, True)):
             for s in range(0, len(idx), per):
                 self._optimise(env, idx[s:s + per], warm_start)
-        act = np.clip(on_active(self.act, obs, env) + self.offsets_at(self.plan, env.steps - self.t0), -1.0, 1.0)
+        if c.mirror:  # the other side, planned afresh where this one found no pass now
+            stuck = np.concatenate([cold, warm])
+            stuck = stuck[~(self.scores[stuck] > 1.0)]
+            for s in range(0, len(stuck), per):
+                self._try_other_side(env, stuck[s:s + per])
+        act = np.clip(self.base_actions(obs, env, self.mirrored) + self.offsets_at(self.plan, env.steps - self.t0),
+                      -1.0, 1.0)
         return act, act.copy()
 
-    def _scores(self, env: GapVecEnv, idx: np.ndarray, t0: np.ndarray, seq: np.ndarray) -> np.ndarray:
+    def _scores(self, env: GapVecEnv, idx: np.ndarray, t0: np.ndarray, seq: np.ndarray,
+                mirrored: np.ndarray) -> np.ndarray:
         """Scores [m, K] of the offset sequences ``seq`` [m, K, knots, 4] flown from ``env``'s envs
-        ``idx`` [m], whose plans start at step ``t0`` [m], in ghost-wall copies."""
+        ``idx`` [m], whose plans start at step ``t0`` [m], in ghost-wall copies, around the teacher
+        or (``mirrored`` [m]) its mirror image."""
         c, (m, K) = self.cfg, seq.shape[:2]
         copies, cobs = ghost_copies(env, np.repeat(idx, K), self.env_config)
-        flat, rel0 = seq.reshape(m * K, c.knots, 4), np.repeat(t0, K)
+        flat, rel0, side = seq.reshape(m * K, c.knots, 4), np.repeat(t0, K), np.repeat(mirrored, K)
 
         def base(o, e):
-            return np.clip(on_active(self.act, o, e) + self.offsets_at(flat, e.steps - rel0), -1.0, 1.0)
+            return np.clip(self.base_actions(o, e, side) + self.offsets_at(flat, e.steps - rel0), -1.0, 1.0)
 
         return flight_scores(copies, cobs, base, np.zeros((m * K, 4)), 0, c.horizon,
                              c.w_margin, c.margin_scale_m).reshape(m, K)
@@ -139,9 +180,29 @@ class SequenceCEM:
         return self.cfg.w_effort * np.mean(seq ** 2, axis=(-2, -1)) / self.cfg.sigma ** 2
 
     def _optimise(self, env: GapVecEnv, idx: np.ndarray, warm_start: bool) -> None:
-        """Plan (or, ``warm_start``, re-plan from the rest of their plans) the envs ``idx`` from now.
-        The incumbent (the rest of the plan, or the teacher alone) is flown first, by itself: an
-        episode it already flies through with ``stop_clearance_m`` costs one copy, not a population."""
+        """Plan (or, ``warm_start``, re-plan from the rest of their plans) the envs ``idx`` from now,
+        each on its side."""
+        best, best_raw, rounds, t0 = self._search(env, idx, warm_start, self.mirrored[idx])
+        self.plan[idx], self.t0[idx], self.planned[idx] = best, t0, True
+        self.scores[idx] = best_raw
+        self.rounds[idx] += rounds
+
+    def _try_other_side(self, env: GapVecEnv, idx: np.ndarray) -> None:
+        """Plan the envs ``idx`` afresh on their other side; those whose plan there passes switch."""
+        other = ~self.mirrored[idx]
+        best, best_raw, rounds, t0 = self._search(env, idx, False, other)
+        self.rounds[idx] += rounds
+        win = best_raw > 1.0
+        j = idx[win]
+        self.plan[j], self.t0[j], self.scores[j], self.mirrored[j] = best[win], t0[win], best_raw[win], other[win]
+        self.switched += len(j)
+
+    def _search(self, env: GapVecEnv, idx: np.ndarray, warm_start: bool, mirrored: np.ndarray):
+        """The CEM from now for the envs ``idx`` around the teacher or (``mirrored`` [m]) its mirror
+        image, from the rest of their plans (``warm_start``) or from zero: (best sequences [m, knots,
+        4], their scores [m], rounds flown [m], the step they start at [m]). The incumbent (the rest of
+        the plan, or the teacher alone) is flown first, by itself: an episode it already flies through
+        with ``stop_clearance_m`` costs one copy, not a population."""
         c, m, P = self.cfg, len(idx), self.cfg.population
         t0 = env.steps[idx].copy()
         if warm_start:  # the rest of the plan, shifted to start now
@@ -157,7 +218,7 @@ class SequenceCEM:
             mean, iterations, sigma = np.zeros((m, c.knots, 4)), c.iterations, c.sigma
         std = np.full((m, c.knots, 4), sigma)
         best, mean0 = mean.copy(), mean.copy()
-        best_raw = self._scores(env, idx, t0, best[:, None])[:, 0]  # the flight's score
+        best_raw = self._scores(env, idx, t0, best[:, None], mirrored)[:, 0]  # the flight's score
         best_score = best_raw - self._effort(best[:, None])[:, 0]  # what the choice compares
         stop = 1.0 + c.w_margin * min(1.0, c.stop_clearance_m / c.margin_scale_m)
         live = best_raw < stop  # done once a flight passes well (whatever its effort)
@@ -170,7 +231,7 @@ class SequenceCEM:
             seq[:, 0] = 0.0 if it == 0 else mean[L]  # the teacher alone first, then the mean
             seq[:, 1] = best[L]
             seq = np.clip(seq, -2.0, 2.0)
-            raw = self._scores(env, idx[L], t0[L], seq)
+            raw = self._scores(env, idx[L], t0[L], seq, mirrored[L])
             score = raw - self._effort(seq)
             rounds[L] += 1
             top = np.argsort(-score, axis=1)[:, :c.elites]
@@ -186,9 +247,7 @@ class SequenceCEM:
             live[L] = best_raw[L] < stop
         self.searched += m
         self.changed += int(np.any(best != mean0, axis=(1, 2)).sum())
-        self.plan[idx], self.t0[idx], self.planned[idx] = best, t0, True
-        self.scores[idx] = best_raw
-        self.rounds[idx] += rounds
+        return best, best_raw, rounds, t0
 
 
 class SequenceCEMTeacher:
