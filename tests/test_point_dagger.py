@@ -117,6 +117,8 @@ def test_cli_refuses_a_search_without_candidates(capsys):
     assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", "/tmp/x", "--expert", "cem",
                  "--cem-knots", "0"]) == 2
     assert "--cem-knots" in capsys.readouterr().err
+    assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", "/tmp/x", "--cem-mirror"]) == 2
+    assert "--cem-mirror goes with --expert cem" in capsys.readouterr().err
 
 
 def test_sample_tasks_draws_the_steep_share_and_refuses_an_impossible_one():
