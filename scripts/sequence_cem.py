@@ -23,7 +23,8 @@ that ships; its passing flights are candidates for informed-reset data and demon
 
 usage: scripts/sequence_cem.py [--episodes 300] [--seed 1] [--population 128] [--iterations 8]
            [--knots 16] [--knot-steps 5] [--sigma 0.1] [--min-tilt-deg DEG]
-           [--replan-every N --replan-iterations R --replan-sigma S] [--stop-clearance M] [--json]
+           [--replan-every N --replan-iterations R --replan-sigma S] [--stop-clearance M]
+           [--mirror] [--base teacher|mirror-image] [--save-plans FILE.npz] [--json]
 """
 from __future__ import annotations
 
@@ -48,6 +49,14 @@ class RecordedCEM(SequenceCEM):
         elif not hasattr(self, "kept"):
             self.kept = []
         super().reset(n, mask)
+
+
+def mirrored(teacher, obs: dict):
+    """The teacher's mirror image: its action [n, 4] for the reflected observation, reflected back."""
+    from training.symmetry import mirror_action, mirror_obs
+
+    gp, pr = mirror_obs(obs["gap_points"], obs["proprio"])
+    return mirror_action(teacher({"gap_points": gp, "proprio": pr})[0])
 
 
 def main(argv=None) -> int:
@@ -82,7 +91,11 @@ def main(argv=None) -> int:
     p.add_argument("--mirror", action="store_true",
                    help="where a (re-)plan finds no pass, plan afresh around the teacher's mirror image and "
                         "fly that side if it passes (session 30)")
-    p.add_argument("--save-plans", metavar="FILE.npz", help="write each episode's last plan [episodes, knots, 4]")
+    p.add_argument("--base", choices=("teacher", "mirror-image"), default="teacher",
+                   help="what the offsets are added to: the teacher, or its mirror image all along (the teacher asked "
+                        "about the reflected task; session 30's comparison of the two sides)")
+    p.add_argument("--save-plans", metavar="FILE.npz",
+                   help="write each episode's last plan [episodes, knots, 4], success and side (mirrored) [episodes]")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if a.episodes < 1 or a.batch < 1:
@@ -102,7 +115,7 @@ def main(argv=None) -> int:
                     w_effort=a.w_effort, stop_clearance_m=a.stop_clearance, mirror=a.mirror,
                     seed=a.cem_seed)
     try:
-        pol = RecordedCEM(lambda obs: teacher(obs)[0], cfg)
+        pol = RecordedCEM(lambda obs: teacher(obs)[0] if a.base == "teacher" else mirrored(teacher, obs), cfg)
     except ValueError as e:
         p.error(str(e))
     t0 = time.perf_counter()
@@ -124,7 +137,7 @@ def main(argv=None) -> int:
         np.savez_compressed(a.save_plans, plans=plans, success=rec.outcome == SUCCESS, mirrored=mir)
     ok = rec.outcome == SUCCESS
     planned_pass = sc > 1.0
-    res = {"model": a.model, "gaps": a.gaps, "episodes": len(rec.outcome), "seed": a.seed,
+    res = {"model": a.model, "base": a.base, "gaps": a.gaps, "episodes": len(rec.outcome), "seed": a.seed,
            "min_tilt_deg": a.min_tilt_deg,
            "config": cfg.__dict__, "success_rate": s["success_rate"],
            "per_tilt_deg": {k: v["success_rate"] for k, v in s["per_tilt_deg"].items() if v["episodes"]},

@@ -397,3 +397,28 @@ def test_failure_anatomy_flies_and_records_each_re_plan(capsys):
     for bad in (["--population", "2"], ["--stop-clearance", "0.03"]):
         with pytest.raises(SystemExit):
             m.main(["--driver", "models/point_hard.onnx", *bad])
+
+
+def test_sequence_cem_flies_either_side_and_the_mirror_rule_passes_where_one_of_them_does(capsys, tmp_path):
+    """With sigma ~0 the search is its base alone: --mirror passes the tasks that the teacher or its
+    mirror image passes (first 8 seed-1 `hard` tasks needing >= 75 deg), and flies those that only
+    the mirror image passes on its side from the start."""
+    import json
+
+    m = _script("sequence_cem")
+    tiny = ["--episodes", "8", "--seed", "1", "--min-tilt-deg", "75", "--population", "3", "--elites", "1",
+            "--iterations", "1", "--knots", "1", "--knot-steps", "80", "--sigma", "1e-9", "--replan-every", "5",
+            "--replan-iterations", "1", "--replan-sigma", "1e-9", "--json"]
+    runs = {}
+    for extra in ([], ["--base", "mirror-image"], ["--mirror"]):
+        assert m.main(tiny + extra + ["--save-plans", str(tmp_path / "p.npz")]) == 0
+        res = json.loads(capsys.readouterr().out)
+        saved = np.load(tmp_path / "p.npz")
+        runs[" ".join(extra)] = (saved["success"], saved["mirrored"], res["switched_sides"])
+    own, other, both = runs[""][0], runs["--base mirror-image"][0], runs["--mirror"]
+    assert (own != other).any()  # the two sides pass different tasks (here: 4 / 2 of 8, one in common)
+    assert not runs[""][1].any() and not runs["--base mirror-image"][1].any() and runs[""][2] == 0
+    assert np.all(both[0] >= (own | other))  # (more: a flight can change side after its start, too)
+    assert not np.any(both[1] & own)  # where the teacher's side passes, its plans always do: never switched
+    assert np.all(both[1] >= (other & ~own))  # switched at the first plan, and kept
+    assert both[2] >= int(both[1].sum()) >= 1
