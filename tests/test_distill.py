@@ -664,7 +664,7 @@ def test_cli_help_json_and_bad_inputs(teacher, tmp_path, capsys):
     for bad in (["--hopeless-weight", "0.5"], ["--hopeless-weight", "-1", "--teacher-cem", "16"]):
         _, ns = _cli(["distill", "--teacher", teacher, "--out", str(out), *bad])
         assert run(ns) == 2 and "--hopeless-weight needs --teacher-cem" in capsys.readouterr().err, bad
-    _, ns = _cli(["distill", "--teacher", teacher, "--out", str(out), "--cem-mirror"])
+    _, ns = _cli(["distill", "--teacher", teacher, "--out", str(out), "--cem-mirror", "stuck"])
     assert run(ns) == 2 and "--cem-mirror needs --teacher-cem" in capsys.readouterr().err
 
 
@@ -688,8 +688,11 @@ def test_the_model_card_says_where_the_labels_came_from():
         training_metadata(ck, "runs/x")["algorithm"]
     ck["args"].update(cem_stop_clearance_m=0.02)
     assert "3 per re-plan, done at 2 cm of clearance)" in training_metadata(ck, "runs/x")["algorithm"]
-    ck["args"].update(cem_mirror=True)
-    assert "2 cm of clearance, around the teacher's mirror image where it finds no pass)" in \
+    ck["args"].update(cem_mirror="stuck")
+    assert "2 cm of clearance, around the teacher's mirror image where a plan finds no pass)" in \
+        training_metadata(ck, "runs/x")["algorithm"]
+    ck["args"].update(cem_mirror="start")
+    assert "around the teacher's mirror image where an episode's first plan finds no pass)" in \
         training_metadata(ck, "runs/x")["algorithm"]
     ck["args"].update(fail_weight=3.0, self_reset_prob=0.5, self_reset_m=[0.5, 1.5], self_reset_uses=4)
     assert ("; the samples of failed student flights weighted x3; the student's own informed reset (p 0.5, "
@@ -719,8 +722,8 @@ def test_the_cem_teacher_labels_with_the_settings_asked(teacher, tmp_path, capsy
                   "--cem-stop-clearance", "0.02"])
     assert make_groups(args_from_namespace(ns))[0].teacher.search.cfg.stop_clearance_m == 0.02
     assert not make_groups(args_from_namespace(ns))[0].teacher.search.cfg.mirror
-    _, ns = _cli(["distill", "--teacher", teacher, "--out", str(tmp_path / "m"), "--teacher-cem", "16", "--cem-mirror"])
-    assert make_groups(args_from_namespace(ns))[0].teacher.search.cfg.mirror
+    _, ns = _cli(["distill", "--teacher", teacher, "--out", str(tmp_path / "m"), "--teacher-cem", "16", "--cem-mirror", "start"])
+    assert make_groups(args_from_namespace(ns))[0].teacher.search.cfg.mirror == "start"
     for bad in (["--teacher-cem", "2"], ["--teacher-cem", "16", "--cem-replan-every", "0"],
                 ["--teacher-cem", "16", "--cem-knots", "0"], ["--teacher-cem", "16", "--cem-knot-steps", "0"],
                 ["--teacher-cem", "16", "--cem-rounds", "0"], ["--teacher-cem", "16", "--cem-replan-rounds", "0"],
@@ -1131,7 +1134,7 @@ def test_grow_without_a_source_is_refused(teacher, tmp_path, capsys):
 def test_a_mirror_cem_run_logs_its_side_switches(teacher, tmp_path):
     out = tmp_path / "mirror"
     distill(DistillArgs(**_tiny(teacher, out, dagger_iterations=1, teacher_cem=4, cem_knots=1, cem_knot_steps=8,
-                                cem_mirror=True)), log=lambda m: None)
+                                cem_mirror="stuck")), log=lambda m: None)
     with open(out / "progress.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 and all(int(r["side_switches"]) >= 0 for r in rows)

@@ -117,7 +117,7 @@ def test_cli_refuses_a_search_without_candidates(capsys):
     assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", "/tmp/x", "--expert", "cem",
                  "--cem-knots", "0"]) == 2
     assert "--cem-knots" in capsys.readouterr().err
-    assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", "/tmp/x", "--cem-mirror"]) == 2
+    assert main(["point-dagger", "--source", "models/point_hard.onnx", "--out", "/tmp/x", "--cem-mirror", "start"]) == 2
     assert "--cem-mirror goes with --expert cem" in capsys.readouterr().err
 
 

@@ -410,12 +410,12 @@ def test_sequence_cem_flies_either_side_and_the_mirror_rule_passes_where_one_of_
             "--iterations", "1", "--knots", "1", "--knot-steps", "80", "--sigma", "1e-9", "--replan-every", "5",
             "--replan-iterations", "1", "--replan-sigma", "1e-9", "--json"]
     runs = {}
-    for extra in ([], ["--base", "mirror-image"], ["--mirror"]):
+    for extra in ([], ["--base", "mirror-image"], ["--mirror", "stuck"]):
         assert m.main(tiny + extra + ["--save-plans", str(tmp_path / "p.npz")]) == 0
         res = json.loads(capsys.readouterr().out)
         saved = np.load(tmp_path / "p.npz")
         runs[" ".join(extra)] = (saved["success"], saved["mirrored"], res["switched_sides"])
-    own, other, both = runs[""][0], runs["--base mirror-image"][0], runs["--mirror"]
+    own, other, both = runs[""][0], runs["--base mirror-image"][0], runs["--mirror stuck"]
     assert (own != other).any()  # the two sides pass different tasks (here: 4 / 2 of 8, one in common)
     assert not runs[""][1].any() and not runs["--base mirror-image"][1].any() and runs[""][2] == 0
     assert np.all(both[0] >= (own | other))  # (more: a flight can change side after its start, too)

@@ -107,7 +107,7 @@ def test_the_mirror_base_is_the_teacher_asked_about_the_reflected_task(teacher):
 
     env = GapVecEnv(4, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
     obs, _ = env.reset(seed=5)
-    pol = SequenceCEM(lambda o: teacher(o)[0], CEMConfig(mirror=True))
+    pol = SequenceCEM(lambda o: teacher(o)[0], CEMConfig(mirror="stuck"))
     side = np.array([False, True, False, True])
     got = pol.base_actions(obs, env, side)
     own = teacher(obs)[0]
@@ -136,7 +136,7 @@ def test_an_episode_changes_side_only_where_its_own_finds_no_pass_and_the_other_
 
     env = GapVecEnv(4, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
     obs, _ = env.reset(seed=5)
-    pol = Stubbed(lambda o: teacher(o)[0], CEMConfig(mirror=True, knots=1, knot_steps=80, replan_every=5))
+    pol = Stubbed(lambda o: teacher(o)[0], CEMConfig(mirror="stuck", knots=1, knot_steps=80, replan_every=5))
     act = pol(obs, env)
     np.testing.assert_array_equal(pol.mirrored, [False, True, False, True])
     assert pol.switched == 2 and calls == [([0, 1, 2, 3], [False] * 4), ([1, 2, 3], [True] * 3)]
@@ -153,6 +153,18 @@ def test_an_episode_changes_side_only_where_its_own_finds_no_pass_and_the_other_
     calls.clear()
     pol(obs, env)
     assert calls[0] == ([0, 1, 2, 3], [False] * 4)
+    # "start": the side is chosen at the first plan only; a stuck re-plan stays where it is
+    pol = Stubbed(lambda o: teacher(o)[0], CEMConfig(mirror="start", knots=1, knot_steps=80, replan_every=5))
+    obs, _ = env.reset(seed=5)
+    act = pol(obs, env)
+    np.testing.assert_array_equal(pol.mirrored, [False, True, False, True])
+    for _ in range(5):
+        obs, *_ = env.step(act)
+        calls.clear()
+        act = pol(obs, env)
+    assert calls == [([0, 1, 2, 3], [False, True, False, True])] and pol.switched == 2
+    with pytest.raises(ValueError, match="mirror must be one of"):
+        SequenceCEM(lambda o: teacher(o)[0], CEMConfig(mirror="yes"))
 
 
 def test_the_mirror_passes_a_steep_task_that_only_the_teachers_mirror_image_flies_through(teacher):
@@ -164,13 +176,15 @@ def test_the_mirror_passes_a_steep_task_that_only_the_teachers_mirror_image_flie
 
     tasks = sample_episodes(load_gapset("hard"), 2000, 1).take(np.array([18, 31]))  # scripts/sequence_cem.py --min-tilt-deg 75: its 6th and 8th
     results = {}
-    for mirror in (False, True):
+    for mirror in ("", "start", "stuck"):
         cfg = CEMConfig(population=3, elites=1, iterations=1, sigma=1e-9, sigma_min=1e-9, knots=1, knot_steps=80,
                         replan_every=5, replan_iterations=1, replan_sigma=1e-9, mirror=mirror)
         pol = SequenceCEM(lambda o: teacher(o)[0], cfg)
         rec = run_episodes(pol, "hard", episodes=2, seed=1, batch=2, tasks=tasks)
         results[mirror] = (rec.outcome == SUCCESS, pol.mirrored.copy(), pol.switched)
-    np.testing.assert_array_equal(results[False][0], [False, True])
-    np.testing.assert_array_equal(results[True][0], [True, True])
-    np.testing.assert_array_equal(results[True][1], [True, False])
-    assert results[True][2] == 1 and results[False][2] == 0
+    np.testing.assert_array_equal(results[""][0], [False, True])
+    assert results[""][2] == 0
+    for mirror in ("start", "stuck"):
+        np.testing.assert_array_equal(results[mirror][0], [True, True])
+        np.testing.assert_array_equal(results[mirror][1], [True, False])
+        assert results[mirror][2] == 1

@@ -189,10 +189,11 @@ class DistillArgs:
     """with ``teacher_cem``: a (re-)plan is done once its best flight passes with this clearance (m), at
     most 2 cm, where the search's score saturates (there a search ends on a flight with 2 cm or when its
     rounds run out; session 28: 2.1x the rounds of 1 cm, offsets 1.7x larger, the same passes)"""
-    cem_mirror: bool = False
-    """with ``teacher_cem``: where a (re-)plan finds no pass, the CEM plans afresh around the teacher's
-    mirror image (it banks the other way near 90 deg) and labels from that side from then on if it
-    passes (training.sequence_cem; session 30: 79% -> 83% of 100 seed-1 `hard` tasks needing >= 75 deg)"""
+    cem_mirror: str = ""
+    """with ``teacher_cem``: "start", where an episode's first plan finds no pass, the CEM plans it afresh
+    around the teacher's mirror image (it banks the other way near 90 deg) and labels from that side
+    if it passes; "stuck", the same wherever a (re-)plan finds no pass (training.sequence_cem; session
+    30: the expert 94.3% -> 97.0% of 300 seed-1 `hard` episodes, the student worse); "": off"""
     lookahead_near_m: float = 1.5
     """with ``teacher_lookahead``: the search labels the states at most this far in front of the
     wall's centre plane, m (1.5: 89.3%, 3.0: 91.0% of 300 seed-1 `hard` episodes, ~3x the search)"""
@@ -319,7 +320,7 @@ def make_groups(args: DistillArgs) -> list[Group]:
                 population=args.teacher_cem, elites=max(1, args.teacher_cem // 8), sigma=0.05,
                 replan_every=args.cem_replan_every, knots=args.cem_knots, knot_steps=args.cem_knot_steps,
                 iterations=args.cem_rounds, replan_iterations=args.cem_replan_rounds,
-                stop_clearance_m=args.cem_stop_clearance_m, mirror=bool(getattr(args, "cem_mirror", False)),
+                stop_clearance_m=args.cem_stop_clearance_m, mirror=getattr(args, "cem_mirror", "") or "",
                 seed=args.seed + start))
         groups.append(Group(gap_label(gaps), env, teacher, slice(start, start + n)))
         start += n
@@ -999,7 +1000,9 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
                  if (a.get("cem_rounds", 8), a.get("cem_replan_rounds", 2)) != (8, 2) else "")
               + (f", done at {100 * a['cem_stop_clearance_m']:g} cm of clearance"
                  if a.get("cem_stop_clearance_m", 0.01) != 0.01 else "")
-              + (", around the teacher's mirror image where it finds no pass" if a.get("cem_mirror") else "") + ")"
+              + ({"start": ", around the teacher's mirror image where an episode's first plan finds no pass",
+                  "stuck": ", around the teacher's mirror image where a plan finds no pass"}.get(a.get("cem_mirror") or "", ""))
+              + ")"
               if cem > 2 else "teacher-labelled")
     if a.get("hopeless_weight", 1.0) != 1.0:
         labels += f"; the labels of plans that do not pass weighted x{float(a['hopeless_weight']):g}"
@@ -1133,7 +1136,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
         fields_ += ["aux_loss"]
     if args.self_reset_prob > 0:
         fields_ += ["restores", "restored_episodes", "restored_success_rate", "pool"]
-    if getattr(args, "cem_mirror", False):
+    if getattr(args, "cem_mirror", ""):
         fields_ += ["side_switches"]  # episodes the CEM teacher put on its mirror image's side, this iteration
     switched_before = 0
     new_file = not csv_path.exists() or csv_path.stat().st_size == 0
@@ -1211,7 +1214,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
             r = st["restored"]
             row.update(restores=st["restores"], restored_episodes=int(r.sum()),
                        restored_success_rate=_rate(outc[r], SUCCESS), pool=st["pool"])
-        if getattr(args, "cem_mirror", False):
+        if getattr(args, "cem_mirror", ""):
             switched = sum(g.teacher.search.switched for g in groups if hasattr(g.teacher, "search"))
             row["side_switches"], switched_before = switched - switched_before, switched
         writer.writerow(row)
@@ -1375,10 +1378,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                                      f"clearance, m (default {d.cem_stop_clearance_m:g}; at most {CEMConfig.margin_scale_m:g}, where "
                                      "the score saturates: a search then ends on a flight with that clearance or when "
                                      "its rounds run out)")
-    p.add_argument("--cem-mirror", dest="cem_mirror", action="store_true",
-                   help="with --teacher-cem: where a (re-)plan finds no pass, plan afresh around the teacher's "
-                        "mirror image (the teacher flying the reflected task; it banks the other way near 90 deg) "
-                        "and label from that side from then on if it passes")
+    p.add_argument("--cem-mirror", dest="cem_mirror", choices=("start", "stuck"), default="",
+                   help="with --teacher-cem: where an episode's first plan (start) or any (re-)plan (stuck) finds no "
+                        "pass, plan afresh around the teacher's mirror image (the teacher flying the reflected task; "
+                        "it banks the other way near 90 deg) and label from that side from then on if it passes "
+                        "(session 30: stuck lifts the expert from 94.3%% to 97.0%% of hard, and costs the student)")
     p.add_argument("--lookahead-near-m", dest="lookahead_near_m", type=float, default=d.lookahead_near_m,
                    metavar="M",
                    help=f"with --teacher-lookahead: search the states at most M metres in front of the wall "

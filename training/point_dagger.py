@@ -51,7 +51,7 @@ class PointDaggerArgs:
     sigma: float = 0.1
     cem_knots: int = 16  # the CEM expert's plan: knots of cem_knot_steps control steps each
     cem_knot_steps: int = 5  # (1 x 80: two seeds' plans correlate 0.68 where 16 x 5 give 0.04, session 23)
-    cem_mirror: bool = False  # the CEM expert plans around the base's mirror image where it finds no pass
+    cem_mirror: str = ""  # "start" / "stuck": the CEM expert plans around the base's mirror image where it finds no pass
     near_m: float = 1.5
     rebase_every: int = 0  # 0: the lookahead's base stays the source
     capacity: int = 262144  # samples kept (first in, first out)
@@ -203,7 +203,7 @@ def train(args: PointDaggerArgs, log=print) -> dict:
     if ck is not None:
         mine = {k: v for k, v in asdict(args).items() if k not in ("iterations", "threads")}
         theirs = {"expert": "lookahead", "steep_fraction": 0.0, "steep_deg": 45.0,  # runs from before these fields
-                  "cem_knots": 16, "cem_knot_steps": 5, "expert_model": None, "cem_mirror": False,
+                  "cem_knots": 16, "cem_knot_steps": 5, "expert_model": None, "cem_mirror": "",
                   **{k: v for k, v in ck["args"].items() if k not in ("iterations", "threads")}}
         if ck.get("expert_sha256") and args.expert_model and theirs.get("expert_model"):
             if expert_sha != ck["expert_sha256"]:  # the file, not its path, decides

@@ -31,6 +31,9 @@ from .lookahead import flight_scores, ghost_copies
 from .symmetry import mirror_action, mirror_obs
 
 
+MIRROR_RULES = ("", "start", "stuck")  # CEMConfig.mirror
+
+
 @dataclass
 class CEMConfig:
     population: int = 128  # offset sequences flown per episode and round (the teacher's and the best included)
@@ -51,8 +54,9 @@ class CEMConfig:
     # not a multiple of knot_steps: each re-plan re-anchors the knot flown now, session 23's few long knots)
     replan_iterations: int = 2  # rounds of a re-plan, started from the rest of the last plan
     replan_sigma: float = 0.05  # the std a re-plan's Gaussian starts from
-    mirror: bool = False  # where a (re-)plan finds no pass, plan afresh around the teacher's mirror image
-    # (it flies the task's reflection y -> -y, training.symmetry) and fly that side from then on if it passes
+    mirror: str = ""  # "start": where an episode's first plan finds no pass, plan it afresh around the teacher's
+    # mirror image (it flies the task's reflection y -> -y, training.symmetry) and fly that side if it passes;
+    # "stuck": the same wherever a (re-)plan finds no pass, mid-flight too; "": the teacher's side only
     seed: int = 0
 
 
@@ -67,9 +71,10 @@ class SequenceCEM:
     With ``mirror`` there are two bases: the teacher, and its mirror image (the teacher asked about
     the reflected observation, its action reflected back: ``training.symmetry``). Near 90 deg of bank
     they bank opposite ways, and each passes steep gaps the other does not (session 30). An episode
-    starts on the teacher's side; wherever a (re-)plan finds no pass, the other side is planned
-    afresh from that state (``iterations`` rounds) and, if it finds a pass, the episode flies that
-    side from then on (``mirrored`` [n] says which; ``switched`` counts the changes)."""
+    starts on the teacher's side; where its first plan (``mirror="start"``) or any (re-)plan
+    (``"stuck"``) finds no pass, the other side is planned afresh from that state (``iterations``
+    rounds) and, if it finds a pass, the episode flies that side from then on (``mirrored`` [n] says
+    which; ``switched`` counts the changes)."""
 
     pixels = False
 
@@ -80,6 +85,8 @@ class SequenceCEM:
         if c.population < 3 or not 1 <= c.elites <= c.population or c.knots < 1 or c.knot_steps < 1 or c.sigma <= 0:
             raise ValueError("CEM needs population >= 3, 1 <= elites <= population, knots >= 1, "
                              "knot_steps >= 1 and sigma > 0")
+        if c.mirror not in MIRROR_RULES:
+            raise ValueError(f"mirror must be one of {MIRROR_RULES}, got {c.mirror!r}")
         if c.replan_every < 0 or (c.replan_every and c.replan_iterations < 1):
             raise ValueError("replan_every must be 0 (plan once) or > 0 with replan_iterations >= 1")
         self.env_config = env_config or EnvConfig()
@@ -150,7 +157,7 @@ class SequenceCEM:
             for s in range(0, len(idx), per):
                 self._optimise(env, idx[s:s + per], warm_start)
         if c.mirror:  # the other side, planned afresh where this one found no pass now
-            stuck = np.concatenate([cold, warm])
+            stuck = np.concatenate([cold, warm]) if c.mirror == "stuck" else cold
             stuck = stuck[~(self.scores[stuck] > 1.0)]
             for s in range(0, len(stuck), per):
                 self._try_other_side(env, stuck[s:s + per])
