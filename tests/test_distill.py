@@ -689,10 +689,10 @@ def test_the_model_card_says_where_the_labels_came_from():
     ck["args"].update(cem_stop_clearance_m=0.02)
     assert "3 per re-plan, done at 2 cm of clearance)" in training_metadata(ck, "runs/x")["algorithm"]
     ck["args"].update(cem_mirror="stuck")
-    assert "2 cm of clearance, around the teacher's mirror image where a plan finds no pass)" in \
+    assert "2 cm of clearance, and around its mirror image where a plan finds no pass)" in \
         training_metadata(ck, "runs/x")["algorithm"]
     ck["args"].update(cem_mirror="start")
-    assert "around the teacher's mirror image where an episode's first plan finds no pass)" in \
+    assert "and around its mirror image where an episode's first plan finds no pass)" in \
         training_metadata(ck, "runs/x")["algorithm"]
     ck["args"].update(fail_weight=3.0, self_reset_prob=0.5, self_reset_m=[0.5, 1.5], self_reset_uses=4)
     assert ("; the samples of failed student flights weighted x3; the student's own informed reset (p 0.5, "
@@ -1138,3 +1138,5 @@ def test_a_mirror_cem_run_logs_its_side_switches(teacher, tmp_path):
     with open(out / "progress.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 and all(int(r["side_switches"]) >= 0 for r in rows)
+    with pytest.raises(ValueError, match="cem_mirror .* needs a CEM teacher"):
+        distill(DistillArgs(**_tiny(teacher, tmp_path / "no_cem", cem_mirror="start")), log=lambda m: None)

@@ -109,7 +109,10 @@ def test_the_mirror_base_is_the_teacher_asked_about_the_reflected_task(teacher):
     obs, _ = env.reset(seed=5)
     pol = SequenceCEM(lambda o: teacher(o)[0], CEMConfig(mirror="stuck"))
     side = np.array([False, True, False, True])
+    before = {k: v.copy() for k, v in obs.items()}
     got = pol.base_actions(obs, env, side)
+    for k in obs:
+        np.testing.assert_array_equal(obs[k], before[k])  # the caller's observation is left as it was
     own = teacher(obs)[0]
     gp, pr = mirror_obs(obs["gap_points"], obs["proprio"])
     other = mirror_action(teacher({"gap_points": gp, "proprio": pr})[0])
@@ -132,7 +135,8 @@ def test_an_episode_changes_side_only_where_its_own_finds_no_pass_and_the_other_
         def _search(self, env, idx, warm_start, mirrored):
             calls.append((idx.tolist(), mirrored.tolist()))
             raw = np.where(mirrored, other[idx], own[idx])
-            return np.zeros((len(idx), 1, 4)), raw, np.ones(len(idx), np.int64), env.steps[idx].copy()
+            return (np.zeros((len(idx), 1, 4)), raw, np.ones(len(idx), np.int64), env.steps[idx].copy(),
+                    np.zeros(len(idx), bool))
 
     env = GapVecEnv(4, "hard", config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
     obs, _ = env.reset(seed=5)
@@ -140,6 +144,7 @@ def test_an_episode_changes_side_only_where_its_own_finds_no_pass_and_the_other_
     act = pol(obs, env)
     np.testing.assert_array_equal(pol.mirrored, [False, True, False, True])
     assert pol.switched == 2 and calls == [([0, 1, 2, 3], [False] * 4), ([1, 2, 3], [True] * 3)]
+    assert (pol.searched, pol.changed) == (4, 2)  # the other side's tries are not searches of their own
     np.testing.assert_allclose(act, pol.base_actions(obs, env, pol.mirrored), atol=1e-12)  # zero offsets
     np.testing.assert_allclose(pol.scores, [1.2, 1.3, 0.6, 1.1])
     for _ in range(5):

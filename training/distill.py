@@ -1000,8 +1000,8 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
                  if (a.get("cem_rounds", 8), a.get("cem_replan_rounds", 2)) != (8, 2) else "")
               + (f", done at {100 * a['cem_stop_clearance_m']:g} cm of clearance"
                  if a.get("cem_stop_clearance_m", 0.01) != 0.01 else "")
-              + ({"start": ", around the teacher's mirror image where an episode's first plan finds no pass",
-                  "stuck": ", around the teacher's mirror image where a plan finds no pass"}.get(a.get("cem_mirror") or "", ""))
+              + ({"start": ", and around its mirror image where an episode's first plan finds no pass",
+                  "stuck": ", and around its mirror image where a plan finds no pass"}.get(a.get("cem_mirror") or "", ""))
               + ")"
               if cem > 2 else "teacher-labelled")
     if a.get("hopeless_weight", 1.0) != 1.0:
@@ -1059,6 +1059,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     if not (0 <= args.aux_weight < math.inf and args.aux_warmup_epochs >= 0):
         raise ValueError(f"--aux-weight must be finite and >= 0 (got {args.aux_weight}), --aux-warmup-epochs >= 0 "
                          f"(got {args.aux_warmup_epochs})")
+    if args.cem_mirror and not (args.teacher_cem > 2 and args.teacher_lookahead <= 1):
+        raise ValueError(f"cem_mirror ({args.cem_mirror!r}) needs a CEM teacher (teacher_cem > 2, no teacher_lookahead)")
     groups = make_groups(args)
     N, L = args.num_envs, args.chunk_len
     bc_T, it_T = args.steps_per_env(args.bc_steps), args.steps_per_env(args.steps_per_iter)
@@ -1138,7 +1140,6 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
         fields_ += ["restores", "restored_episodes", "restored_success_rate", "pool"]
     if getattr(args, "cem_mirror", ""):
         fields_ += ["side_switches"]  # episodes the CEM teacher put on its mirror image's side, this iteration
-    switched_before = 0
     new_file = not csv_path.exists() or csv_path.stat().st_size == 0
     if not new_file:  # a resumed run keeps its file's columns (options that add some may differ on resume)
         with open(csv_path, newline="") as f:
@@ -1164,6 +1165,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
             student.update_norms(torch.from_numpy(buffer.proprio[st["slots"]]))
             log(f"refilled the buffer with {st['samples']:,} samples in {st['wall_s']:.1f} s "
                 f"(the buffer was not kept)")
+    switched_before = sum(getattr(g.teacher.search, "switched", 0) for g in groups if hasattr(g.teacher, "search"))
     for it in range(start_iter, args.iterations):
         beta = args.beta(it)
         phase = "bc" if it == 0 else "dagger"
@@ -1215,7 +1217,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
             row.update(restores=st["restores"], restored_episodes=int(r.sum()),
                        restored_success_rate=_rate(outc[r], SUCCESS), pool=st["pool"])
         if getattr(args, "cem_mirror", ""):
-            switched = sum(g.teacher.search.switched for g in groups if hasattr(g.teacher, "search"))
+            switched = sum(getattr(g.teacher.search, "switched", 0) for g in groups if hasattr(g.teacher, "search"))
             row["side_switches"], switched_before = switched - switched_before, switched
         writer.writerow(row)
         csv_f.flush()
@@ -1381,7 +1383,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--cem-mirror", dest="cem_mirror", choices=("start", "stuck"), default="",
                    help="with --teacher-cem: where an episode's first plan (start) or any (re-)plan (stuck) finds no "
                         "pass, plan afresh around the teacher's mirror image (the teacher flying the reflected task; "
-                        "it banks the other way near 90 deg) and label from that side from then on if it passes "
+                        "it banks the other way near 90 deg) and label from that side if it passes "
                         "(session 30: stuck lifts the expert from 94.3%% to 97.0%% of hard, and costs the student)")
     p.add_argument("--lookahead-near-m", dest="lookahead_near_m", type=float, default=d.lookahead_near_m,
                    metavar="M",

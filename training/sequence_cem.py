@@ -71,10 +71,12 @@ class SequenceCEM:
     With ``mirror`` there are two bases: the teacher, and its mirror image (the teacher asked about
     the reflected observation, its action reflected back: ``training.symmetry``). Near 90 deg of bank
     they bank opposite ways, and each passes steep gaps the other does not (session 30). An episode
-    starts on the teacher's side; where its first plan (``mirror="start"``) or any (re-)plan
-    (``"stuck"``) finds no pass, the other side is planned afresh from that state (``iterations``
-    rounds) and, if it finds a pass, the episode flies that side from then on (``mirrored`` [n] says
-    which; ``switched`` counts the changes)."""
+    starts on the teacher's side; where a plan made from scratch (``mirror="start"``: at the
+    episode's start, or after ``reset(mask)`` mid-episode) or any (re-)plan (``"stuck"``) finds no
+    pass, the other side is planned afresh from that state (``iterations`` rounds) and, if it finds
+    a pass, the episode flies that side (``mirrored`` [n] says which; ``switched`` counts the
+    changes); with ``"stuck"`` it may change back the same way. The base must be a point teacher:
+    only ``gap_points`` and ``proprio`` are mirrored."""
 
     pixels = False
 
@@ -189,25 +191,30 @@ class SequenceCEM:
     def _optimise(self, env: GapVecEnv, idx: np.ndarray, warm_start: bool) -> None:
         """Plan (or, ``warm_start``, re-plan from the rest of their plans) the envs ``idx`` from now,
         each on its side."""
-        best, best_raw, rounds, t0 = self._search(env, idx, warm_start, self.mirrored[idx])
+        best, best_raw, rounds, t0, changed = self._search(env, idx, warm_start, self.mirrored[idx])
         self.plan[idx], self.t0[idx], self.planned[idx] = best, t0, True
         self.scores[idx] = best_raw
         self.rounds[idx] += rounds
+        self.searched += len(idx)
+        self.changed += int(changed.sum())
 
     def _try_other_side(self, env: GapVecEnv, idx: np.ndarray) -> None:
-        """Plan the envs ``idx`` afresh on their other side; those whose plan there passes switch."""
+        """Plan the envs ``idx`` afresh on their other side; those whose plan there passes switch (a
+        changed plan of the search already counted in ``searched``)."""
         other = ~self.mirrored[idx]
-        best, best_raw, rounds, t0 = self._search(env, idx, False, other)
+        best, best_raw, rounds, t0, _ = self._search(env, idx, False, other)
         self.rounds[idx] += rounds
         win = best_raw > 1.0
         j = idx[win]
         self.plan[j], self.t0[j], self.scores[j], self.mirrored[j] = best[win], t0[win], best_raw[win], other[win]
         self.switched += len(j)
+        self.changed += len(j)
 
     def _search(self, env: GapVecEnv, idx: np.ndarray, warm_start: bool, mirrored: np.ndarray):
         """The CEM from now for the envs ``idx`` around the teacher or (``mirrored`` [m]) its mirror
         image, from the rest of their plans (``warm_start``) or from zero: (best sequences [m, knots,
-        4], their scores [m], rounds flown [m], the step they start at [m]). The incumbent (the rest of
+        4], their scores [m], rounds flown [m], the step they start at [m], whether a sequence other than
+        the incumbent won [m]). The incumbent (the rest of
         the plan, or the teacher alone) is flown first, by itself: an episode it already flies through
         with ``stop_clearance_m`` costs one copy, not a population."""
         c, m, P = self.cfg, len(idx), self.cfg.population
@@ -252,9 +259,7 @@ class SequenceCEM:
             mean[L] = (1 - c.smoothing) * el.mean(1) + c.smoothing * mean[L]
             std[L] = np.maximum((1 - c.smoothing) * el.std(1) + c.smoothing * std[L], c.sigma_min)
             live[L] = best_raw[L] < stop
-        self.searched += m
-        self.changed += int(np.any(best != mean0, axis=(1, 2)).sum())
-        return best, best_raw, rounds, t0
+        return best, best_raw, rounds, t0, np.any(best != mean0, axis=(1, 2))
 
 
 class SequenceCEMTeacher:
