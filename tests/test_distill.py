@@ -1132,6 +1132,7 @@ def test_grow_without_a_source_is_refused(teacher, tmp_path, capsys):
 
 
 def test_a_mirror_cem_run_logs_its_side_switches(teacher, tmp_path):
+    """Plumbing: the option reaches a run, which logs the column (how many switch is the CEM's test)."""
     out = tmp_path / "mirror"
     distill(DistillArgs(**_tiny(teacher, out, dagger_iterations=1, teacher_cem=4, cem_knots=1, cem_knot_steps=8,
                                 cem_mirror="stuck")), log=lambda m: None)

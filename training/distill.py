@@ -69,7 +69,7 @@ from .averaging import WeightEMA, average_checkpoints, snapshot_files
 from .onnx_import import is_onnx, pixel_student_from_onnx
 from .runlog import checkpoint_file
 from .self_reset import PoolEntry, StatePool, stack_states
-from .sequence_cem import CEMConfig
+from .sequence_cem import CEMConfig, SequenceCEMTeacher
 from .student import GAP_MOMENT_DIM, PixelPolicy, chunk_losses, gap_moments, grow_student
 
 
@@ -314,13 +314,11 @@ def make_groups(args: DistillArgs) -> list[Group]:
                                                                      near_m=args.lookahead_near_m,
                                                                      seed=args.seed + start))
         elif args.teacher_cem > 2:
-            from .sequence_cem import SequenceCEMTeacher
-
             teacher = SequenceCEMTeacher(teacher, env, CEMConfig(
                 population=args.teacher_cem, elites=max(1, args.teacher_cem // 8), sigma=0.05,
                 replan_every=args.cem_replan_every, knots=args.cem_knots, knot_steps=args.cem_knot_steps,
                 iterations=args.cem_rounds, replan_iterations=args.cem_replan_rounds,
-                stop_clearance_m=args.cem_stop_clearance_m, mirror=getattr(args, "cem_mirror", "") or "",
+                stop_clearance_m=args.cem_stop_clearance_m, mirror=args.cem_mirror,
                 seed=args.seed + start))
         groups.append(Group(gap_label(gaps), env, teacher, slice(start, start + n)))
         start += n
@@ -1046,6 +1044,11 @@ def _rate(outc: np.ndarray, code: int) -> float:
     return float(np.mean(outc == code)) if len(outc) else float("nan")
 
 
+def side_switches(groups: list[Group]) -> int:
+    """Episodes the groups' CEM teachers have put on the other side so far (``CEMConfig.mirror``)."""
+    return sum(g.teacher.search.switched for g in groups if isinstance(g.teacher, SequenceCEMTeacher))
+
+
 def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     """Run (or resume) distillation. Writes ``out/checkpoint.pt``, ``out/progress.csv``, ``out/args.json``."""
     out = Path(args.out)
@@ -1138,7 +1141,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
         fields_ += ["aux_loss"]
     if args.self_reset_prob > 0:
         fields_ += ["restores", "restored_episodes", "restored_success_rate", "pool"]
-    if getattr(args, "cem_mirror", ""):
+    if args.cem_mirror:
         fields_ += ["side_switches"]  # episodes the CEM teacher put on its mirror image's side, this iteration
     new_file = not csv_path.exists() or csv_path.stat().st_size == 0
     if not new_file:  # a resumed run keeps its file's columns (options that add some may differ on resume)
@@ -1165,7 +1168,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
             student.update_norms(torch.from_numpy(buffer.proprio[st["slots"]]))
             log(f"refilled the buffer with {st['samples']:,} samples in {st['wall_s']:.1f} s "
                 f"(the buffer was not kept)")
-    switched_before = sum(getattr(g.teacher.search, "switched", 0) for g in groups if hasattr(g.teacher, "search"))
+    switched_before = side_switches(groups)
     for it in range(start_iter, args.iterations):
         beta = args.beta(it)
         phase = "bc" if it == 0 else "dagger"
@@ -1216,8 +1219,8 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
             r = st["restored"]
             row.update(restores=st["restores"], restored_episodes=int(r.sum()),
                        restored_success_rate=_rate(outc[r], SUCCESS), pool=st["pool"])
-        if getattr(args, "cem_mirror", ""):
-            switched = sum(getattr(g.teacher.search, "switched", 0) for g in groups if hasattr(g.teacher, "search"))
+        if args.cem_mirror:
+            switched = side_switches(groups)
             row["side_switches"], switched_before = switched - switched_before, switched
         writer.writerow(row)
         csv_f.flush()
