@@ -416,7 +416,7 @@ def test_sequence_cem_flies_either_side_and_the_mirror_rule_passes_where_one_of_
         saved = np.load(tmp_path / "p.npz")
         runs[" ".join(extra)] = (saved["success"], saved["mirrored"], res["switched_sides"])
     own, other, both = runs[""][0], runs["--base mirror-image"][0], runs["--mirror stuck"]
-    assert (own != other).any()  # the two sides pass different tasks (here: 4 / 2 of 8, one in common)
+    assert (own != other).any()  # the two sides pass different tasks
     assert not runs[""][1].any() and not runs["--base mirror-image"][1].any() and runs[""][2] == 0
     assert np.all(both[0] >= (own | other))  # (more: a flight can change side after its start, too)
     assert not np.any(both[1] & own)  # where the teacher's side passes, its plans always do: never switched

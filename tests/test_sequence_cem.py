@@ -179,7 +179,7 @@ def test_the_mirror_passes_a_steep_task_that_only_the_teachers_mirror_image_flie
     from sim_bridge.gapset import load_gapset
     from training.evaluate import run_episodes, sample_episodes
 
-    tasks = sample_episodes(load_gapset("hard"), 2000, 1).take(np.array([18, 31]))  # scripts/sequence_cem.py --min-tilt-deg 75: its 6th and 8th
+    tasks = sample_episodes(load_gapset("hard"), 2000, 1).take(np.array([18, 31]))  # of this pool's tasks needing >= 75 deg, the 6th and 8th
     results = {}
     for mirror in ("", "start", "stuck"):
         cfg = CEMConfig(population=3, elites=1, iterations=1, sigma=1e-9, sigma_min=1e-9, knots=1, knot_steps=80,

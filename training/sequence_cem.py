@@ -214,9 +214,9 @@ class SequenceCEM:
         """The CEM from now for the envs ``idx`` around the teacher or (``mirrored`` [m]) its mirror
         image, from the rest of their plans (``warm_start``) or from zero: (best sequences [m, knots,
         4], their scores [m], rounds flown [m], the step they start at [m], whether a sequence other than
-        the incumbent won [m]). The incumbent (the rest of
-        the plan, or the teacher alone) is flown first, by itself: an episode it already flies through
-        with ``stop_clearance_m`` costs one copy, not a population."""
+        the incumbent won [m]). The incumbent (the rest of the plan, or the teacher alone) is flown
+        first, by itself: an episode it already flies through with ``stop_clearance_m`` costs one copy,
+        not a population."""
         c, m, P = self.cfg, len(idx), self.cfg.population
         t0 = env.steps[idx].copy()
         if warm_start:  # the rest of the plan, shifted to start now
