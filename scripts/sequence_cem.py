@@ -24,7 +24,7 @@ that ships; its passing flights are candidates for informed-reset data and demon
 usage: scripts/sequence_cem.py [--episodes 300] [--seed 1] [--population 128] [--iterations 8]
            [--knots 16] [--knot-steps 5] [--sigma 0.1] [--min-tilt-deg DEG]
            [--replan-every N --replan-iterations R --replan-sigma S] [--stop-clearance M]
-           [--mirror start|stuck] [--base teacher|mirror-image] [--save-plans FILE.npz] [--json]
+           [--mirror start|stuck|roll] [--base teacher|mirror-image] [--save-plans FILE.npz] [--json]
 """
 from __future__ import annotations
 
@@ -88,9 +88,11 @@ def main(argv=None) -> int:
                    help=f"a (re-)plan is done once its best flight passes with this clearance, m (default "
                         f"{d.stop_clearance_m:g}; at most {d.margin_scale_m:g}, where the score saturates: a search "
                         "then ends on a flight with that clearance or when its rounds run out)")
-    p.add_argument("--mirror", choices=("start", "stuck"), default="",
+    p.add_argument("--mirror", choices=("start", "stuck", "roll"), default="",
                    help="where an episode's first plan (start) or any (re-)plan (stuck) finds no pass, plan afresh "
-                        "around the teacher's mirror image and fly that side if it passes (session 30)")
+                        "around the teacher's mirror image and fly that side if it passes (session 30); roll: the "
+                        "mirror image where the gap is mirror-symmetric and rolled by > 0, the teacher elsewhere "
+                        "(session 31)")
     p.add_argument("--base", choices=("teacher", "mirror-image"), default="teacher",
                    help="what the offsets are added to: the teacher, or its mirror image all along (the teacher asked "
                         "about the reflected task; session 30's comparison of the two sides)")

@@ -694,6 +694,9 @@ def test_the_model_card_says_where_the_labels_came_from():
     ck["args"].update(cem_mirror="start")
     assert "and around its mirror image where an episode's first plan finds no pass)" in \
         training_metadata(ck, "runs/x")["algorithm"]
+    ck["args"].update(cem_mirror="roll")
+    assert ", around its mirror image where the gap is mirror-symmetric and rolled by > 0)" in \
+        training_metadata(ck, "runs/x")["algorithm"]
     ck["args"].update(fail_weight=3.0, self_reset_prob=0.5, self_reset_m=[0.5, 1.5], self_reset_uses=4)
     assert ("; the samples of failed student flights weighted x3; the student's own informed reset (p 0.5, "
             "from 0.5-1.5 m before the wall, each state up to 4 times)") in training_metadata(ck, "runs/x")["algorithm"]

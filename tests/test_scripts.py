@@ -402,7 +402,7 @@ def test_failure_anatomy_flies_and_records_each_re_plan(capsys):
 def test_sequence_cem_flies_either_side_and_the_mirror_rule_passes_where_one_of_them_does(capsys, tmp_path):
     """With sigma ~0 the search is its base alone: --mirror passes the tasks that the teacher or its
     mirror image passes (first 8 seed-1 `hard` tasks needing >= 75 deg), and flies those that only
-    the mirror image passes on its side from the start."""
+    the mirror image passes on its side from the start; --mirror roll passes what its side's base does."""
     import json
 
     m = _script("sequence_cem")
@@ -410,7 +410,7 @@ def test_sequence_cem_flies_either_side_and_the_mirror_rule_passes_where_one_of_
             "--iterations", "1", "--knots", "1", "--knot-steps", "80", "--sigma", "1e-9", "--replan-every", "5",
             "--replan-iterations", "1", "--replan-sigma", "1e-9", "--json"]
     runs = {}
-    for extra in ([], ["--base", "mirror-image"], ["--mirror", "stuck"]):
+    for extra in ([], ["--base", "mirror-image"], ["--mirror", "stuck"], ["--mirror", "roll"]):
         assert m.main(tiny + extra + ["--save-plans", str(tmp_path / "p.npz")]) == 0
         res = json.loads(capsys.readouterr().out)
         saved = np.load(tmp_path / "p.npz")
@@ -422,3 +422,6 @@ def test_sequence_cem_flies_either_side_and_the_mirror_rule_passes_where_one_of_
     assert not np.any(both[1] & own)  # where the teacher's side passes, its plans always do: never switched
     assert np.all(both[1] >= (other & ~own))  # switched at the first plan, and kept
     assert both[2] >= int(both[1].sum()) >= 1
+    ok, side, switched = runs["--mirror roll"]  # each task flown on the side its gap's roll fixes, from the start
+    assert side.any() and not side.all() and switched == 0
+    np.testing.assert_array_equal(ok, np.where(side, other, own))

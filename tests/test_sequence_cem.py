@@ -193,3 +193,45 @@ def test_the_mirror_passes_a_steep_task_that_only_the_teachers_mirror_image_flie
         np.testing.assert_array_equal(results[mirror][0], [True, True])
         np.testing.assert_array_equal(results[mirror][1], [True, False])
         assert results[mirror][2] == 1
+
+
+def test_the_roll_rule_fixes_each_episodes_side_by_its_gap_and_never_switches(teacher):
+    """``mirror="roll"``: the mirror image where the gap is mirror-symmetric and rolled by > 0, the
+    teacher elsewhere (an asymmetric parallelogram too), chosen at the first plan and kept through
+    re-plans that find no pass; a new episode takes its own task's side. The search is stubbed to fail."""
+    from sim_bridge.gapset import load_gapset
+    from training.evaluate import sample_episodes
+
+    gs = load_gapset("hard")
+    tasks = sample_episodes(gs, 6, 1)
+    names = ["rectangle", "rectangle", "parallelogram", "ellipse", "ellipse", "triangle"]
+    tasks.gap_index = np.array([gs.names.index(n) for n in names])
+    tasks.roll_rad = np.array([0.5, -0.5, 0.5, 1.4, -1.4, 0.3])
+    assert not gs.gaps[gs.names.index("parallelogram")].mirror_symmetric
+    calls = []
+
+    class Stubbed(SequenceCEM):
+        def _search(self, env, idx, warm_start, mirrored):
+            calls.append((idx.tolist(), mirrored.tolist()))
+            return (np.zeros((len(idx), 1, 4)), np.full(len(idx), 0.5), np.ones(len(idx), np.int64),
+                    env.steps[idx].copy(), np.zeros(len(idx), bool))
+
+    env = GapVecEnv(6, gs, config=EnvConfig(informed_reset_prob=0.0), autoreset=False)
+    obs, _ = env.reset(seed=1, options={"tasks": tasks})
+    pol = Stubbed(lambda o: teacher(o)[0], CEMConfig(mirror="roll", knots=1, knot_steps=80, replan_every=5))
+    act = pol(obs, env)
+    side = [True, False, False, True, False, True]
+    assert calls == [(list(range(6)), side)]  # one search per env on its side, no try of the other
+    np.testing.assert_array_equal(pol.mirrored, side)
+    np.testing.assert_allclose(act, pol.base_actions(obs, env, pol.mirrored), atol=1e-12)
+    for _ in range(5):
+        obs, *_ = env.step(act)
+        calls.clear()
+        act = pol(obs, env)
+    assert calls == [(list(range(6)), side)] and pol.switched == 0
+    flipped = tasks.take(np.arange(6))
+    flipped.roll_rad = -tasks.roll_rad
+    obs, _ = env.reset(seed=2, options={"tasks": flipped})
+    calls.clear()
+    pol(obs, env)
+    assert calls == [(list(range(6)), [False, True, False, False, True, False])]

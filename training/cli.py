@@ -791,10 +791,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "(scripts/label_noise.py repeat, session 23)")
     p.add_argument("--cem-knot-steps", type=int, default=5,
                    help="with --expert cem: control steps each knot is held (default 5)")
-    p.add_argument("--cem-mirror", choices=("start", "stuck"), default="",
+    p.add_argument("--cem-mirror", choices=("start", "stuck", "roll"), default="",
                    help="with --expert cem: where an episode's first plan (start) or any (re-)plan (stuck) finds no "
                         "pass, plan afresh around the base's mirror image (it banks the other way near 90 deg) and "
-                        "fly that side if it passes")
+                        "fly that side if it passes; roll: the side fixed by the task, the mirror image where the "
+                        "gap is mirror-symmetric and rolled by > 0, the base elsewhere")
     p.add_argument("--near-m", type=float, default=1.5,
                    help="the lookahead searches within this distance in front of the wall, m, and the samples there "
                         "weigh --near-weight (the CEM and policy experts label every step; default 1.5)")

@@ -193,7 +193,9 @@ class DistillArgs:
     """with ``teacher_cem``: "start", where an episode's first plan finds no pass, the CEM plans it afresh
     around the teacher's mirror image (it banks the other way near 90 deg) and labels from that side
     if it passes; "stuck", the same wherever a (re-)plan finds no pass (training.sequence_cem; session
-    30: the expert 94.3% -> 97.0% of 300 seed-1 `hard` episodes, the student worse); "": off"""
+    30: the expert 94.3% -> 97.0% of 300 seed-1 `hard` episodes, the student worse); "roll", the side
+    fixed by the task: the mirror image where the gap is mirror-symmetric and rolled by > 0, the teacher
+    elsewhere (session 31); "": off"""
     lookahead_near_m: float = 1.5
     """with ``teacher_lookahead``: the search labels the states at most this far in front of the
     wall's centre plane, m (1.5: 89.3%, 3.0: 91.0% of 300 seed-1 `hard` episodes, ~3x the search)"""
@@ -999,7 +1001,8 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
               + (f", done at {100 * a['cem_stop_clearance_m']:g} cm of clearance"
                  if a.get("cem_stop_clearance_m", 0.01) != 0.01 else "")
               + ({"start": ", and around its mirror image where an episode's first plan finds no pass",
-                  "stuck": ", and around its mirror image where a plan finds no pass"}.get(a.get("cem_mirror") or "", ""))
+                  "stuck": ", and around its mirror image where a plan finds no pass",
+                  "roll": ", around its mirror image where the gap is mirror-symmetric and rolled by > 0"}.get(a.get("cem_mirror") or "", ""))
               + ")"
               if cem > 2 else "teacher-labelled")
     if a.get("hopeless_weight", 1.0) != 1.0:
@@ -1383,11 +1386,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                                      f"clearance, m (default {d.cem_stop_clearance_m:g}; at most {CEMConfig.margin_scale_m:g}, where "
                                      "the score saturates: a search then ends on a flight with that clearance or when "
                                      "its rounds run out)")
-    p.add_argument("--cem-mirror", dest="cem_mirror", choices=("start", "stuck"), default="",
+    p.add_argument("--cem-mirror", dest="cem_mirror", choices=("start", "stuck", "roll"), default="",
                    help="with --teacher-cem: where an episode's first plan (start) or any (re-)plan (stuck) finds no "
                         "pass, plan afresh around the teacher's mirror image (the teacher flying the reflected task; "
                         "it banks the other way near 90 deg) and label from that side if it passes "
-                        "(session 30: stuck lifts the expert from 94.3%% to 97.0%% of hard, and costs the student)")
+                        "(session 30: stuck lifts the expert from 94.3%% to 97.0%% of hard, and costs the student); "
+                        "roll: the side fixed by the task, the mirror image where the gap is mirror-symmetric and "
+                        "rolled by > 0, the teacher elsewhere (session 31)")
     p.add_argument("--lookahead-near-m", dest="lookahead_near_m", type=float, default=d.lookahead_near_m,
                    metavar="M",
                    help=f"with --teacher-lookahead: search the states at most M metres in front of the wall "

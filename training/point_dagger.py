@@ -51,7 +51,8 @@ class PointDaggerArgs:
     sigma: float = 0.1
     cem_knots: int = 16  # the CEM expert's plan: knots of cem_knot_steps control steps each
     cem_knot_steps: int = 5  # (1 x 80: two seeds' plans correlate 0.68 where 16 x 5 give 0.04, session 23)
-    cem_mirror: str = ""  # "start" / "stuck": the CEM expert plans around the base's mirror image where it finds no pass
+    cem_mirror: str = ""  # "start" / "stuck": the CEM expert plans around the base's mirror image where it finds no pass;
+    # "roll": around the mirror image where the gap is mirror-symmetric and rolled by > 0 (training.sequence_cem)
     near_m: float = 1.5
     rebase_every: int = 0  # 0: the lookahead's base stays the source
     capacity: int = 262144  # samples kept (first in, first out)

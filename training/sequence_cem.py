@@ -31,7 +31,7 @@ from .lookahead import flight_scores, ghost_copies
 from .symmetry import mirror_action, mirror_obs
 
 
-MIRROR_RULES = ("", "start", "stuck")  # CEMConfig.mirror
+MIRROR_RULES = ("", "start", "stuck", "roll")  # CEMConfig.mirror
 
 
 @dataclass
@@ -56,7 +56,9 @@ class CEMConfig:
     replan_sigma: float = 0.05  # the std a re-plan's Gaussian starts from
     mirror: str = ""  # "start": where an episode's first plan finds no pass, plan it afresh around the teacher's
     # mirror image (it flies the task's reflection y -> -y, training.symmetry) and fly that side if it passes;
-    # "stuck": the same wherever a (re-)plan finds no pass, mid-flight too; "": the teacher's side only
+    # "stuck": the same wherever a (re-)plan finds no pass, mid-flight too; "roll": the side fixed by the task, the
+    # mirror image where the gap's geometry is mirror-symmetric and its roll > 0, the teacher elsewhere (never
+    # switched: both halves of the roll range fly as the teacher flies the negative one); "": the teacher's side only
     seed: int = 0
 
 
@@ -75,8 +77,12 @@ class SequenceCEM:
     episode's start, or after ``reset(mask)`` mid-episode) or any (re-)plan (``"stuck"``) finds no
     pass, the other side is planned afresh from that state (``iterations`` rounds) and, if it finds
     a pass, the episode flies that side (``mirrored`` [n] says which; ``switched`` counts the
-    changes); with ``"stuck"`` it may change back the same way. The base must be a point teacher:
-    only ``gap_points`` and ``proprio`` are mirrored."""
+    changes); with ``"stuck"`` it may change back the same way. With ``"roll"`` the side is not
+    searched for but fixed by the task, so a learner can tell it from what it sees: an episode flies
+    around the mirror image where its gap is mirror-symmetric (:attr:`Gap.mirror_symmetric`) and
+    rolled by > 0, around the teacher elsewhere (session 31: the teacher passes more of the steep gaps
+    rolled < 0, and this expert flies the reflection of that half on the other). The base must be a
+    point teacher: only ``gap_points`` and ``proprio`` are mirrored."""
 
     pixels = False
 
@@ -130,6 +136,13 @@ class SequenceCEM:
         out[live] = a
         return out
 
+    @staticmethod
+    def side_by_roll(env: GapVecEnv, idx: np.ndarray) -> np.ndarray:
+        """The ``"roll"`` rule's side [len(idx)] of ``env``'s envs ``idx``: True (the mirror image)
+        where the gap is mirror-symmetric and its roll about the wall normal is > 0 rad."""
+        symmetric = np.array([g.mirror_symmetric for g in env.gapset.gaps])
+        return symmetric[env.gap_index[idx]] & (env.roll[idx] > 0.0)
+
     def offsets_at(self, plan: np.ndarray, steps: np.ndarray) -> np.ndarray:
         """The offsets [n, 4] that ``plan`` [n, knots, 4] holds ``steps`` [n] control steps after it
         starts (zero after its last knot)."""
@@ -151,14 +164,14 @@ class SequenceCEM:
         cold = np.flatnonzero(env._active & (~self.planned | (env.steps < self.t0) | (env.steps == 0)))
         fresh = np.zeros(len(self.planned), dtype=bool)
         fresh[cold] = True
-        self.mirrored[cold] = False  # a new episode starts on the teacher's side
+        self.mirrored[cold] = self.side_by_roll(env, cold) if c.mirror == "roll" else False  # a new episode's side
         warm = (np.flatnonzero(env._active & ~fresh & (env.steps - self.t0 >= c.replan_every))
                 if c.replan_every else np.zeros(0, dtype=np.int64))
         per = max(1, c.max_copies // c.population)
         for idx, warm_start in ((cold, False), (warm, True)):
             for s in range(0, len(idx), per):
                 self._optimise(env, idx[s:s + per], warm_start)
-        if c.mirror:  # the other side, planned afresh where this one found no pass now
+        if c.mirror in ("start", "stuck"):  # the other side, planned afresh where this one found no pass now
             stuck = np.concatenate([cold, warm]) if c.mirror == "stuck" else cold
             stuck = stuck[~(self.scores[stuck] > 1.0)]
             for s in range(0, len(stuck), per):
