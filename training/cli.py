@@ -196,6 +196,15 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_mirror_side(args) -> int:
+    from .mirror_side import mirror_side_onnx
+
+    out = mirror_side_onnx(args.source, args.out, args.mirror, args.min_pixels)
+    print(f"wrote {out}: {args.source}, or its mirror image where the gap's axis at first sight is "
+          f"rolled {'> 0' if args.mirror == 'positive' else '< 0'}")
+    return 0
+
+
 def _eval_policy(spec: str, gaps: str, threads: int, kind: str = "either"):
     """An ONNX file, or the name of a built-in baseline (to-pid, hover), as an evaluation policy;
     ``kind`` "model" or "baseline" accepts only that."""
@@ -664,6 +673,26 @@ def build_parser() -> argparse.ArgumentParser:
                                "RUN/snapshots/iter_NN.pt")
     p.add_argument("--out", required=True, help="output .onnx path")
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("mirror-side", help="wrap a pixel policy so it flies each gap on its better side",
+                       description="Write OUT: the pixel policy SOURCE (.onnx) or, per episode, its mirror image "
+                                   "(image columns reversed, proprioception and action mirrored: the student flying "
+                                   "the task's reflection y -> -y). The side is latched at the first frame that shows "
+                                   "--min-pixels of the gap: the mirror image where the principal axis of the gap's "
+                                   "pixels is rolled > 0 (--mirror positive) or < 0 (negative). A learned student is "
+                                   "not symmetric (session 31: the shipped one passed ~91.5%% of the hard tasks "
+                                   "rolled < 0 and ~86%% of those rolled > 0), so this flies both halves as it flies "
+                                   "the better one. One network pass per step; the recurrent state grows by 2 "
+                                   "(side, latched) and still starts at zeros (training/mirror_side.py).")
+    p.add_argument("source", help="pixel policy (.onnx), e.g. from `gaprt-train export`")
+    p.add_argument("--out", required=True, help="output .onnx path")
+    p.add_argument("--mirror", choices=("positive", "negative"), default="positive",
+                   help="the roll sign of the gaps flown by the mirror image (default positive: for a student that "
+                        "passes more of the gaps rolled < 0; compare both with `gaprt-train compare`)")
+    p.add_argument("--min-pixels", type=int, default=8,
+                   help="gap pixels a frame must show for the side to be latched (default 8; the simulator's "
+                        "start states show 30-100)")
+    p.set_defaults(func=cmd_mirror_side)
 
     p = sub.add_parser("select", help="export the best of a run's snapshots (evaluates each)",
                        description="Export every RUN/snapshots/iter_NN.pt (a distillation keeps one per iteration, "

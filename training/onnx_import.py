@@ -139,12 +139,14 @@ def pixel_student_from_onnx(path: str | Path, check: bool = True):
     gate order z, r, h; torch's r, z, n); the proprioception statistics from the folded
     normalisation, with a sample count of :data:`OBS_COUNT` (not in the graph). Raises
     ValueError for a file that is not a gaprt pixel policy or a graph of another layout; with
-    ``check`` also unless the student reproduces the graph's action and GRU state.
+    ``check`` also unless the student reproduces the graph's action and GRU state. From a
+    :mod:`training.mirror_side` graph it returns the student inside (the check then runs it wrapped).
     """
     from .student import PixelPolicy
 
     path = Path(path)
     meta, init, nodes = _load_graph(path, "pixel")
+    wrapped = (meta.get("training") or {}).get("mirror_side")  # training.mirror_side: the same names inside
     try:
         gru = next(n for n in nodes if n.op_type == "GRU")
         attrs = {a.name: a for a in gru.attribute}
@@ -173,7 +175,12 @@ def pixel_student_from_onnx(path: str | Path, check: bool = True):
     student.load_state_dict(state)
     student.eval()
     if check:
-        _check_pixel_against_graph(student, path)
+        if wrapped:
+            from .mirror_side import MirrorSideStudent
+
+            _check_pixel_against_graph(MirrorSideStudent(student, wrapped["mirror"], wrapped["min_pixels"]), path)
+        else:
+            _check_pixel_against_graph(student, path)
     return student, dict(meta.get("training") or {})
 
 

@@ -1,0 +1,124 @@
+"""A pixel student that flies each gap on its better side: itself, or its mirror image (session 31).
+
+The task is symmetric under the reflection y -> -y of the wall frame (``training.symmetry``): a
+mirror-symmetric gap rolled by r reflects to the same gap rolled by -r. A learned student is not: the
+shipped one passes ~91.5% of the `hard` tasks rolled < 0 and ~86% of those rolled > 0 (1000 episodes
+of each of seeds 0-3). Its mirror image, the student asked about the reflected observation (image
+columns reversed, proprioception mirrored) with its action reflected back, flies a task the way the
+student flies the task's reflection. Flying the mirror image where the gap is rolled > 0 therefore
+flies both halves as the student flies the better one.
+
+The side must come from what the policy sees, and be fixed for a flight (the GRU state is each
+side's own). :class:`MirrorSideStudent` takes it from the gap's long axis at first sight: the
+principal axis of the non-wall pixels inside the image circle (the mask channel), whose angle from
+the image's u axis (towards +v) follows the gap roll within ~1 deg in the simulator's start states
+(mean absolute error 1.2 deg over 2000 mirror-symmetric tasks rolled 5-85 deg). At an episode's first frame that shows
+at least ``min_pixels`` of the gap the side is latched: the mirror image where the axis angle is > 0
+(``mirror="positive"``) or < 0 (``"negative"``), the student elsewhere. Until then the student flies.
+Near 0 and 90 deg of roll, where the sign is ambiguous, the two sides are nearly the same task.
+
+One network pass per step: a latched row's input is mirrored before the pass and its action after,
+so the cost is the student's plus the moments of one mask. The recurrent state is the student's GRU
+state with two more entries, the side and whether it is latched; zeros start an episode, as the
+runtime contract asks, so ``gaprt fly`` and every evaluator run the wrapped graph unchanged.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from gaprt.contract import CAMERA
+from .symmetry import ACTION_SIGN, PROPRIO_SIGN
+
+MIRROR_SIDES = ("positive", "negative")
+
+
+class MirrorSideStudent(nn.Module):
+    """``student`` (a :class:`training.student.PixelPolicy`) or, per episode, its mirror image.
+
+    ``forward(image [B, 2, H, W], proprio [B, 12], h [1, B, hidden + 2])`` -> (action [B, 4]
+    normalised, command [B, 4] physical, h_out [1, B, hidden + 2]), as the student's ``step``."""
+
+    def __init__(self, student: nn.Module, mirror: str = "positive", min_pixels: int = 8):
+        super().__init__()
+        if mirror not in MIRROR_SIDES:
+            raise ValueError(f"mirror must be one of {MIRROR_SIDES}, got {mirror!r}")
+        if min_pixels < 1:
+            raise ValueError(f"min_pixels must be >= 1, got {min_pixels}")
+        self.student = student
+        self.inner_hidden = int(student.hidden)
+        self.hidden = self.inner_hidden + 2  # + side (1: mirror image), latched (1: side fixed)
+        self.mirror = mirror
+        self.min_pixels = int(min_pixels)
+        _, valid = CAMERA.pixel_rays()
+        cu, cv = CAMERA.principal_px
+        v, u = torch.meshgrid(torch.arange(CAMERA.height, dtype=torch.float32) - cv,
+                              torch.arange(CAMERA.width, dtype=torch.float32) - cu, indexing="ij")
+        self.register_buffer("u", u)
+        self.register_buffer("v", v)
+        self.register_buffer("valid", torch.as_tensor(valid, dtype=torch.float32))
+        # u -> -u is y -> -y: the principal point is the image's centre ((W - 1) / 2)
+        self.register_buffer("reversed_columns", torch.arange(CAMERA.width - 1, -1, -1))
+        self.register_buffer("proprio_sign", torch.as_tensor(PROPRIO_SIGN))
+        self.register_buffer("action_sign", torch.as_tensor(ACTION_SIGN))
+
+    def gap_axis(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(angle [B] rad of the gap's principal axis from the image's u axis, towards +v, in
+        (-pi/2, pi/2]; its pixel count [B]) from the mask channel of ``image`` [B, 2, H, W]."""
+        hole = (image[:, 1] < 0.5).float() * self.valid
+        n = hole.sum(dim=(1, 2))
+        w = hole / n.clamp(min=1.0)[:, None, None]
+        mu, mv = (w * self.u).sum(dim=(1, 2)), (w * self.v).sum(dim=(1, 2))
+        du, dv = self.u - mu[:, None, None], self.v - mv[:, None, None]
+        m20, m02, m11 = (w * du * du).sum(dim=(1, 2)), (w * dv * dv).sum(dim=(1, 2)), (w * du * dv).sum(dim=(1, 2))
+        return 0.5 * torch.atan2(2.0 * m11, m20 - m02), n
+
+    def forward(self, image: torch.Tensor, proprio: torch.Tensor, h: torch.Tensor):
+        H = self.inner_hidden
+        side, latched = h[0, :, H], h[0, :, H + 1]
+        angle, n = self.gap_axis(image)
+        now = (latched < 0.5) & (n >= self.min_pixels)
+        pick = (angle > 0.0) if self.mirror == "positive" else (angle < 0.0)
+        side = torch.where(now, pick.float(), side)
+        latched = torch.where(now, torch.ones_like(latched), latched)
+        flip = side > 0.5
+        img = torch.where(flip[:, None, None, None], image.index_select(3, self.reversed_columns), image)
+        pro = torch.where(flip[:, None], proprio * self.proprio_sign, proprio)
+        action, _, h_gru = self.student.step(img, pro, h[..., :H])
+        action = torch.where(flip[:, None], action * self.action_sign, action)
+        h_out = torch.cat([h_gru, side[None, :, None], latched[None, :, None]], dim=-1)
+        return action, self.student.to_command(action), h_out
+
+    step = forward
+
+
+def mirror_side_onnx(source: str, out: str, mirror: str = "positive", min_pixels: int = 8) -> str:
+    """Write ``out``: the pixel policy ``source`` (.onnx) wrapped in :class:`MirrorSideStudent`,
+    with the source's training metadata plus ``mirror_side`` (rule, min_pixels, source)."""
+    from .export import export_pixel_policy
+    from .onnx_import import pixel_student_from_onnx
+
+    student, training = pixel_student_from_onnx(source)
+    if training.get("mirror_side"):
+        raise ValueError(f"{source} is already a mirror-side policy; wrap the student it was made from")
+    wrapped = MirrorSideStudent(student, mirror, min_pixels).eval()
+    info = {"mirror": mirror, "min_pixels": int(min_pixels), "source": str(source)}
+    export_pixel_policy(wrapped, out, {**training, "mirror_side": info})
+    _strip_prefix(out, "student.")
+    return str(out)
+
+
+def _strip_prefix(path: str, prefix: str) -> None:
+    """Rename the graph's initializers ``prefix``NAME to NAME (and their uses), so the student's
+    weights carry the names a plain export gives them (``training.onnx_import`` reads those)."""
+    import onnx
+
+    m = onnx.load(str(path))
+    rename = {i.name: i.name[len(prefix):] for i in m.graph.initializer if i.name.startswith(prefix)}
+    for i in m.graph.initializer:
+        i.name = rename.get(i.name, i.name)
+    for node in m.graph.node:
+        for k, name in enumerate(node.input):
+            node.input[k] = rename.get(name, name)
+    onnx.checker.check_model(m)
+    onnx.save(m, str(path))
