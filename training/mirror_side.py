@@ -52,25 +52,25 @@ class MirrorSideStudent(nn.Module):
         self.min_pixels = int(min_pixels)
         _, valid = CAMERA.pixel_rays()
         cu, cv = CAMERA.principal_px
-        v, u = torch.meshgrid(torch.arange(CAMERA.height, dtype=torch.float32) - cv,
-                              torch.arange(CAMERA.width, dtype=torch.float32) - cu, indexing="ij")
-        self.register_buffer("u", u)
-        self.register_buffer("v", v)
-        self.register_buffer("valid", torch.as_tensor(valid, dtype=torch.float32))
-        # u -> -u is y -> -y: the principal point is the image's centre ((W - 1) / 2)
-        self.register_buffer("reversed_columns", torch.arange(CAMERA.width - 1, -1, -1))
+        v, u = torch.meshgrid(torch.arange(CAMERA.height, dtype=torch.float64) - cv,
+                              torch.arange(CAMERA.width, dtype=torch.float64) - cu, indexing="ij")
+        # the raw moments of the gap's pixels, separably: each row against (1, u, u^2), then the rows
+        # against (1, v, v^2) (two small matrix products instead of a dozen full-image nodes)
+        self.register_buffer("valid", torch.as_tensor(valid, dtype=torch.bool))
+        self.register_buffer("u_powers", torch.stack([u[0] ** 0, u[0], u[0] ** 2], dim=-1).float())  # [W, 3]
+        self.register_buffer("v_powers", torch.stack([v[:, 0] ** 0, v[:, 0], v[:, 0] ** 2], dim=-1).float())  # [H, 3]
         self.register_buffer("proprio_sign", torch.as_tensor(PROPRIO_SIGN))
         self.register_buffer("action_sign", torch.as_tensor(ACTION_SIGN))
 
     def gap_axis(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(angle [B] rad of the gap's principal axis from the image's u axis, towards +v, in
         (-pi/2, pi/2]; its pixel count [B]) from the mask channel of ``image`` [B, 2, H, W]."""
-        hole = (image[:, 1] < 0.5).float() * self.valid
-        n = hole.sum(dim=(1, 2))
-        w = hole / n.clamp(min=1.0)[:, None, None]
-        mu, mv = (w * self.u).sum(dim=(1, 2)), (w * self.v).sum(dim=(1, 2))
-        du, dv = self.u - mu[:, None, None], self.v - mv[:, None, None]
-        m20, m02, m11 = (w * du * du).sum(dim=(1, 2)), (w * dv * dv).sum(dim=(1, 2)), (w * du * dv).sum(dim=(1, 2))
+        hole = ((image[:, 1] < 0.5) & self.valid).float()  # [B, H, W]
+        m = (hole @ self.u_powers).transpose(1, 2) @ self.v_powers  # [B, 3, 3]: sum of u^i v^j
+        n = m[:, 0, 0]
+        e = m / n.clamp(min=1.0)[:, None, None]
+        mu, mv = e[:, 1, 0], e[:, 0, 1]
+        m20, m02, m11 = e[:, 2, 0] - mu * mu, e[:, 0, 2] - mv * mv, e[:, 1, 1] - mu * mv
         return 0.5 * torch.atan2(2.0 * m11, m20 - m02), n
 
     def forward(self, image: torch.Tensor, proprio: torch.Tensor, h: torch.Tensor):
@@ -82,7 +82,7 @@ class MirrorSideStudent(nn.Module):
         side = torch.where(now, pick.float(), side)
         latched = torch.where(now, torch.ones_like(latched), latched)
         flip = side > 0.5
-        img = torch.where(flip[:, None, None, None], image.index_select(3, self.reversed_columns), image)
+        img = torch.where(flip[:, None, None, None], image.flip(3), image)
         pro = torch.where(flip[:, None], proprio * self.proprio_sign, proprio)
         action, _, h_gru = self.student.step(img, pro, h[..., :H])
         action = torch.where(flip[:, None], action * self.action_sign, action)
