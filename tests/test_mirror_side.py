@@ -1,4 +1,6 @@
 """training.mirror_side: the pixel student or its mirror image, per episode, by the gap's axis at first sight."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -8,13 +10,21 @@ from training.mirror_side import MirrorSideStudent
 from training.onnx_import import pixel_student_from_onnx
 from training.symmetry import ACTION_SIGN, PROPRIO_SIGN
 
-MODEL = "models/pixel.onnx"
+MODEL = "models/pixel.onnx"  # itself a mirror-side graph since session 31
 
 
 @pytest.fixture(scope="module")
 def student():
-    s, _ = pixel_student_from_onnx(MODEL)
+    s, _ = pixel_student_from_onnx(MODEL)  # the student inside
     return s
+
+
+@pytest.fixture(scope="module")
+def plain(student, tmp_path_factory):
+    """The student inside the shipped file, exported plain (a source for ``mirror-side``)."""
+    from training.export import export_pixel_policy
+
+    return str(export_pixel_policy(student, tmp_path_factory.mktemp("plain") / "plain.onnx", {"source": MODEL}))
 
 
 @pytest.fixture(scope="module")
@@ -72,12 +82,13 @@ def test_the_side_is_latched_at_first_sight_and_the_mirror_image_flies_the_refle
         MirrorSideStudent(student, "left")
 
 
-def test_the_cli_writes_a_graph_the_runtime_flies_and_a_distillation_can_start_from(student, frames, tmp_path, capsys):
+def test_the_cli_writes_a_graph_the_runtime_flies_and_a_distillation_can_start_from(student, plain, frames, tmp_path,
+                                                                                     capsys):
     from gaprt.policy import OnnxPolicy
     from training.cli import main
 
     out = tmp_path / "ms.onnx"
-    assert main(["mirror-side", MODEL, "--out", str(out)]) == 0
+    assert main(["mirror-side", plain, "--out", str(out)]) == 0
     assert "wrote" in capsys.readouterr().out
     pol = OnnxPolicy(str(out))
     assert pol.kind == "pixel" and pol.hidden == student.hidden + 2
@@ -93,5 +104,20 @@ def test_the_cli_writes_a_graph_the_runtime_flies_and_a_distillation_can_start_f
             a_t, _, h = w(_t(obs["image"][:8]), _t(obs["proprio"][:8]), h)
         np.testing.assert_allclose(a_onnx, a_t.numpy(), atol=1e-4)
     np.testing.assert_allclose(pol._h, h.numpy(), atol=1e-4)
+    from training.model_card import write_card
+
+    card = write_card(str(out), {}, []).read_text()
+    assert f"| side | {plain}, or its mirror image where the gap's axis at first sight (at least 8 gap pixels) " \
+           "is rolled > 0" in card
     assert main(["mirror-side", str(out), "--out", str(tmp_path / "twice.onnx")]) == 2
     assert "already a mirror-side policy" in capsys.readouterr().err
+
+
+def test_the_shipped_file_is_its_student_flown_on_the_side_it_was_wrapped_for(student):
+    """models/pixel.onnx (session 31) holds the student and the rule: the mirror image where the axis is rolled > 0."""
+    from gaprt.policy import OnnxPolicy
+    from training.onnx_import import _load_graph
+
+    meta, _, _ = _load_graph(Path(MODEL), "pixel")
+    assert meta["training"]["mirror_side"]["mirror"] == "positive"
+    assert OnnxPolicy(MODEL).hidden == student.hidden + 2
