@@ -1144,3 +1144,74 @@ def test_a_mirror_cem_run_logs_its_side_switches(teacher, tmp_path):
     assert len(rows) == 2 and all(int(r["side_switches"]) >= 0 for r in rows)
     with pytest.raises(ValueError, match="cem_mirror .* needs a CEM teacher"):
         distill(DistillArgs(**_tiny(teacher, tmp_path / "no_cem", cem_mirror="start")), log=lambda m: None)
+
+
+def test_the_mirror_side_collector_flies_stores_and_labels_mirrored_episodes_in_the_students_frame(teacher):
+    """--mirror-side: the side is latched from each episode's first frame as the wrapped graph does; a
+    mirrored episode's stored image has its columns reversed and its proprioception mirrored, its label
+    is the teacher's mirror image, and the env flies the student's action reflected (so the next stored
+    proprioception holds the student's own action as its last action)."""
+    from training.mirror_side import GapAxis
+    from training.symmetry import PROPRIO_SIGN, mirror_action, mirror_obs
+    from gaprt.contract import PROPRIO_SLICES
+
+    torch.manual_seed(0)
+    args = DistillArgs(teacher=teacher, gaps="hard", num_envs=8, chunk_len=4, max_episode_steps=30,
+                       mirror_side="positive", **SMALL)
+    groups = make_groups(args)
+    student = make_student(args)
+    for p in student.head.parameters():
+        p.data.normal_(0, 0.3)
+    buf = ChunkBuffer(64, 4, args.hidden)
+    col = Collector(groups, args.hidden, np.random.default_rng(0), mirror_side="positive")
+    col.reset(0, beta=0.0)  # the student drives
+    obs0 = {k: v.copy() for k, v in col.obs[0].items()}
+    with torch.no_grad():
+        angle, _ = GapAxis()(torch.from_numpy(obs0["image"]))
+    side = angle.numpy() > 0
+    assert side.any() and not side.all()
+    st = col.collect(student, buf, 4, beta=0.0)
+    np.testing.assert_array_equal(col.side, side)  # latched at the first frame, kept
+    b = buf.get(np.sort(st["slots"]))
+    order = np.argsort(np.argsort(st["slots"]))  # get() sorts its chunks; back to env order
+    img, pro, lab = (b[k].numpy()[order] for k in ("image", "proprio", "label"))
+    want_img = np.where(side[:, None, None, None], obs0["image"][..., ::-1], obs0["image"])
+    np.testing.assert_allclose(img[:, 0], want_img, atol=1e-3)  # depth stored in mm
+    want_pro = np.where(side[:, None], obs0["proprio"] * PROPRIO_SIGN, obs0["proprio"]).astype(np.float32)
+    np.testing.assert_allclose(pro[:, 0], want_pro, atol=1e-6)
+    own = groups[0].teacher(obs0)[0]
+    gp, pr = mirror_obs(obs0["gap_points"], obs0["proprio"])
+    other = groups[0].teacher({"gap_points": gp, "proprio": pr})[0]  # the mirror image, in the student's frame
+    np.testing.assert_allclose(lab[:, 0], np.where(side[:, None], other, own), atol=1e-6)
+    assert np.abs(other - mirror_action(own)).max() > 1e-3  # not the teacher's own action mirrored
+    with torch.no_grad():
+        a0, _, _ = student.step(torch.from_numpy(np.ascontiguousarray(want_img)), torch.from_numpy(want_pro),
+                                torch.zeros(1, 8, args.hidden))  # what the collector fed it (depth unrounded)
+    np.testing.assert_allclose(pro[:, 1, PROPRIO_SLICES["last_action"]], a0.numpy(), atol=1e-5)
+    with pytest.raises(ValueError, match="mirror_side fixes the sides itself"):
+        distill(DistillArgs(teacher=teacher, out="/tmp/never", mirror_side="positive", cem_mirror="roll",
+                            teacher_cem=16, **SMALL), log=lambda m: None)
+
+
+def test_a_mirror_side_run_plans_the_cem_on_the_collectors_sides_and_exports_the_student_wrapped(teacher, tmp_path):
+    """With a CEM teacher the collector's sides are the CEM's (its roll rule replaced by the latch), and
+    `export` of the run writes the mirror-side graph (the recurrent state 2 wider) the runtime loads."""
+    from gaprt.policy import OnnxPolicy
+    from training.export import export_run
+
+    args = DistillArgs(teacher=teacher, gaps="hard", num_envs=8, chunk_len=4, max_episode_steps=30, teacher_cem=4,
+                       cem_knots=1, cem_knot_steps=8, mirror_side="positive", **SMALL)
+    groups = make_groups(args)
+    assert groups[0].teacher.search.cfg.mirror == "roll"
+    col = Collector(groups, args.hidden, np.random.default_rng(0), mirror_side="positive")
+    col.reset(0, beta=1.0)  # the teacher drives
+    col.collect(make_student(args), ChunkBuffer(64, 4, args.hidden), 4, beta=1.0)
+    assert col.side.any() and not col.side.all()
+    np.testing.assert_array_equal(groups[0].teacher.search.mirrored, col.side)
+    out = tmp_path / "ms"
+    distill(DistillArgs(**_tiny(teacher, out, dagger_iterations=1, teacher_cem=4, cem_knots=1, cem_knot_steps=8,
+                                mirror_side="positive")), log=lambda m: None)
+    pol = OnnxPolicy(str(export_run(out, tmp_path / "ms.onnx")))
+    assert pol.hidden == SMALL["hidden"] + 2
+    assert pol.meta["training"]["mirror_side"]["mirror"] == "positive"
+    assert "in the mirror-side frame" in pol.meta["training"]["algorithm"]

@@ -70,6 +70,7 @@ from .onnx_import import is_onnx, pixel_student_from_onnx
 from .runlog import checkpoint_file
 from .self_reset import PoolEntry, StatePool, stack_states
 from .sequence_cem import CEMConfig, SequenceCEMTeacher
+from .symmetry import ACTION_SIGN, PROPRIO_SIGN, mirror_action, mirror_obs
 from .student import GAP_MOMENT_DIM, PixelPolicy, chunk_losses, gap_moments, grow_student
 
 
@@ -196,6 +197,12 @@ class DistillArgs:
     30: the expert 94.3% -> 97.0% of 300 seed-1 `hard` episodes, the student worse); "roll", the side
     fixed by the task: the mirror image where the gap is mirror-symmetric and rolled by > 0, the teacher
     elsewhere (session 31); "": off"""
+    mirror_side: str = ""
+    """"positive" / "negative": train in the frame of `gaprt-train mirror-side` (training.mirror_side). The student
+    flies each episode as itself or its mirror image, the side latched at the episode's first frame from the gap's
+    axis as the wrapped graph does (the mirror image where it is rolled > 0 / < 0); a mirrored episode's samples
+    are stored mirrored and labelled by the teacher's mirror image (with teacher_cem: the CEM around it), so the
+    student learns one half of the roll range only; `export` writes the student wrapped; "": off"""
     lookahead_near_m: float = 1.5
     """with ``teacher_lookahead``: the search labels the states at most this far in front of the
     wall's centre plane, m (1.5: 89.3%, 3.0: 91.0% of 300 seed-1 `hard` episodes, ~3x the search)"""
@@ -315,12 +322,12 @@ def make_groups(args: DistillArgs) -> list[Group]:
             teacher = LookaheadTeacher(teacher, env, LookaheadConfig(candidates=args.teacher_lookahead,
                                                                      near_m=args.lookahead_near_m,
                                                                      seed=args.seed + start))
-        elif args.teacher_cem > 2:
+        elif args.teacher_cem > 2:  # (with mirror_side the collector fixes the sides: the roll rule, its rule)
             teacher = SequenceCEMTeacher(teacher, env, CEMConfig(
                 population=args.teacher_cem, elites=max(1, args.teacher_cem // 8), sigma=0.05,
                 replan_every=args.cem_replan_every, knots=args.cem_knots, knot_steps=args.cem_knot_steps,
                 iterations=args.cem_rounds, replan_iterations=args.cem_replan_rounds,
-                stop_clearance_m=args.cem_stop_clearance_m, mirror=args.cem_mirror,
+                stop_clearance_m=args.cem_stop_clearance_m, mirror="roll" if args.mirror_side else args.cem_mirror,
                 seed=args.seed + start))
         groups.append(Group(gap_label(gaps), env, teacher, slice(start, start + n)))
         start += n
@@ -502,8 +509,19 @@ class Collector:
                  label_weight: Callable[[np.ndarray], np.ndarray] | None = None, teacher_sees_noise: bool = False,
                  fail_weight: float = 1.0, self_reset_prob: float = 0.0,
                  self_reset_m: tuple[float, float] = (0.5, 1.5), self_reset_uses: int = 2,
-                 self_reset_from: str = "distance", hopeless_weight: float = 1.0):
+                 self_reset_from: str = "distance", hopeless_weight: float = 1.0, mirror_side: str = ""):
         self.groups = groups
+        self.mirror_side = mirror_side  # DistillArgs.mirror_side
+        if mirror_side:
+            from .mirror_side import MIRROR_SIDES, GapAxis
+
+            if mirror_side not in MIRROR_SIDES:
+                raise ValueError(f"mirror_side must be one of {MIRROR_SIDES}, got {mirror_side!r}")
+            self.axis = GapAxis()
+            self.side = np.zeros(sum(g.env.num_envs for g in groups), bool)  # flying the mirror image
+            for g in groups:  # a CEM teacher plans each episode on the side the collector fixed
+                if hasattr(g.teacher, "search"):
+                    g.teacher.search.side_rule = lambda env, idx, sl=g.sl: self.side[sl][idx]
         self.fail_weight = float(fail_weight)  # DistillArgs.fail_weight
         self.hopeless_weight = float(hopeless_weight)  # DistillArgs.hopeless_weight
         if self.hopeless_weight != 1.0 and not all(hasattr(g.teacher, "plan_passes") for g in groups):
@@ -645,6 +663,37 @@ class Collector:
     def _cat(self, key: str) -> np.ndarray:
         return self.obs[0][key] if len(self.obs) == 1 else np.concatenate([o[key] for o in self.obs])
 
+    def _teacher_actions(self) -> np.ndarray:
+        """The teacher's actions [N, 4] (env frame). It labels (and drives) from the clean sensors when the
+        student's are noisy, unless it was trained for the noise (teacher_sees_noise). With mirror_side, a
+        point teacher is asked about the mirrored rows' reflected observation (its mirror image; a CEM
+        teacher plans around it itself)."""
+        sfx, out = self.teacher_suffix, []
+        for g, o in zip(self.groups, self.obs):
+            gp, pr = o.get("gap_points" + sfx, o["gap_points"]), o.get("proprio" + sfx, o["proprio"])
+            f = self.side[g.sl] if self.mirror_side and not hasattr(g.teacher, "search") else None
+            if f is not None and f.any():
+                gp, pr = gp.copy(), pr.copy()
+                gp[f], pr[f] = mirror_obs(gp[f], pr[f])
+            a = np.asarray(g.teacher({"gap_points": gp, "proprio": pr})[0])
+            if f is not None and f.any():
+                a = a.copy()
+                a[f] = mirror_action(a[f])
+            out.append(a)
+        return np.concatenate(out)
+
+    def _latch_sides(self, image: np.ndarray) -> None:
+        """Fix the side of the episodes that start at this step from their first frame ``image`` [N, 2, H, W]
+        (env frame), as training.mirror_side.MirrorSideStudent does (a frame showing fewer than its 8 gap
+        pixels flies the student's own side; the simulator's start states show 30-100)."""
+        from .mirror_side import pick_side
+
+        st = np.flatnonzero(self.start)
+        if len(st):
+            with torch.no_grad():
+                angle, n = self.axis(torch.from_numpy(image[st]))
+            self.side[st] = (pick_side(angle, self.mirror_side) & (n >= 8)).numpy()
+
     @torch.no_grad()
     def collect(self, student: PixelPolicy, buffer: ChunkBuffer, steps_per_env: int, beta: float) -> dict:
         """Run ``steps_per_env`` (a multiple of ``buffer.L``) steps of every env, drivers drawn with
@@ -676,16 +725,19 @@ class Collector:
             if j == 0:
                 buffer.h0[slots[k]] = self.h[0].numpy()
             image, proprio = self._cat("image"), self._cat("proprio")
+            if self.mirror_side:  # the student's frame: mirrored rows mirrored (copies: _cat may hand out the env's)
+                self._latch_sides(image)
+                f = self.side
+                image, proprio = image.copy(), proprio.copy()
+                image[f], proprio[f] = image[f][..., ::-1], proprio[f] * PROPRIO_SIGN
             ts = time.perf_counter()
             a_s, _, h_next = student.step(torch.from_numpy(image), torch.from_numpy(proprio), self.h)
             a_s = a_s.numpy()
             tt = time.perf_counter()
-            # the teacher labels (and drives) from the clean sensors when the student's are noisy,
-            # unless it was trained for the noise (teacher_sees_noise)
-            sfx = self.teacher_suffix
-            a_t = np.concatenate([g.teacher({"gap_points": o.get("gap_points" + sfx, o["gap_points"]),
-                                             "proprio": o.get("proprio" + sfx, o["proprio"])})[0]
-                                  for g, o in zip(self.groups, self.obs)])
+            a_t = self._teacher_actions()  # the env's frame
+            if self.mirror_side:  # the label to the student's frame
+                a_t = a_t.copy()
+                a_t[self.side] *= ACTION_SIGN
             t_teacher += time.perf_counter() - tt
             t_student += tt - ts
             if self.pool is not None and self.sr_last_pass:  # the teacher has planned this step's states
@@ -701,6 +753,8 @@ class Collector:
             se_student += float(se[self.student_drives].sum())
             n_student += int(self.student_drives.sum())
             act = np.where(self.student_drives[:, None], a_s, a_t)
+            if self.mirror_side:
+                act[self.side] *= ACTION_SIGN  # to the env's frame
             done = np.zeros(N, bool)
             failed = np.zeros(N, bool)  # student-driven episodes that ended other than through the gap
             for i, g in enumerate(self.groups):
@@ -1017,6 +1071,9 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
                    f"each state up to {a['self_reset_uses']} times)")
     if float(a.get("aux_weight") or 0.0) > 0:
         labels += f"; an auxiliary loss on the gap's centre and covariance, weight {float(a['aux_weight']):g}"
+    if a.get("mirror_side"):
+        labels += (f"; in the mirror-side frame: the episodes whose gap axis at first sight is rolled "
+                   f"{'> 0' if a['mirror_side'] == 'positive' else '< 0'} flown, stored and labelled mirrored")
     return {"algorithm": f"online distillation: behaviour cloning + DAgger ({labels})",
             "teachers": ck.get("teachers", []),
             "gaps": [a["gaps"]] + ([a["gaps2"]] if a.get("gaps2") else []),
@@ -1067,6 +1124,10 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
                          f"(got {args.aux_warmup_epochs})")
     if args.cem_mirror and not (args.teacher_cem > 2 and args.teacher_lookahead <= 1):
         raise ValueError(f"cem_mirror ({args.cem_mirror!r}) needs a CEM teacher (teacher_cem > 2, no teacher_lookahead)")
+    if args.mirror_side and (args.cem_mirror or args.teacher_lookahead > 1 or args.self_reset_prob > 0
+                             or args.aux_weight > 0):
+        raise ValueError("mirror_side fixes the sides itself: not with cem_mirror, teacher_lookahead, self_reset or "
+                         "aux_weight")
     groups = make_groups(args)
     N, L = args.num_envs, args.chunk_len
     bc_T, it_T = args.steps_per_env(args.bc_steps), args.steps_per_env(args.steps_per_iter)
@@ -1129,7 +1190,7 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
                           teacher_sees_noise=args.teacher_sees_noise, fail_weight=args.fail_weight,
                           self_reset_prob=args.self_reset_prob, self_reset_m=args.self_reset_m,
                           self_reset_uses=args.self_reset_uses, self_reset_from=args.self_reset_from,
-                          hopeless_weight=args.hopeless_weight)
+                          hopeless_weight=args.hopeless_weight, mirror_side=args.mirror_side)
     collector.reset(args.seed + 1000 * start_iter, args.beta(start_iter))
 
     csv_path = out / "progress.csv"
@@ -1386,6 +1447,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                                      f"clearance, m (default {d.cem_stop_clearance_m:g}; at most {CEMConfig.margin_scale_m:g}, where "
                                      "the score saturates: a search then ends on a flight with that clearance or when "
                                      "its rounds run out)")
+    p.add_argument("--mirror-side", dest="mirror_side", choices=("positive", "negative"), default="",
+                   help="train in the frame of `gaprt-train mirror-side`: each episode flown as the student or its "
+                        "mirror image, the side latched at the first frame from the gap's axis (positive: the mirror "
+                        "image where it is rolled > 0); mirrored episodes stored mirrored and labelled by the "
+                        "teacher's mirror image (with --teacher-cem: the CEM around it), so the student learns one "
+                        "half of the roll range; export writes the student wrapped (session 31)")
     p.add_argument("--cem-mirror", dest="cem_mirror", choices=("start", "stuck", "roll"), default="",
                    help="with --teacher-cem: where an episode's first plan (start) or any (re-)plan (stuck) finds no "
                         "pass, plan afresh around the teacher's mirror image (the teacher flying the reflected task; "

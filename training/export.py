@@ -121,6 +121,11 @@ def export_run(run_dir: str | Path, out: str | Path) -> Path:
         from .distill import load_student, training_metadata
 
         student, ck = load_student(run_dir)
+        side = ck["args"].get("mirror_side")
+        if side:  # trained in the mirror-side frame: it flies wrapped (training.mirror_side)
+            from .mirror_side import export_mirror_side
+
+            return Path(export_mirror_side(student, out, training_metadata(ck, run_dir), side, source=str(run_dir)))
         return export_pixel_policy(student, out, training_metadata(ck, run_dir))
     if kind == "pixel_rl":
         from .pixel_ppo import load_pixel_rl

@@ -33,38 +33,24 @@ from .symmetry import ACTION_SIGN, PROPRIO_SIGN
 MIRROR_SIDES = ("positive", "negative")
 
 
-class MirrorSideStudent(nn.Module):
-    """``student`` (a :class:`training.student.PixelPolicy`) or, per episode, its mirror image.
+class GapAxis(nn.Module):
+    """The gap's principal axis in a frame: ``forward(image [B, 2, H, W])`` -> (angle [B] rad of the
+    axis of the non-wall pixels inside the image circle (the mask channel) from the image's u axis,
+    towards +v, in (-pi/2, pi/2]; their count [B])."""
 
-    ``forward(image [B, 2, H, W], proprio [B, 12], h [1, B, hidden + 2])`` -> (action [B, 4]
-    normalised, command [B, 4] physical, h_out [1, B, hidden + 2]), as the student's ``step``."""
-
-    def __init__(self, student: nn.Module, mirror: str = "positive", min_pixels: int = 8):
+    def __init__(self):
         super().__init__()
-        if mirror not in MIRROR_SIDES:
-            raise ValueError(f"mirror must be one of {MIRROR_SIDES}, got {mirror!r}")
-        if min_pixels < 1:
-            raise ValueError(f"min_pixels must be >= 1, got {min_pixels}")
-        self.student = student
-        self.inner_hidden = int(student.hidden)
-        self.hidden = self.inner_hidden + 2  # + side (1: mirror image), latched (1: side fixed)
-        self.mirror = mirror
-        self.min_pixels = int(min_pixels)
         _, valid = CAMERA.pixel_rays()
         cu, cv = CAMERA.principal_px
-        v, u = torch.meshgrid(torch.arange(CAMERA.height, dtype=torch.float64) - cv,
-                              torch.arange(CAMERA.width, dtype=torch.float64) - cu, indexing="ij")
-        # the raw moments of the gap's pixels, separably: each row against (1, u, u^2), then the rows
-        # against (1, v, v^2) (two small matrix products instead of a dozen full-image nodes)
+        v = torch.arange(CAMERA.height, dtype=torch.float64) - cv
+        u = torch.arange(CAMERA.width, dtype=torch.float64) - cu
+        # the raw moments, separably: each row against (1, u, u^2), then the rows against (1, v, v^2)
+        # (two small matrix products instead of a dozen full-image nodes)
         self.register_buffer("valid", torch.as_tensor(valid, dtype=torch.bool))
-        self.register_buffer("u_powers", torch.stack([u[0] ** 0, u[0], u[0] ** 2], dim=-1).float())  # [W, 3]
-        self.register_buffer("v_powers", torch.stack([v[:, 0] ** 0, v[:, 0], v[:, 0] ** 2], dim=-1).float())  # [H, 3]
-        self.register_buffer("proprio_sign", torch.as_tensor(PROPRIO_SIGN))
-        self.register_buffer("action_sign", torch.as_tensor(ACTION_SIGN))
+        self.register_buffer("u_powers", torch.stack([u ** 0, u, u ** 2], dim=-1).float())  # [W, 3]
+        self.register_buffer("v_powers", torch.stack([v ** 0, v, v ** 2], dim=-1).float())  # [H, 3]
 
-    def gap_axis(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(angle [B] rad of the gap's principal axis from the image's u axis, towards +v, in
-        (-pi/2, pi/2]; its pixel count [B]) from the mask channel of ``image`` [B, 2, H, W]."""
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         hole = ((image[:, 1] < 0.5) & self.valid).float()  # [B, H, W]
         m = (hole @ self.u_powers).transpose(1, 2) @ self.v_powers  # [B, 3, 3]: sum of u^i v^j
         n = m[:, 0, 0]
@@ -73,17 +59,45 @@ class MirrorSideStudent(nn.Module):
         m20, m02, m11 = e[:, 2, 0] - mu * mu, e[:, 0, 2] - mv * mv, e[:, 1, 1] - mu * mv
         return 0.5 * torch.atan2(2.0 * m11, m20 - m02), n
 
+
+def mirror_rows(image: torch.Tensor, proprio: torch.Tensor, flip: torch.Tensor,
+                proprio_sign: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The observation with the rows ``flip`` [B] (bool) mirrored: image columns reversed (u -> -u is
+    y -> -y: the principal point is the image's centre), proprioception times ``proprio_sign``."""
+    return (torch.where(flip[:, None, None, None], image.flip(3), image),
+            torch.where(flip[:, None], proprio * proprio_sign, proprio))
+
+
+class MirrorSideStudent(nn.Module):
+    """``student`` (a :class:`training.student.PixelPolicy`) or, per episode, its mirror image.
+
+    ``forward(image [B, 2, H, W], proprio [B, 12], h [1, B, hidden + 2])`` -> (action [B, 4]
+    normalised, command [B, 4] physical, h_out [1, B, hidden + 2]), as the student's ``step``."""
+
+    def __init__(self, student: nn.Module, mirror: str = "positive", min_pixels: int = 8):
+        super().__init__()
+        check_rule(mirror, min_pixels)
+        self.student = student
+        self.inner_hidden = int(student.hidden)
+        self.hidden = self.inner_hidden + 2  # + side (1: mirror image), latched (1: side fixed)
+        self.mirror = mirror
+        self.min_pixels = int(min_pixels)
+        self.axis = GapAxis()
+        self.register_buffer("proprio_sign", torch.as_tensor(PROPRIO_SIGN))
+        self.register_buffer("action_sign", torch.as_tensor(ACTION_SIGN))
+
+    def gap_axis(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.axis(image)
+
     def forward(self, image: torch.Tensor, proprio: torch.Tensor, h: torch.Tensor):
         H = self.inner_hidden
         side, latched = h[0, :, H], h[0, :, H + 1]
-        angle, n = self.gap_axis(image)
+        angle, n = self.axis(image)
         now = (latched < 0.5) & (n >= self.min_pixels)
-        pick = (angle > 0.0) if self.mirror == "positive" else (angle < 0.0)
-        side = torch.where(now, pick.float(), side)
+        side = torch.where(now, pick_side(angle, self.mirror).float(), side)
         latched = torch.where(now, torch.ones_like(latched), latched)
         flip = side > 0.5
-        img = torch.where(flip[:, None, None, None], image.flip(3), image)
-        pro = torch.where(flip[:, None], proprio * self.proprio_sign, proprio)
+        img, pro = mirror_rows(image, proprio, flip, self.proprio_sign)
         action, _, h_gru = self.student.step(img, pro, h[..., :H])
         action = torch.where(flip[:, None], action * self.action_sign, action)
         h_out = torch.cat([h_gru, side[None, :, None], latched[None, :, None]], dim=-1)
@@ -92,17 +106,37 @@ class MirrorSideStudent(nn.Module):
     step = forward
 
 
+def check_rule(mirror: str, min_pixels: int) -> None:
+    if mirror not in MIRROR_SIDES:
+        raise ValueError(f"mirror must be one of {MIRROR_SIDES}, got {mirror!r}")
+    if min_pixels < 1:
+        raise ValueError(f"min_pixels must be >= 1, got {min_pixels}")
+
+
+def pick_side(angle: torch.Tensor, mirror: str) -> torch.Tensor:
+    """True where the rule ``mirror`` flies the mirror image, for gap axis angles ``angle`` (rad)."""
+    return angle > 0.0 if mirror == "positive" else angle < 0.0
+
+
 def mirror_side_onnx(source: str, out: str, mirror: str = "positive", min_pixels: int = 8) -> str:
     """Write ``out``: the pixel policy ``source`` (.onnx) wrapped in :class:`MirrorSideStudent`,
     with the source's training metadata plus ``mirror_side`` (rule, min_pixels, source)."""
-    from .export import export_pixel_policy
     from .onnx_import import pixel_student_from_onnx
 
     student, training = pixel_student_from_onnx(source)
     if training.get("mirror_side"):
         raise ValueError(f"{source} is already a mirror-side policy; wrap the student it was made from")
+    return export_mirror_side(student, out, training, mirror, min_pixels, str(source))
+
+
+def export_mirror_side(student: nn.Module, out, training: dict, mirror: str = "positive", min_pixels: int = 8,
+                       source: str = "") -> str:
+    """Export ``student`` wrapped in :class:`MirrorSideStudent` to ``out`` (.onnx), ``training`` plus
+    ``mirror_side`` (rule, min_pixels, source) as its training metadata."""
+    from .export import export_pixel_policy
+
     wrapped = MirrorSideStudent(student, mirror, min_pixels).eval()
-    info = {"mirror": mirror, "min_pixels": int(min_pixels), "source": str(source)}
+    info = {"mirror": mirror, "min_pixels": int(min_pixels), "source": source}
     export_pixel_policy(wrapped, out, {**training, "mirror_side": info})
     _strip_prefix(out, "student.")
     return str(out)

@@ -102,6 +102,9 @@ class SequenceCEM:
         self.searched = 0  # (re-)plans made
         self.changed = 0  # of them, those where a sequence other than the incumbent won
         self.switched = 0  # episodes put on the other side (with mirror)
+        # mirror="roll": (env, idx) -> the side [len(idx)] of a new episode (True: the mirror image); a caller
+        # that fixes the sides itself (distill --mirror-side) puts its own rule here
+        self.side_rule = self.side_by_roll
         self.reset(0)
 
     def reset(self, n: int, mask=None) -> None:
@@ -164,7 +167,7 @@ class SequenceCEM:
         cold = np.flatnonzero(env._active & (~self.planned | (env.steps < self.t0) | (env.steps == 0)))
         fresh = np.zeros(len(self.planned), dtype=bool)
         fresh[cold] = True
-        self.mirrored[cold] = self.side_by_roll(env, cold) if c.mirror == "roll" else False  # a new episode's side
+        self.mirrored[cold] = self.side_rule(env, cold) if c.mirror == "roll" else False  # a new episode's side
         warm = (np.flatnonzero(env._active & ~fresh & (env.steps - self.t0 >= c.replan_every))
                 if c.replan_every else np.zeros(0, dtype=np.int64))
         per = max(1, c.max_copies // c.population)
