@@ -53,10 +53,10 @@ class RecordedCEM(SequenceCEM):
 
 def mirrored(teacher, obs: dict):
     """The teacher's mirror image: its action [n, 4] for the reflected observation, reflected back."""
-    from training.symmetry import mirror_action, mirror_obs
+    from training.symmetry import act_mirrored
 
-    gp, pr = mirror_obs(obs["gap_points"], obs["proprio"])
-    return mirror_action(teacher({"gap_points": gp, "proprio": pr})[0])
+    return act_mirrored(lambda o: teacher(o)[0], obs["gap_points"], obs["proprio"],
+                        np.ones(len(obs["proprio"]), dtype=bool))
 
 
 def main(argv=None) -> int:

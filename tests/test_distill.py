@@ -1215,3 +1215,32 @@ def test_a_mirror_side_run_plans_the_cem_on_the_collectors_sides_and_exports_the
     assert pol.hidden == SMALL["hidden"] + 2
     assert pol.meta["training"]["mirror_side"]["mirror"] == "positive"
     assert "in the mirror-side frame" in pol.meta["training"]["algorithm"]
+
+
+def test_the_mirror_side_collector_flies_a_teacher_driven_mirrored_episode_as_the_teachers_mirror_image(teacher):
+    """beta = 1: the env flies the label reflected, so the next stored last action (student frame) is the
+    stored label; and an episode whose first frame shows no gap latches at its first frame that does."""
+    from gaprt.contract import PROPRIO_SLICES
+
+    args = DistillArgs(teacher=teacher, gaps="hard", num_envs=8, chunk_len=4, max_episode_steps=30,
+                       mirror_side="positive", **SMALL)
+    groups = make_groups(args)
+    col = Collector(groups, args.hidden, np.random.default_rng(0), mirror_side="positive")
+    col.reset(0, beta=1.0)
+    buf = ChunkBuffer(64, 4, args.hidden)
+    st = col.collect(make_student(args), buf, 4, beta=1.0)
+    assert col.side.any() and not col.side.all()
+    b = buf.get(np.sort(st["slots"]))
+    order = np.argsort(np.argsort(st["slots"]))
+    pro, lab = b["proprio"].numpy()[order], b["label"].numpy()[order]
+    np.testing.assert_allclose(pro[:, 1:, PROPRIO_SLICES["last_action"]], lab[:, :-1], atol=1e-6)
+    # the late latch
+    img = col._cat("image").copy()
+    blind = img.copy()
+    blind[:, 1] = 1.0
+    col.start[:] = True
+    col._latch_sides(blind)
+    assert not col.latched.any() and not col.side.any()
+    col.start[:] = False
+    col._latch_sides(img)
+    assert col.latched.all() and col.side.any()

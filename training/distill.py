@@ -70,7 +70,7 @@ from .onnx_import import is_onnx, pixel_student_from_onnx
 from .runlog import checkpoint_file
 from .self_reset import PoolEntry, StatePool, stack_states
 from .sequence_cem import CEMConfig, SequenceCEMTeacher
-from .symmetry import ACTION_SIGN, PROPRIO_SIGN, mirror_action, mirror_obs
+from .symmetry import ACTION_SIGN, PROPRIO_SIGN, act_mirrored
 from .student import GAP_MOMENT_DIM, PixelPolicy, chunk_losses, gap_moments, grow_student
 
 
@@ -517,10 +517,17 @@ class Collector:
 
             if mirror_side not in MIRROR_SIDES:
                 raise ValueError(f"mirror_side must be one of {MIRROR_SIDES}, got {mirror_side!r}")
+            if self_reset_prob > 0 or any(hasattr(g.teacher, "search") and not isinstance(g.teacher, SequenceCEMTeacher)
+                                          for g in groups):
+                raise ValueError("mirror_side goes with a point or CEM teacher and no self_reset")
             self.axis = GapAxis()
-            self.side = np.zeros(sum(g.env.num_envs for g in groups), bool)  # flying the mirror image
+            n = sum(g.env.num_envs for g in groups)
+            self.side = np.zeros(n, bool)  # flying the mirror image
+            self.latched = np.zeros(n, bool)
             for g in groups:  # a CEM teacher plans each episode on the side the collector fixed
-                if hasattr(g.teacher, "search"):
+                if isinstance(g.teacher, SequenceCEMTeacher):
+                    if g.teacher.search.cfg.mirror != "roll":
+                        raise ValueError("with mirror_side a CEM teacher needs mirror='roll' (its sides come from here)")
                     g.teacher.search.side_rule = lambda env, idx, sl=g.sl: self.side[sl][idx]
         self.fail_weight = float(fail_weight)  # DistillArgs.fail_weight
         self.hopeless_weight = float(hopeless_weight)  # DistillArgs.hopeless_weight
@@ -670,29 +677,37 @@ class Collector:
         teacher plans around it itself)."""
         sfx, out = self.teacher_suffix, []
         for g, o in zip(self.groups, self.obs):
-            gp, pr = o.get("gap_points" + sfx, o["gap_points"]), o.get("proprio" + sfx, o["proprio"])
-            f = self.side[g.sl] if self.mirror_side and not hasattr(g.teacher, "search") else None
-            if f is not None and f.any():
-                gp, pr = gp.copy(), pr.copy()
-                gp[f], pr[f] = mirror_obs(gp[f], pr[f])
-            a = np.asarray(g.teacher({"gap_points": gp, "proprio": pr})[0])
-            if f is not None and f.any():
-                a = a.copy()
-                a[f] = mirror_action(a[f])
-            out.append(a)
+            o = {"gap_points": o.get("gap_points" + sfx, o["gap_points"]), "proprio": o.get("proprio" + sfx, o["proprio"])}
+            if self.mirror_side and not isinstance(g.teacher, SequenceCEMTeacher):
+                out.append(act_mirrored(lambda x, t=g.teacher: t(x)[0], o["gap_points"], o["proprio"], self.side[g.sl]))
+            else:
+                out.append(np.asarray(g.teacher(o)[0]))
         return np.concatenate(out)
 
     def _latch_sides(self, image: np.ndarray) -> None:
-        """Fix the side of the episodes that start at this step from their first frame ``image`` [N, 2, H, W]
-        (env frame), as training.mirror_side.MirrorSideStudent does (a frame showing fewer than its 8 gap
-        pixels flies the student's own side; the simulator's start states show 30-100)."""
-        from .mirror_side import pick_side
+        """Fix the sides from this step's frames ``image`` [N, 2, H, W] (env frame), as the mirror-side graph
+        does (training.mirror_side.latch): an episode starts unlatched, flying the student's own side, and
+        latches at its first frame showing MIN_PIXELS of the gap (the simulator's start states show 30-100).
+        A CEM teacher re-plans an episode latched after its first step on its new side."""
+        from .mirror_side import MIN_PIXELS, latch
 
-        st = np.flatnonzero(self.start)
-        if len(st):
-            with torch.no_grad():
-                angle, n = self.axis(torch.from_numpy(image[st]))
-            self.side[st] = (pick_side(angle, self.mirror_side) & (n >= 8)).numpy()
+        self.latched[self.start] = False
+        self.side[self.start] = False
+        todo = np.flatnonzero(~self.latched)
+        if not len(todo):
+            return
+        with torch.no_grad():
+            angle, n = self.axis(torch.from_numpy(image[todo]))
+            side, latched = latch(angle, n, torch.from_numpy(self.side[todo]).float(), torch.zeros(len(todo)),
+                                  self.mirror_side, MIN_PIXELS)
+        side, latched = side.numpy() > 0.5, latched.numpy() > 0.5
+        late = todo[latched & side & ~self.start[todo]]  # planned on the student's own side so far
+        self.side[todo], self.latched[todo] = side, latched
+        for g in self.groups:
+            m = np.zeros(self.N, bool)
+            m[late] = True
+            if isinstance(g.teacher, SequenceCEMTeacher) and m[g.sl].any():
+                g.teacher.forget(m[g.sl])
 
     @torch.no_grad()
     def collect(self, student: PixelPolicy, buffer: ChunkBuffer, steps_per_env: int, beta: float) -> dict:
@@ -747,6 +762,8 @@ class Collector:
                 sure = np.concatenate([g.teacher.plan_passes() for g in self.groups])
                 w = (np.ones(N, np.float32) if w is None else w) * np.where(sure, 1.0, self.hopeless_weight).astype(np.float32)
             aux = np.concatenate([gap_moments(o.get("gap_points_clean", o["gap_points"])) for o in self.obs])
+            if self.mirror_side:
+                aux[self.side] = np.nan  # the env's frame: not the stored image's (aux_weight is refused)
             buffer.write(slots[k], j, image, proprio, a_t, self.start, w, aux)
             se = ((a_s - a_t) ** 2).mean(axis=1)
             se_all += float(se.sum())
@@ -1033,6 +1050,9 @@ def init_student(student: PixelPolicy, args: DistillArgs) -> dict:
     for k in ("averaged_from", "init_from"):
         if tr.get(k):
             lineage[k] = tr[k]
+    side = (tr.get("mirror_side") or {}).get("mirror") if is_onnx(args.init_from) else (tr["args"].get("mirror_side") or None)
+    if side:  # a mirror-side source (models/pixel.onnx since session 31): the run gets the student inside
+        lineage["mirror_side"] = side
     return lineage
 
 
@@ -1163,6 +1183,10 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
             raise ValueError(f"{ckpt_path}: the run was started {'with' if had else 'without'} --aux-weight (its student "
                              f"{'has' if had else 'has no'} auxiliary head); resume it "
                              f"{'with one > 0' if had else 'without'}, or start a new run with --init-from {out}")
+        was = ck["args"].get("mirror_side") or ""
+        if was != args.mirror_side:
+            raise ValueError(f"{ckpt_path}: the run was started with --mirror-side {was or '(off)'}; resume it with the "
+                             "same (its buffer and student are in that frame)")
         student.load_state_dict(ck["student"])
         opt.load_state_dict(ck["opt"])
         start_iter = int(ck["iteration"])
@@ -1174,6 +1198,11 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
         log(f"student initialised from {init_from['path']} ({init_from['iterations']} iterations, "
             f"{init_from['env_steps']:,} env steps, teachers {[t.get('path') for t in init_from['teachers']]})"
             + (f", grown from {init_from['grown_from']}" if init_from.get("grown_from") else ""))
+        if (init_from.get("mirror_side") or "") != args.mirror_side:
+            log(f"note: the source flies in the mirror-side frame ({init_from.get('mirror_side') or 'off'}), this run "
+                f"trains {'in it (' + args.mirror_side + ')' if args.mirror_side else 'the student plain'}: its "
+                "student starts from a policy of another frame" + ("" if args.mirror_side else
+                                                                  "; wrap the result with `gaprt-train mirror-side`"))
     (out / "args.json").write_text(json.dumps(asdict(args), indent=2))
     teachers = _teacher_info(groups)
     ema = None
@@ -1551,6 +1580,11 @@ def run(ns: argparse.Namespace) -> int:
         return 2
     if args.cem_mirror and not args.teacher_cem:
         print("error: --cem-mirror needs --teacher-cem", file=sys.stderr)
+        return 2
+    if args.mirror_side and (args.cem_mirror or args.teacher_lookahead > 1 or args.self_reset_prob > 0
+                             or args.aux_weight > 0):
+        print("error: --mirror-side fixes the sides itself: not with --cem-mirror, --teacher-lookahead, --self-reset "
+              "or --aux-weight", file=sys.stderr)
         return 2
     if args.hopeless_weight != 1.0 and not (0 <= args.hopeless_weight < math.inf and args.teacher_cem >= 3):
         print(f"error: --hopeless-weight needs --teacher-cem and a finite weight >= 0 (got {args.hopeless_weight})",

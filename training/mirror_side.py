@@ -31,6 +31,7 @@ from gaprt.contract import CAMERA
 from .symmetry import ACTION_SIGN, PROPRIO_SIGN
 
 MIRROR_SIDES = ("positive", "negative")
+MIN_PIXELS = 8  # gap pixels a frame must show for the side to be latched (the simulator's start states show 30-100)
 
 
 class GapAxis(nn.Module):
@@ -74,7 +75,7 @@ class MirrorSideStudent(nn.Module):
     ``forward(image [B, 2, H, W], proprio [B, 12], h [1, B, hidden + 2])`` -> (action [B, 4]
     normalised, command [B, 4] physical, h_out [1, B, hidden + 2]), as the student's ``step``."""
 
-    def __init__(self, student: nn.Module, mirror: str = "positive", min_pixels: int = 8):
+    def __init__(self, student: nn.Module, mirror: str = "positive", min_pixels: int = MIN_PIXELS):
         super().__init__()
         check_rule(mirror, min_pixels)
         self.student = student
@@ -93,9 +94,7 @@ class MirrorSideStudent(nn.Module):
         H = self.inner_hidden
         side, latched = h[0, :, H], h[0, :, H + 1]
         angle, n = self.axis(image)
-        now = (latched < 0.5) & (n >= self.min_pixels)
-        side = torch.where(now, pick_side(angle, self.mirror).float(), side)
-        latched = torch.where(now, torch.ones_like(latched), latched)
+        side, latched = latch(angle, n, side, latched, self.mirror, self.min_pixels)
         flip = side > 0.5
         img, pro = mirror_rows(image, proprio, flip, self.proprio_sign)
         action, _, h_gru = self.student.step(img, pro, h[..., :H])
@@ -118,7 +117,17 @@ def pick_side(angle: torch.Tensor, mirror: str) -> torch.Tensor:
     return angle > 0.0 if mirror == "positive" else angle < 0.0
 
 
-def mirror_side_onnx(source: str, out: str, mirror: str = "positive", min_pixels: int = 8) -> str:
+def latch(angle: torch.Tensor, n: torch.Tensor, side: torch.Tensor, latched: torch.Tensor, mirror: str,
+          min_pixels: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The side-latch step, the graph's and distillation's: rows not yet ``latched`` whose frame shows at
+    least ``min_pixels`` gap pixels (``n``) take the side of their axis ``angle``. Returns (side, latched),
+    float 0 / 1."""
+    now = (latched < 0.5) & (n >= min_pixels)
+    return (torch.where(now, pick_side(angle, mirror).to(side.dtype), side),
+            torch.where(now, torch.ones_like(latched), latched))
+
+
+def mirror_side_onnx(source: str, out: str, mirror: str = "positive", min_pixels: int = MIN_PIXELS) -> str:
     """Write ``out``: the pixel policy ``source`` (.onnx) wrapped in :class:`MirrorSideStudent`,
     with the source's training metadata plus ``mirror_side`` (rule, min_pixels, source)."""
     from .onnx_import import pixel_student_from_onnx
@@ -129,7 +138,7 @@ def mirror_side_onnx(source: str, out: str, mirror: str = "positive", min_pixels
     return export_mirror_side(student, out, training, mirror, min_pixels, str(source))
 
 
-def export_mirror_side(student: nn.Module, out, training: dict, mirror: str = "positive", min_pixels: int = 8,
+def export_mirror_side(student: nn.Module, out, training: dict, mirror: str = "positive", min_pixels: int = MIN_PIXELS,
                        source: str = "") -> str:
     """Export ``student`` wrapped in :class:`MirrorSideStudent` to ``out`` (.onnx), ``training`` plus
     ``mirror_side`` (rule, min_pixels, source) as its training metadata."""

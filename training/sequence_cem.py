@@ -28,7 +28,7 @@ import numpy as np
 from sim_bridge.env import EnvConfig, GapVecEnv
 
 from .lookahead import flight_scores, ghost_copies
-from .symmetry import mirror_action, mirror_obs
+from .symmetry import act_mirrored
 
 
 MIRROR_RULES = ("", "start", "stuck", "roll")  # CEMConfig.mirror
@@ -127,16 +127,7 @@ class SequenceCEM:
         out = np.zeros((env.num_envs, 4))
         if not len(live):
             return out
-        o = {k: v[live] for k, v in obs.items()} if len(live) < env.num_envs else dict(obs)
-        flip = np.flatnonzero(mirrored[live])
-        if len(flip):
-            gp, pr = mirror_obs(o["gap_points"][flip], o["proprio"][flip])
-            o["gap_points"], o["proprio"] = o["gap_points"].copy(), o["proprio"].copy()
-            o["gap_points"][flip], o["proprio"][flip] = gp, pr
-        a = np.asarray(self.act(o), dtype=np.float64)
-        if len(flip):
-            a[flip] = mirror_action(a[flip])
-        out[live] = a
+        out[live] = act_mirrored(self.act, obs["gap_points"][live], obs["proprio"][live], mirrored[live])
         return out
 
     @staticmethod

@@ -51,6 +51,17 @@ def mirror_action(action):
     return action * _like(ACTION_SIGN, action)
 
 
+def act_mirrored(act, gap_points: np.ndarray, proprio: np.ndarray, flip: np.ndarray) -> np.ndarray:
+    """A point policy's actions [n, 4] (``act(obs) -> [n, 4]``, one call), its mirror image's on the rows
+    ``flip`` [n] (bool): asked about the reflected observation, the action reflected back."""
+    if flip.any():
+        gap_points, proprio = gap_points.copy(), proprio.copy()
+        gap_points[flip], proprio[flip] = mirror_obs(gap_points[flip], proprio[flip])
+    a = np.array(act({"gap_points": gap_points, "proprio": proprio}), dtype=np.float64)
+    a[flip] = mirror_action(a[flip])
+    return a
+
+
 def _like(sign: np.ndarray, x):
     if isinstance(x, np.ndarray):
         return sign.astype(x.dtype, copy=False)
