@@ -680,8 +680,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "the task's reflection y -> -y). The side is latched at the first frame that shows "
                                    "--min-pixels of the gap: the mirror image where the principal axis of the gap's "
                                    "pixels is rolled > 0 (--mirror positive) or < 0 (negative). A learned student is "
-                                   "not symmetric (session 31: the shipped one passed ~91.5%% of the hard tasks "
-                                   "rolled < 0 and ~86%% of those rolled > 0), so this flies both halves as it flies "
+                                   "not symmetric (session 31: session 26's passed ~91.5% of the mirror-symmetric hard "
+                                   "gaps rolled < 0 and ~86% of those rolled > 0), so this flies both halves as it flies "
                                    "the better one. One network pass per step; the recurrent state grows by 2 "
                                    "(side, latched) and still starts at zeros (training/mirror_side.py).")
     p.add_argument("source", help="pixel policy (.onnx), e.g. from `gaprt-train export`")
