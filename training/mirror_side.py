@@ -2,20 +2,21 @@
 
 The task is symmetric under the reflection y -> -y of the wall frame (``training.symmetry``): a
 mirror-symmetric gap rolled by r reflects to the same gap rolled by -r. A learned student is not:
-session 26's passes ~91.5% of the mirror-symmetric `hard` gaps rolled < 0 and ~86% of those rolled
-> 0 (1000 episodes of each of seeds 0-3). Its mirror image, the student asked about the reflected
-observation (image columns reversed, proprioception mirrored) with its action reflected back,
-flies a task the way the student flies the task's reflection. Flying the mirror image where the gap is rolled > 0 therefore
-flies both halves as the student flies the better one.
+session 26's passes ~91.5% of the mirror-symmetric `hard` gaps rolled < 0 and ~86% of those
+rolled > 0 (1000 episodes of each of seeds 0-3). Its mirror image, the student asked about the reflected
+observation (image columns reversed, proprioception mirrored) with its action reflected back, flies
+a task the way the student flies the task's reflection. Flying the mirror image where the gap is
+rolled > 0 therefore flies both halves as the student flies the better one.
 
 The side must come from what the policy sees, and be fixed for a flight (the GRU state is each
 side's own). :class:`MirrorSideStudent` takes it from the gap's long axis at first sight: the
 principal axis of the non-wall pixels inside the image circle (the mask channel), whose angle from
-the image's u axis (towards +v) follows the gap roll in the simulator's start states (mean
-absolute error 1.2 deg over 2000 mirror-symmetric tasks rolled 5-85 deg). At an episode's first
-frame that shows at least ``min_pixels`` of the gap the side is latched: the mirror image where the axis angle is > 0
-(``mirror="positive"``) or < 0 (``"negative"``), the student elsewhere. Until then the student flies.
-Near 0 and 90 deg of roll, where the sign is ambiguous, the two sides are nearly the same task.
+the image's u axis (towards +v) follows the gap roll in the simulator's start states (mean absolute
+error 1.2 deg over 2000 mirror-symmetric tasks rolled 5-85 deg). At an episode's first frame that
+shows at least ``min_pixels`` of the gap the side is latched: the mirror image where the axis angle
+is > 0 (``mirror="positive"``) or < 0 (``"negative"``), the student elsewhere. Until then the
+student flies. Near 0 and 90 deg of roll, where the sign is ambiguous, the two sides are nearly the
+same task.
 
 One network pass per step: a latched row's input is mirrored before the pass and its action after,
 so the cost is the student's plus the moments of one mask. The recurrent state is the student's GRU
