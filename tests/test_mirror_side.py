@@ -118,6 +118,11 @@ def test_the_shipped_file_is_its_student_flown_on_the_side_it_was_wrapped_for(st
     from gaprt.policy import OnnxPolicy
     from training.onnx_import import _load_graph
 
+    from training.onnx_import import _check_pixel_against_graph
+
     meta, _, _ = _load_graph(Path(MODEL), "pixel")
     assert meta["training"]["mirror_side"]["mirror"] == "positive"
     assert OnnxPolicy(MODEL).hidden == student.hidden + 2
+    _check_pixel_against_graph(MirrorSideStudent(student, "positive"), Path(MODEL))  # raises where they differ
+    with pytest.raises(ValueError, match="differs from the graph"):
+        _check_pixel_against_graph(MirrorSideStudent(student, "negative"), Path(MODEL))

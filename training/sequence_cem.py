@@ -127,7 +127,8 @@ class SequenceCEM:
         out = np.zeros((env.num_envs, 4))
         if not len(live):
             return out
-        out[live] = act_mirrored(self.act, obs["gap_points"][live], obs["proprio"][live], mirrored[live])
+        rows = (lambda x: x) if len(live) == env.num_envs else (lambda x: x[live])  # no copy when all fly
+        out[live] = act_mirrored(self.act, rows(obs["gap_points"]), rows(obs["proprio"]), rows(mirrored))
         return out
 
     @staticmethod
