@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from sim_bridge.env import EnvConfig, GapVecEnv
-from training.mirror_side import MirrorSideStudent
+from training.mirror_side import GapAxis, MirrorSideStudent
 from training.onnx_import import pixel_student_from_onnx
 from training.symmetry import ACTION_SIGN, PROPRIO_SIGN
 
@@ -42,7 +42,7 @@ def _t(x):
 
 def test_the_gap_axis_in_a_first_frame_follows_the_gap_roll(student, frames):
     obs, roll, sym = frames
-    angle, n = MirrorSideStudent(student).gap_axis(_t(obs["image"]))
+    angle, n = GapAxis()(_t(obs["image"]))
     angle = np.degrees(angle.numpy())
     assert n.min() >= 8  # every start state shows the gap
     m = sym & (np.abs(roll) > 10) & (np.abs(roll) < 80)

@@ -197,11 +197,11 @@ def cmd_export(args) -> int:
 
 
 def cmd_mirror_side(args) -> int:
-    from .mirror_side import mirror_side_onnx
+    from .mirror_side import mirror_side_onnx, rolled
 
     out = mirror_side_onnx(args.source, args.out, args.mirror, args.min_pixels)
     print(f"wrote {out}: {args.source}, or its mirror image where the gap's axis at first sight is "
-          f"rolled {'> 0' if args.mirror == 'positive' else '< 0'}")
+          f"rolled {rolled(args.mirror)}")
     return 0
 
 

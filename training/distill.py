@@ -517,8 +517,9 @@ class Collector:
 
             if mirror_side not in MIRROR_SIDES:
                 raise ValueError(f"mirror_side must be one of {MIRROR_SIDES}, got {mirror_side!r}")
-            if self_reset_prob > 0 or any(hasattr(g.teacher, "search") and not isinstance(g.teacher, SequenceCEMTeacher)
-                                          for g in groups):
+            from .lookahead import LookaheadTeacher
+
+            if self_reset_prob > 0 or any(isinstance(g.teacher, LookaheadTeacher) for g in groups):
                 raise ValueError("mirror_side goes with a point or CEM teacher and no self_reset")
             self.axis = GapAxis()
             n = sum(g.env.num_envs for g in groups)
@@ -701,13 +702,12 @@ class Collector:
             side, latched = latch(angle, n, torch.from_numpy(self.side[todo]).float(), torch.zeros(len(todo)),
                                   self.mirror_side, MIN_PIXELS)
         side, latched = side.numpy() > 0.5, latched.numpy() > 0.5
-        late = todo[latched & side & ~self.start[todo]]  # planned on the student's own side so far
+        late = np.zeros(self.N, bool)  # latched on the mirror image after the first step: planned on the other side
+        late[todo[latched & side & ~self.start[todo]]] = True
         self.side[todo], self.latched[todo] = side, latched
-        for g in self.groups:
-            m = np.zeros(self.N, bool)
-            m[late] = True
-            if isinstance(g.teacher, SequenceCEMTeacher) and m[g.sl].any():
-                g.teacher.forget(m[g.sl])
+        for g in self.groups if late.any() else ():
+            if isinstance(g.teacher, SequenceCEMTeacher) and late[g.sl].any():
+                g.teacher.forget(late[g.sl])
 
     @torch.no_grad()
     def collect(self, student: PixelPolicy, buffer: ChunkBuffer, steps_per_env: int, beta: float) -> dict:
@@ -1092,8 +1092,10 @@ def training_metadata(ck: dict, run_dir: str | Path) -> dict:
     if float(a.get("aux_weight") or 0.0) > 0:
         labels += f"; an auxiliary loss on the gap's centre and covariance, weight {float(a['aux_weight']):g}"
     if a.get("mirror_side"):
+        from .mirror_side import rolled
+
         labels += (f"; in the mirror-side frame: the episodes whose gap axis at first sight is rolled "
-                   f"{'> 0' if a['mirror_side'] == 'positive' else '< 0'} flown, stored and labelled mirrored")
+                   f"{rolled(a['mirror_side'])} flown, stored and labelled mirrored")
     return {"algorithm": f"online distillation: behaviour cloning + DAgger ({labels})",
             "teachers": ck.get("teachers", []),
             "gaps": [a["gaps"]] + ([a["gaps2"]] if a.get("gaps2") else []),

@@ -88,9 +88,6 @@ class MirrorSideStudent(nn.Module):
         self.register_buffer("proprio_sign", torch.as_tensor(PROPRIO_SIGN))
         self.register_buffer("action_sign", torch.as_tensor(ACTION_SIGN))
 
-    def gap_axis(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.axis(image)
-
     def forward(self, image: torch.Tensor, proprio: torch.Tensor, h: torch.Tensor):
         H = self.inner_hidden
         side, latched = h[0, :, H], h[0, :, H + 1]
@@ -111,6 +108,11 @@ def check_rule(mirror: str, min_pixels: int) -> None:
         raise ValueError(f"mirror must be one of {MIRROR_SIDES}, got {mirror!r}")
     if min_pixels < 1:
         raise ValueError(f"min_pixels must be >= 1, got {min_pixels}")
+
+
+def rolled(mirror: str) -> str:
+    """The rule ``mirror``'s roll sign in words: "> 0" (positive) or "< 0" (negative)."""
+    return "> 0" if mirror == "positive" else "< 0"
 
 
 def pick_side(angle: torch.Tensor, mirror: str) -> torch.Tensor:

@@ -76,9 +76,11 @@ def write_card(model: str, evals: dict[str, str], commands: list[str], notes: st
             row += f"; the mean of {len(ft['averaged_from'])} snapshots: {', '.join(ft['averaged_from'])}"
         lines.append(f"| fine-tune {i} | {row} |")
     if tr.get("mirror_side"):  # `gaprt-train mirror-side`
+        from .mirror_side import rolled
+
         ms = tr["mirror_side"]
         lines.append(f"| side | {ms['source']}, or its mirror image where the gap's axis at first sight (at least "
-                     f"{ms['min_pixels']} gap pixels) is rolled {'> 0' if ms['mirror'] == 'positive' else '< 0'} "
+                     f"{ms['min_pixels']} gap pixels) is rolled {rolled(ms['mirror'])} "
                      "(`gaprt-train mirror-side`, training/mirror_side.py) |")
     starts, src = [], tr.get("init_from")
     while isinstance(src, dict):  # `gaprt-train distill --init-from`, the latest outermost
