@@ -32,6 +32,7 @@ from gaprt.contract import (
     IMAGE_SHAPE,
     N_GAP_POINTS,
     PROPRIO_DIM,
+    PROPRIO_SLICES,
     TWR_MIN,
     action_to_command,
     assemble_proprio,
@@ -53,6 +54,7 @@ except ImportError:  # pragma: no cover
 
 OUTCOMES = ("running", "success", "collision", "out_of_box", "timeout")
 SUCCESS, COLLISION, OUT_OF_BOX, TIMEOUT = 1, 2, 3, 4
+_LAST_ACTION = PROPRIO_SLICES["last_action"]  # proprio columns that sensor latency does not delay
 
 
 @dataclass(frozen=True)
@@ -64,7 +66,9 @@ class NoiseConfig:
     velocity_m_s: float = 0.0  # std of body velocity, m/s
     accel_m_s2: float = 0.0  # std of the accelerometer, m/s^2
     depth_m: float = 0.0  # std of depth pixels (renderer), m
-    latency_steps: tuple[int, int] = (0, 0)  # observation delay range in control steps (per episode)
+    # sensor delay range in control steps (per episode): the gap points, image, attitude, velocity and
+    # accelerometer are read that many steps late; last_action is the policy's own, so never late
+    latency_steps: tuple[int, int] = (0, 0)
 
     @classmethod
     def from_dict(cls, noise: dict | None) -> "NoiseConfig":
@@ -489,15 +493,16 @@ class GapVecEnv:
         """Make env i a copy of ``src``'s env ``idx[i]`` (the body, its task and the episode so far)
         and return the copies' observations: stepping a copy with the same actions flies what the
         source would (lookahead search flies them ahead). Both envs must share the gap set and
-        scales and have no observation latency or noise (the copies would not see the same)."""
+        scales. The copies are exact: this env must have no sensor noise or latency, and a source's
+        are not copied (its copies read its true state, as a privileged teacher does)."""
         idx = np.asarray(idx, dtype=np.int64)
         if idx.shape != (self.num_envs,):
             raise ValueError(f"copy_state_from needs {self.num_envs} source indices, got shape {idx.shape}")
         if (self._polys.shape != src._polys.shape or not np.array_equal(self._polys, src._polys)
                 or not np.array_equal(self._thickness, src._thickness)):
             raise ValueError("copy_state_from needs the same gap set and gap scales in both envs")
-        if self._hist_len > 1 or src._hist_len > 1 or self.cfg.noise.any or src.cfg.noise.any:
-            raise ValueError("copy_state_from needs envs without observation noise or latency")
+        if self._hist_len > 1 or self.cfg.noise.any:
+            raise ValueError("copy_state_from makes exact copies: it needs an env without sensor noise or latency")
         for name in self._EPISODE_STATE:
             setattr(self, name, np.ascontiguousarray(getattr(src, name)[idx]))
         return self._observe()
@@ -594,8 +599,10 @@ class GapVecEnv:
         return obs
 
     def _delay(self, pts, pro, img, idx):
-        """Observation latency: the observation (and image) from ``latency`` steps ago, per env.
-        Images are kept as depth mm (uint16) + mask, so a delayed depth is rounded to 1 mm."""
+        """Sensor latency: the gap points, proprioception and image from ``latency`` steps ago, per env,
+        but the last action of this step (the policy knows what it sent, as ``gaprt fly`` does; before
+        session 32 it was delayed with the rest). Images are kept as depth mm (uint16) + mask, so a
+        delayed depth is rounded to 1 mm."""
         hi = self._hist_img
         if idx is None:
             self._hist_i = (self._hist_i + 1) % self._hist_len
@@ -616,7 +623,9 @@ class GapVecEnv:
             img = np.empty(h.shape, np.float32)
             np.multiply(h[:, 0], np.float32(0.001), out=img[:, 0])
             img[:, 1] = h[:, 1]
-        return self._hist_pts[j, rows], self._hist_pro[j, rows], img
+        late_pro = self._hist_pro[j, rows]
+        late_pro[:, _LAST_ACTION] = pro[:, _LAST_ACTION]
+        return self._hist_pts[j, rows], late_pro, img
 
     def render(self, idx: np.ndarray | None = None) -> np.ndarray:
         """Depth + mask frames [N, 2, 128, 128] float32 from the body-mounted fisheye

@@ -364,6 +364,31 @@ def test_a_cem_teacher_forgets_the_plans_of_restored_envs(teacher):
     np.testing.assert_array_equal(g.teacher.search.planned, [False, True, False])
 
 
+def test_a_cem_teacher_plans_on_the_true_state_of_a_noisy_env(teacher, tmp_path, capsys):
+    """With sensor noise and latency on the student, the CEM teacher's copies fly the true state and it
+    reads the clean observation: its labels are those it gives on a noise-free env in the same state."""
+    kw = dict(teacher=teacher, num_envs=3, teacher_cem=8, cem_knots=1, cem_knot_steps=20)
+    clean = make_groups(DistillArgs(**kw))[0]
+    noisy = make_groups(DistillArgs(**kw, noise={"accel_m_s2": 0.5, "latency_steps": [2, 2]}))[0]
+    oc, _ = clean.env.reset(seed=4)
+    on, _ = noisy.env.reset(seed=4)
+    for _ in range(3):  # a few steps, so that the late readings differ from the present
+        a = np.tile(HOVER_ACTION, (3, 1))
+        a[:, 2] = 0.3
+        oc = clean.env.step(a)[0]
+        on = noisy.env.step(a)[0]
+    assert not np.array_equal(on["proprio"], on["proprio_clean"])
+    np.testing.assert_array_equal(on["proprio_clean"], oc["proprio"])
+    want = clean.teacher(oc)[0]
+    got = noisy.teacher({"gap_points": on["gap_points_clean"], "proprio": on["proprio_clean"]})[0]
+    np.testing.assert_array_equal(got, want)
+    assert noisy.teacher.search.planned.all()
+    _, ns = _cli(["distill", "--teacher", teacher, "--out", str(tmp_path / "n"), "--teacher-cem", "8",
+                  "--noise", "latency_steps=0,2", "--teacher-sees-noise"])
+    assert run(ns) == 2 and "--teacher-sees-noise" in capsys.readouterr().err
+    assert not (tmp_path / "n").exists()
+
+
 def test_buffer_loss_is_the_label_weighted_mean():
     """Two chunks, the second weighing 3x: buffer_loss is the weighted mean of their losses."""
     from training.student import chunk_loss

@@ -450,12 +450,17 @@ def test_latency_delays_proprio_by_two_steps():
         clean_hist.append(oc)
         late_hist.append(ol)
     assert np.array_equal(late_hist[0]["proprio"], clean_hist[0]["proprio"])
+    sensors = np.ones(PROPRIO_DIM, bool)
+    sensors[PROPRIO_SLICES["last_action"]] = False
     for t in range(1, steps + 1):
         src = max(t - 2, 0)
-        assert np.array_equal(late_hist[t]["proprio"], clean_hist[src]["proprio"]), t
+        # the sensors read two steps late; the last action is the one just sent, as in `gaprt fly`
+        assert np.array_equal(late_hist[t]["proprio"][:, sensors], clean_hist[src]["proprio"][:, sensors]), t
+        assert np.array_equal(late_hist[t]["proprio"][:, ~sensors], clean_hist[t]["proprio"][:, ~sensors]), t
         assert np.array_equal(late_hist[t]["gap_points"], clean_hist[src]["gap_points"]), t
         if t >= 3:
-            assert not np.array_equal(late_hist[t]["proprio"], clean_hist[t]["proprio"])
+            assert not np.array_equal(late_hist[t]["proprio"][:, sensors], clean_hist[t]["proprio"][:, sensors])
+            assert not np.array_equal(late_hist[t]["proprio"][:, ~sensors], clean_hist[src]["proprio"][:, ~sensors])
 
 
 def test_latency_delays_the_image_too():

@@ -51,6 +51,21 @@ def test_copy_refuses_other_gaps_or_noisy_envs():
         GapVecEnv(3, "hard", autoreset=False).copy_state_from(src, np.arange(4))
 
 
+def test_a_copy_of_a_noisy_env_is_of_its_true_state():
+    """A noisy, late source is copied exactly: the copy reads the source's clean observation."""
+    cfg = EnvConfig(informed_reset_prob=0.0, noise=NoiseConfig(attitude_rad=0.05, latency_steps=(2, 2)))
+    src = GapVecEnv(4, "hard", config=cfg, autoreset=False)
+    src.reset(seed=0)
+    for _ in range(3):
+        o = src.step(np.tile(HOVER_ACTION, (4, 1)))[0]
+    copy = GapVecEnv(4, "hard", autoreset=False)
+    c = copy.copy_state_from(src, np.arange(4))
+    np.testing.assert_array_equal(copy.p, src.p)
+    np.testing.assert_array_equal(c["proprio"], o["proprio_clean"])
+    np.testing.assert_array_equal(c["gap_points"], o["gap_points_clean"])
+    assert not np.array_equal(c["proprio"], o["proprio"])
+
+
 def test_lookahead_keeps_every_pass_of_its_base_and_adds_some(base):
     r0 = run_episodes(base, "hard", 60, seed=1)
     la = LookaheadPolicy(base, "hard", LookaheadConfig(candidates=8, sigma=0.1))

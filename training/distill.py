@@ -174,7 +174,7 @@ class DistillArgs:
     """> 2: every label comes from the CEM-MPC around the teacher (training.sequence_cem) with this many
     offset sequences per episode and round: planned at an episode's start, re-planned every
     ``cem_replan_every`` steps from the state the student flew into. Not with ``teacher_lookahead``
-    or noise"""
+    or ``teacher_sees_noise``: with noise it plans on the true state, a privileged teacher"""
     cem_replan_every: int = 5
     """with ``teacher_cem``: control steps between re-plans"""
     cem_knots: int = 16
@@ -1459,8 +1459,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--teacher-cem", dest="teacher_cem", type=int, default=d.teacher_cem, metavar="P",
                    help="label every state with the CEM-MPC around the teacher, P offset sequences per episode and "
                         "round flown in copies of the env (training/sequence_cem.py: planned at an episode's start, "
-                        "re-planned every --cem-replan-every steps from the student's state); not with "
-                        "--teacher-lookahead or --noise (default 0: off)")
+                        "re-planned every --cem-replan-every steps from the student's state; with --noise on the true "
+                        "state); not with --teacher-lookahead or --teacher-sees-noise (default 0: off)")
     p.add_argument("--cem-replan-every", dest="cem_replan_every", type=int, default=d.cem_replan_every, metavar="N",
                    help=f"with --teacher-cem: control steps between re-plans (default {d.cem_replan_every})")
     p.add_argument("--cem-knots", dest="cem_knots", type=int, default=d.cem_knots, metavar="K",
@@ -1564,14 +1564,14 @@ def run(ns: argparse.Namespace) -> int:
         print(f"error: --aux-weight must be finite and >= 0 (got {args.aux_weight}), --aux-warmup-epochs >= 0 "
               f"(got {args.aux_warmup_epochs})", file=sys.stderr)
         return 2
-    if args.teacher_cem and (args.teacher_cem < 3 or args.teacher_lookahead > 1 or args.noise
+    if args.teacher_cem and (args.teacher_cem < 3 or args.teacher_lookahead > 1 or args.teacher_sees_noise
                              or min(args.cem_replan_every, args.cem_knots, args.cem_knot_steps, args.cem_rounds,
                                     args.cem_replan_rounds) < 1
                              or not 0 <= args.cem_stop_clearance_m <= CEMConfig.margin_scale_m):
         print("error: --teacher-cem needs P >= 3, --cem-replan-every, --cem-knots, --cem-knot-steps, --cem-rounds "
               "and --cem-replan-rounds >= 1, "
               f"--cem-stop-clearance in [0, {CEMConfig.margin_scale_m:g}], "
-              "clean sensors and no --teacher-lookahead", file=sys.stderr)
+              "no --teacher-lookahead and no --teacher-sees-noise (it plans on the true state)", file=sys.stderr)
         return 2
     lo, hi = args.self_reset_m
     if not (0 < args.fail_weight < math.inf and 0 <= args.self_reset_prob <= 1 and 0 < lo <= hi < math.inf

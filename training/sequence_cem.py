@@ -273,12 +273,11 @@ class SequenceCEM:
 class SequenceCEMTeacher:
     """A point teacher (``gaprt.policy.OnnxPolicy``: obs -> (action, command)) whose labels come from
     the CEM-MPC around it on the env it labels (an env with autoreset: an episode that restarts is
-    planned afresh). ``path`` and ``meta`` are the teacher's, for the run's records."""
+    planned afresh). ``path`` and ``meta`` are the teacher's, for the run's records. The plans fly exact
+    copies of the env's true state; on an env with sensor noise or latency, give it the clean
+    observation (``*_clean``, as ``distill`` does): it is a privileged teacher."""
 
     def __init__(self, policy, env: GapVecEnv, config: CEMConfig | None = None):
-        if env.cfg.noise.any:
-            raise ValueError("a CEM teacher needs an env without sensor noise or latency "
-                             "(its copies of the env would not see what the student sees)")
         cfg = config or CEMConfig(replan_every=5)
         if cfg.replan_every < 1:
             raise ValueError("a CEM teacher labels states another policy flew into: it needs replan_every >= 1")
