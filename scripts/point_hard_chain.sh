@@ -11,13 +11,14 @@
 # point_hard.onnx (PREFIX-pd.pt); stage 12 (sessions 15-16, ~50 min on one core) does it again with the
 # search's base re-set every 6 iterations: session 16's (PREFIX-pd2.pt); stages 13-15 (sessions 21-22, ~2.7 h
 # on one core) use the CEM-MPC over whole flights as the expert instead: session 21's (PREFIX-cem.pt), then
-# the shipped point_hard.onnx (PREFIX-cem3.pt), the last stage with 60% of its tasks among the steep gaps.
+# session 22's point_hard.onnx (PREFIX-cem3.pt), the last stage with 60% of its tasks among the steep gaps.
+# The shipped file is that policy wrapped (session 32, no training): `gaprt-train mirror-side` on its export.
 #
 # usage: scripts/point_hard_chain.sh PREFIX [TEACHER_ARGS...]
 #   PREFIX        run directories PREFIX-1 .. PREFIX-15, the stage averages PREFIX-4.pt .. PREFIX-7.pt
 #                 (PREFIX-6.pt: session 8's teacher), PREFIX.pt (session 9's), PREFIX-es.pt (session 12's
 #                 point_hard.onnx), PREFIX-pd.pt (session 15's), PREFIX-pd2.pt (session 16's), PREFIX-cem.pt
-#                 (session 21's), PREFIX-cem2.pt and PREFIX-cem3.pt (the shipped one, session 22's)
+#                 (session 21's), PREFIX-cem2.pt and PREFIX-cem3.pt (session 22's, inside the shipped one)
 #   TEACHER_ARGS  added to the PPO stages 1-8, e.g. --no-awareness (the paper's w/o-DA ablation);
 #                 not --reward, which the stages set themselves
 #   GAPRT_CHAIN_CHECK=1  run nothing: parse every stage's command line with gaprt-train's own parser
@@ -28,7 +29,7 @@
 # 150 iterations (stages 1-2 of the shipped chain predate that).
 set -euo pipefail
 if [ $# -lt 1 ] || [[ $1 == -* ]]; then
-    sed -n '2,28p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,29p' "$0" | sed 's/^# \{0,1\}//'
     exit 2
 fi
 prefix=$1
@@ -131,7 +132,8 @@ gaprt-train point-dagger --source "$prefix-cem2.pt" --out "$prefix-15" --iterati
     --candidates 64 --sigma 0.05 --lr 2e-4 --epochs 4 --eval-episodes 1000 --seed 7 --steep-fraction 0.6 \
     --steep-deg 60 --threads "${THREADS:-1}"
 missing "$prefix-cem3.pt" && gaprt-train average "$prefix-15"/it_0{08..18}.pt --out "$prefix-cem3.pt"
-echo "the shipped teacher's recipe: $prefix-cem3.pt (export with: gaprt-train export $prefix-cem3.pt --out FILE.onnx)"
+echo "the shipped teacher's recipe: $prefix-cem3.pt (export with: gaprt-train export $prefix-cem3.pt --out FILE.onnx;" \
+     "the shipped file is that flown on its better side: gaprt-train mirror-side FILE.onnx --out point_hard.onnx)"
 if [ -n "$check" ]; then
     PYTHONPATH="$(cd "$(dirname "$0")/.." && pwd)${PYTHONPATH:+:$PYTHONPATH}" "${PYTHON:-python3}" - "$checked" <<'EOF'
 import shlex

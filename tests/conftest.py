@@ -41,3 +41,17 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="session")
+def plain_teacher(tmp_path_factory) -> str:
+    """The shipped point teacher without its mirror-side wrapper (since session 32 models/point_hard.onnx
+    flies the mirror image on some gaps), for tests that compare the actor inside with the graph."""
+    pytest.importorskip("torch")
+    from training.mirror_side import unwrap_onnx
+    from training.onnx_import import point_actor_from_onnx
+
+    model = "models/point_hard.onnx"
+    if not point_actor_from_onnx(model)[1].get("mirror_side"):
+        return model
+    return unwrap_onnx(model, str(tmp_path_factory.mktemp("plain_teacher") / "point_hard_plain.onnx"))

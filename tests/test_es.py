@@ -68,19 +68,19 @@ def test_fitness_is_the_same_for_the_same_weights_on_the_same_tasks():
     np.testing.assert_allclose(fit[0], fit[1], atol=1e-6)
 
 
-def test_margin_fitness_keeps_the_passes_and_grades_every_episode():
+def test_margin_fitness_keeps_the_passes_and_grades_every_episode(plain_teacher):
     """Through a ghost wall the passes are exactly the real wall's (the flights are the same up to
     the first contact); the margin term ranks every pass above every failure and grades both."""
     from gaprt.policy import OnnxPolicy
     from training.perturb_search import fly
 
-    actor = load_point_actor("models/point_hard.onnx")[0].eval()
+    actor = load_point_actor(plain_teacher)[0].eval()
     head = PerturbedHead(actor, 1)
     M = 48
     real = GapVecEnv(M, "hard", config=EnvConfig(max_episode_steps=120, informed_reset_prob=0.0), autoreset=False)
     tasks = real.tasks.sample(np.random.default_rng(4), M)
     obs, _ = real.reset(options={"tasks": tasks})
-    policy = OnnxPolicy("models/point_hard.onnx", threads=1)
+    policy = OnnxPolicy(plain_teacher, threads=1)
     _, ok_real, _, _ = fly(real, obs, lambda o, t: policy(o)[0], 120)
     ghost = GapVecEnv(2 * M, "hard", config=EnvConfig(max_episode_steps=120, informed_reset_prob=0.0,
                                                       ghost_wall=True), autoreset=False)

@@ -399,7 +399,8 @@ def test_failure_anatomy_flies_and_records_each_re_plan(capsys):
             m.main(["--driver", "models/point_hard.onnx", *bad])
 
 
-def test_sequence_cem_flies_either_side_and_the_mirror_rule_passes_where_one_of_them_does(capsys, tmp_path):
+def test_sequence_cem_flies_either_side_and_the_mirror_rule_passes_where_one_of_them_does(capsys, tmp_path,
+                                                                                         plain_teacher):
     """With sigma ~0 the search is its base alone: --mirror passes the tasks that the teacher or its
     mirror image passes (first 8 seed-1 `hard` tasks needing >= 75 deg), and flies those that only
     the mirror image passes on its side from the start; --mirror roll passes what its side's base does."""
@@ -408,7 +409,7 @@ def test_sequence_cem_flies_either_side_and_the_mirror_rule_passes_where_one_of_
     m = _script("sequence_cem")
     tiny = ["--episodes", "8", "--seed", "1", "--min-tilt-deg", "75", "--population", "3", "--elites", "1",
             "--iterations", "1", "--knots", "1", "--knot-steps", "80", "--sigma", "1e-9", "--replan-every", "5",
-            "--replan-iterations", "1", "--replan-sigma", "1e-9", "--json"]
+            "--replan-iterations", "1", "--replan-sigma", "1e-9", "--json", "--model", plain_teacher]
     runs = {}
     for extra in ([], ["--base", "mirror-image"], ["--mirror", "stuck"], ["--mirror", "roll"]):
         assert m.main(tiny + extra + ["--save-plans", str(tmp_path / "p.npz")]) == 0

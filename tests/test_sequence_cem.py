@@ -6,12 +6,11 @@ from gaprt.policy import OnnxPolicy
 from sim_bridge.env import EnvConfig, GapVecEnv
 from training.sequence_cem import CEMConfig, SequenceCEM, SequenceCEMTeacher
 
-MODEL = "models/point_hard.onnx"
-
 
 @pytest.fixture(scope="module")
-def teacher():
-    return OnnxPolicy(MODEL)
+def teacher(plain_teacher):
+    """The shipped teacher without its mirror-side wrapper: the tasks below were picked for it."""
+    return OnnxPolicy(plain_teacher)
 
 
 def test_a_self_driven_replan_never_scores_worse_than_the_plan_it_continues(teacher):

@@ -199,9 +199,18 @@ def cmd_export(args) -> int:
 def cmd_mirror_side(args) -> int:
     from .mirror_side import mirror_side_onnx, rolled
 
-    out = mirror_side_onnx(args.source, args.out, args.mirror, args.min_pixels)
-    print(f"wrote {out}: {args.source}, or its mirror image where the gap's axis at first sight is "
-          f"rolled {rolled(args.mirror)}")
+    from .onnx_import import model_kind
+
+    if args.unwrap:
+        from .mirror_side import unwrap_onnx
+
+        print(f"wrote {unwrap_onnx(args.source, args.out)}: the policy inside {args.source}, plain")
+        return 0
+    point = model_kind(args.source) == "point"
+    out = mirror_side_onnx(args.source, args.out, args.mirror, args.min_pixels, args.symmetry_tol)
+    where = ("the gap's edge points are mirror-symmetric and rolled" if point
+             else "the gap's axis at first sight is rolled")
+    print(f"wrote {out}: {args.source}, or its mirror image where {where} {rolled(args.mirror)}")
     return 0
 
 
@@ -674,17 +683,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output .onnx path")
     p.set_defaults(func=cmd_export)
 
-    p = sub.add_parser("mirror-side", help="wrap a pixel policy so it flies each gap on its better side",
-                       description="Write OUT: the pixel policy SOURCE (.onnx) or, per episode, its mirror image "
-                                   "(image columns reversed, proprioception and action mirrored: the student flying "
-                                   "the task's reflection y -> -y). The side is latched at the first frame that shows "
+    p = sub.add_parser("mirror-side", help="wrap a pixel or point policy so it flies each gap on its better side",
+                       description="Write OUT: the policy SOURCE (.onnx) or, per episode, its mirror image "
+                                   "(observation and action mirrored: the policy flying the task's reflection "
+                                   "y -> -y). A pixel student's side is latched at the first frame that shows "
                                    "--min-pixels of the gap: the mirror image where the principal axis of the gap's "
-                                   "pixels is rolled > 0 (--mirror positive) or < 0 (negative). A learned student is "
-                                   "not symmetric (session 31: session 26's passed ~91.5% of the mirror-symmetric hard "
-                                   "gaps rolled < 0 and ~86% of those rolled > 0), so this flies both halves as it flies "
-                                   "the better one. One network pass per step; the recurrent state grows by 2 "
-                                   "(side, latched) and still starts at zeros (training/mirror_side.py).")
-    p.add_argument("source", help="pixel policy (.onnx), e.g. from `gaprt-train export`")
+                                   "pixels is rolled > 0 (--mirror positive) or < 0 (negative); its recurrent state "
+                                   "grows by 2 (side, latched) and still starts at zeros. A point policy's side comes "
+                                   "at every step from its gap points (their roll in the world, from roll and pitch, "
+                                   "is the same through a flight), only where they are mirror-symmetric (skew < "
+                                   "--symmetry-tol): a parallelogram's mirror image is a gap never flown. A learned "
+                                   "policy is not symmetric (session 31: session 26's student passed ~91.5% of the "
+                                   "mirror-symmetric hard gaps rolled < 0 and ~86% of those rolled > 0), so this flies "
+                                   "both halves as it flies the better one. One network pass per step "
+                                   "(training/mirror_side.py).")
+    p.add_argument("source", help="pixel or point policy (.onnx), e.g. from `gaprt-train export`")
     p.add_argument("--out", required=True, help="output .onnx path")
     p.add_argument("--mirror", choices=("positive", "negative"), default="positive",
                    help="the roll sign of the gaps flown by the mirror image (default positive: for a student that "
@@ -692,6 +705,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-pixels", type=int, default=8,
                    help="gap pixels a frame must show for the side to be latched (default 8; the simulator's "
                         "start states show 30-100)")
+    p.add_argument("--symmetry-tol", type=float, default=0.02,
+                   help="a point policy: the largest skew of the gap points about their principal axes that counts as "
+                        "mirror-symmetric (default 0.02; the built-in symmetric shapes reach 0.004, the "
+                        "parallelogram 0.07)")
+    p.add_argument("--unwrap", action="store_true",
+                   help="the inverse: write the plain policy inside the mirror-side graph SOURCE (e.g. the teacher "
+                        "inside models/point_hard.onnx, to label a student with it as sessions 22-31 did)")
     p.set_defaults(func=cmd_mirror_side)
 
     p = sub.add_parser("select", help="export the best of a run's snapshots (evaluates each)",

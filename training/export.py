@@ -19,13 +19,14 @@ from .networks import DeterministicPointPolicy, PointPolicy
 from .runlog import checkpoint_file
 
 
-def export_point_policy(actor: PointPolicy, out: str | Path, training: dict) -> Path:
-    """Write ``out`` (.onnx) from a point actor; ``training`` goes into the metadata."""
+def export_point_policy(actor: PointPolicy, out: str | Path, training: dict, model: torch.nn.Module | None = None) -> Path:
+    """Write ``out`` (.onnx) from a point actor; ``training`` goes into the metadata. ``model``: the
+    module to trace instead of the actor's :class:`DeterministicPointPolicy` (a wrapper around it)."""
     import onnx
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    model = DeterministicPointPolicy(actor).eval()
+    model = (model or DeterministicPointPolicy(actor)).eval()
     pts = torch.zeros(1, N_GAP_POINTS, 3)
     pro = torch.zeros(1, PROPRIO_DIM)
     torch.onnx.export(model, (pts, pro), str(out), input_names=["gap_points", "proprio"],

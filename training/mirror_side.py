@@ -22,17 +22,27 @@ One network pass per step: a latched row's input is mirrored before the pass and
 so the cost is the student's plus the moments of one mask. The recurrent state is the student's GRU
 state with two more entries, the side and whether it is latched; zeros start an episode, as the
 runtime contract asks, so ``gaprt fly`` and every evaluator run the wrapped graph unchanged.
+
+A point policy (session 32) needs no state for it: its observation holds the gap's 32 edge points in
+the body frame, and with roll and pitch they give the gap's roll in the world at every step
+(:class:`GapPointAxis`), the same through a flight. :class:`MirrorSidePoint` flies the mirror image
+where that roll is > 0 (``"positive"``) and the points are mirror-symmetric about a principal axis
+(the mirror image of a parallelogram is a gap the teacher never flew: the session-22 teacher passes
+79.2% of seed-1 `hard` with it flipped too, against 84.1% unwrapped and 85.1% without it).
 """
 from __future__ import annotations
 
 import torch
 from torch import nn
 
-from gaprt.contract import CAMERA
-from .symmetry import ACTION_SIGN, PROPRIO_SIGN
+from gaprt.contract import CAMERA, PROPRIO_SLICES
+from .symmetry import ACTION_SIGN, GAP_POINT_SIGN, PROPRIO_SIGN
 
 MIRROR_SIDES = ("positive", "negative")
 MIN_PIXELS = 8  # gap pixels a frame must show for the side to be latched (the simulator's start states show 30-100)
+# the largest skew of the edge points about their principal axes (GapPointAxis) that counts as mirror-symmetric:
+# the built-in sets' symmetric shapes, sampled by arc length from a vertex, reach 0.004, the parallelogram 0.07
+SYMMETRY_TOL = 0.02
 
 
 class GapAxis(nn.Module):
@@ -60,6 +70,81 @@ class GapAxis(nn.Module):
         mu, mv = e[:, 1, 0], e[:, 0, 1]
         m20, m02, m11 = e[:, 2, 0] - mu * mu, e[:, 0, 2] - mv * mv, e[:, 1, 1] - mu * mv
         return 0.5 * torch.atan2(2.0 * m11, m20 - m02), n
+
+
+class GapPointAxis(nn.Module):
+    """The gap's roll from its edge points: ``forward(gap_points [B, 32, 3] body FRD m, proprio [B, 12])``
+    -> (angle [B] rad, skew [B]).
+
+    ``angle``: of the points' principal axis in the wall plane from the horizontal, in (-pi/2, pi/2],
+    signed as the gap's roll (the plane's normal by Newell's method over the edge in order, the
+    horizontal from gravity by the proprioception's roll and pitch, so it holds through a flight).
+    ``skew``: (|E[t s^3]| + |E[s t^3]|) / E[r^2]^2 in the principal axes (s, t), 0 for a shape
+    mirror-symmetric about one of them (every odd power of t or of s averages to 0), larger for a
+    sheared one (the built-in parallelogram: 0.07)."""
+
+    def forward(self, gap_points: torch.Tensor, proprio: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        c = gap_points - gap_points.mean(dim=1, keepdim=True)  # [B, K, 3]
+        nxt = torch.cat([c[:, 1:], c[:, :1]], dim=1)
+        n = _cross(c, nxt).sum(dim=1)  # Newell: along the normal, for any closed edge in order
+        n = torch.where(n[:, :1] < 0, -n, n)  # towards the wall (+x): one sign for both windings
+        n = n / n.norm(dim=1, keepdim=True).clamp(min=1e-12)
+        phi = proprio[:, PROPRIO_SLICES["roll"]][:, 0]
+        theta = proprio[:, PROPRIO_SLICES["pitch"]][:, 0]
+        down = torch.stack([-torch.sin(theta), torch.sin(phi) * torch.cos(theta), torch.cos(phi) * torch.cos(theta)], 1)
+        d = down - (down * n).sum(dim=1, keepdim=True) * n
+        d = d / d.norm(dim=1, keepdim=True).clamp(min=1e-12)
+        right = _cross(d, n)  # in the plane, horizontal: body +y when level and facing the wall
+        u = (c * right[:, None]).sum(-1)  # [B, K]
+        w = (c * d[:, None]).sum(-1)
+        suu, sww, suw = (u * u).mean(1), (w * w).mean(1), (u * w).mean(1)
+        a0 = 0.5 * torch.atan2(2.0 * suw, suu - sww)  # the principal axis from (right) towards (down)
+        ca, sa = torch.cos(a0), torch.sin(a0)
+        s_ = u * ca[:, None] + w * sa[:, None]
+        t_ = w * ca[:, None] - u * sa[:, None]
+        r2 = (suu + sww).clamp(min=1e-12)
+        skew = ((t_ * s_ ** 3).mean(1).abs() + (s_ * t_ ** 3).mean(1).abs()) / (r2 * r2)
+        return a0, skew  # from body +y towards +z, as the gap's roll (sim_bridge.tasks) is measured
+
+
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a x b over the last axis (3), in elementwise ops (ONNX has no cross product)."""
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    return torch.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], dim=-1)
+
+
+class MirrorSidePoint(nn.Module):
+    """A point policy (``inner``: (gap_points, proprio) -> (action, command), e.g.
+    :class:`training.networks.DeterministicPointPolicy`) or, at each step, its mirror image: where the
+    gap's points are mirror-symmetric (skew < ``symmetry_tol``) and rolled > 0 (``"positive"``) or < 0."""
+
+    def __init__(self, inner: nn.Module, mirror: str = "positive", symmetry_tol: float = SYMMETRY_TOL):
+        super().__init__()
+        check_rule(mirror, 1)
+        if not symmetry_tol > 0:
+            raise ValueError(f"symmetry_tol must be > 0, got {symmetry_tol}")
+        self.inner, self.mirror, self.symmetry_tol = inner, mirror, float(symmetry_tol)
+        self.axis = GapPointAxis()
+        self.register_buffer("point_sign", torch.as_tensor(GAP_POINT_SIGN))
+        self.register_buffer("proprio_sign", torch.as_tensor(PROPRIO_SIGN))
+        self.register_buffer("action_sign", torch.as_tensor(ACTION_SIGN))
+        self.register_buffer("cmd_mid", inner.cmd_mid.clone())
+
+    def sides(self, gap_points: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """[B] bool: the rows flown by the mirror image."""
+        angle, skew = self.axis(gap_points, proprio)
+        return pick_side(angle, self.mirror) & (skew < self.symmetry_tol)
+
+    def forward(self, gap_points: torch.Tensor, proprio: torch.Tensor):
+        flip = self.sides(gap_points, proprio)
+        pts = torch.where(flip[:, None, None], gap_points * self.point_sign, gap_points)
+        pro = torch.where(flip[:, None], proprio * self.proprio_sign, proprio)
+        action, command = self.inner(pts, pro)
+        action = torch.where(flip[:, None], action * self.action_sign, action)
+        # the command map is affine: mid + half * action, so a reflected action reflects about mid
+        command = torch.where(flip[:, None], self.cmd_mid + (command - self.cmd_mid) * self.action_sign, command)
+        return action, command
 
 
 def mirror_rows(image: torch.Tensor, proprio: torch.Tensor, flip: torch.Tensor,
@@ -130,15 +215,51 @@ def latch(angle: torch.Tensor, n: torch.Tensor, side: torch.Tensor, latched: tor
             torch.where(now, torch.ones_like(latched), latched))
 
 
-def mirror_side_onnx(source: str, out: str, mirror: str = "positive", min_pixels: int = MIN_PIXELS) -> str:
-    """Write ``out``: the pixel policy ``source`` (.onnx) wrapped in :class:`MirrorSideStudent`,
-    with the source's training metadata plus ``mirror_side`` (rule, min_pixels, source)."""
-    from .onnx_import import pixel_student_from_onnx
+def mirror_side_onnx(source: str, out: str, mirror: str = "positive", min_pixels: int = MIN_PIXELS,
+                     symmetry_tol: float = SYMMETRY_TOL) -> str:
+    """Write ``out``: the policy ``source`` (.onnx) wrapped, a pixel student in :class:`MirrorSideStudent`
+    (``min_pixels``), a point policy in :class:`MirrorSidePoint` (``symmetry_tol``), with the source's
+    training metadata plus ``mirror_side`` (the rule, its parameter, the source)."""
+    from .onnx_import import model_kind, pixel_student_from_onnx, point_actor_from_onnx
 
+    if model_kind(source) == "point":
+        actor, training = point_actor_from_onnx(source)
+        if training.get("mirror_side"):
+            raise ValueError(f"{source} is already a mirror-side policy; wrap the policy it was made from")
+        return export_mirror_side_point(actor, out, training, mirror, symmetry_tol, str(source))
     student, training = pixel_student_from_onnx(source)
     if training.get("mirror_side"):
         raise ValueError(f"{source} is already a mirror-side policy; wrap the student it was made from")
     return export_mirror_side(student, out, training, mirror, min_pixels, str(source))
+
+
+def unwrap_onnx(source: str, out: str) -> str:
+    """Write ``out``: the policy inside the mirror-side graph ``source`` (.onnx), exported plain with the
+    source's training metadata less ``mirror_side`` (the same weights; the inverse of :func:`mirror_side_onnx`)."""
+    from .export import export_pixel_policy, export_point_policy
+    from .onnx_import import model_kind, pixel_student_from_onnx, point_actor_from_onnx
+
+    point = model_kind(source) == "point"
+    policy, training = (point_actor_from_onnx if point else pixel_student_from_onnx)(source)
+    training = dict(training)
+    if not training.pop("mirror_side", None):
+        raise ValueError(f"{source} is not a mirror-side policy: there is nothing to unwrap")
+    (export_point_policy if point else export_pixel_policy)(policy, out, training)
+    return str(out)
+
+
+def export_mirror_side_point(actor: nn.Module, out, training: dict, mirror: str = "positive",
+                             symmetry_tol: float = SYMMETRY_TOL, source: str = "") -> str:
+    """Export the point actor ``actor`` (:class:`training.networks.PointPolicy`) wrapped in
+    :class:`MirrorSidePoint` to ``out`` (.onnx), ``training`` plus ``mirror_side`` as its metadata."""
+    from .export import export_point_policy
+    from .networks import DeterministicPointPolicy
+
+    wrapped = MirrorSidePoint(DeterministicPointPolicy(actor), mirror, symmetry_tol).eval()
+    info = {"mirror": mirror, "symmetry_tol": float(symmetry_tol), "source": source}
+    export_point_policy(actor, out, {**training, "mirror_side": info}, model=wrapped)
+    _strip_prefix(out, "inner.")
+    return str(out)
 
 
 def export_mirror_side(student: nn.Module, out, training: dict, mirror: str = "positive", min_pixels: int = MIN_PIXELS,

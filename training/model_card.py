@@ -79,8 +79,10 @@ def write_card(model: str, evals: dict[str, str], commands: list[str], notes: st
         from .mirror_side import rolled
 
         ms = tr["mirror_side"]
-        lines.append(f"| side | {ms['source']}, or its mirror image where the gap's axis at first sight (at least "
-                     f"{ms['min_pixels']} gap pixels) is rolled {rolled(ms['mirror'])} "
+        where = (f"the gap's edge points are mirror-symmetric (skew < {ms['symmetry_tol']:g}) and rolled "
+                 f"{rolled(ms['mirror'])}, at each step" if "symmetry_tol" in ms else
+                 f"the gap's axis at first sight (at least {ms['min_pixels']} gap pixels) is rolled {rolled(ms['mirror'])}")
+        lines.append(f"| side | {ms['source']}, or its mirror image where {where} "
                      "(`gaprt-train mirror-side`, training/mirror_side.py) |")
     starts, src = [], tr.get("init_from")
     while isinstance(src, dict):  # `gaprt-train distill --init-from`, the latest outermost

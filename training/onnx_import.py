@@ -41,6 +41,16 @@ def _var_from_scale(scale: np.ndarray) -> np.ndarray:
     return var.astype(np.float32)
 
 
+def model_kind(path: str | Path) -> str:
+    """The ``kind`` ("point" or "pixel") in a gaprt ONNX file's metadata; ValueError for another file."""
+    import onnx
+
+    props = {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+    if ONNX_METADATA_KEY not in props:
+        raise ValueError(f"{path}: no gaprt metadata; not a model from `gaprt-train export`")
+    return str(json.loads(props[ONNX_METADATA_KEY]).get("kind"))
+
+
 def _load_graph(path: Path, kind: str) -> tuple[dict, dict, list]:
     """(metadata, initializers by name, nodes) of a gaprt ONNX file of ``kind``; ValueError otherwise."""
     import onnx
@@ -106,22 +116,36 @@ def point_actor_from_onnx(path: str | Path, log_std: float | tuple = -2.3, check
     actor.load_state_dict(state)
     actor.eval()
     if check:
-        _check_against_graph(actor, path)
+        _check_against_graph(actor, path, (meta.get("training") or {}).get("mirror_side"))
     return actor, dict(meta.get("training") or {})
 
 
-def _check_against_graph(actor: PointPolicy, path: Path, n: int = 256, tol: float = 1e-4) -> None:
-    """Raise unless the torch actor's deterministic action matches the graph's."""
+def _check_against_graph(actor: PointPolicy, path: Path, wrapped: dict | None = None, n: int = 256,
+                         tol: float = 1e-4) -> None:
+    """Raise unless the torch actor's deterministic action (``wrapped``: in :class:`training.mirror_side.
+    MirrorSidePoint` with these settings) matches the graph's. Half the inputs are edges of rolled ellipses,
+    so that a wrapper flies some of them mirrored."""
     import onnxruntime as ort
 
-    from .export import torch_point_reference
+    from .networks import DeterministicPointPolicy
 
     rng = np.random.default_rng(0)
     pts = (rng.normal(size=(n, N_GAP_POINTS, 3)) * [1.5, 0.4, 0.4] + [2.0, 0.0, 0.0]).astype(np.float32)
+    ang = np.linspace(0.0, 2.0 * np.pi, N_GAP_POINTS, endpoint=False)
+    roll = rng.uniform(-1.5, 1.5, n // 2)[:, None]
+    y, z = 0.4 * np.cos(ang), 0.15 * np.sin(ang)
+    pts[: n // 2] = np.stack([rng.uniform(1.0, 3.0, (n // 2, 1)) + 0 * ang, y * np.cos(roll) - z * np.sin(roll),
+                              y * np.sin(roll) + z * np.cos(roll)], -1)
     pro = (rng.normal(size=(n, PROPRIO_DIM)) * 0.5).astype(np.float32)
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     want = sess.run(["action"], {"gap_points": pts, "proprio": pro})[0]
-    got, _ = torch_point_reference(actor, pts, pro)
+    model = DeterministicPointPolicy(actor)
+    if wrapped:
+        from .mirror_side import MirrorSidePoint
+
+        model = MirrorSidePoint(model, wrapped["mirror"], wrapped["symmetry_tol"])
+    with torch.no_grad():
+        got = model.eval()(torch.from_numpy(pts), torch.from_numpy(pro))[0].numpy()
     err = float(np.max(np.abs(got - want)))
     if not err <= tol:
         raise ValueError(f"{path}: the imported actor differs from the graph by {err:.2e} in action (tolerance {tol})")

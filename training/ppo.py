@@ -626,10 +626,14 @@ def load_actor(run_dir: str | Path) -> tuple[PointPolicy, dict]:
 
 def load_point_actor(path: str | Path) -> tuple[PointPolicy, dict]:
     """A point actor from an exported model (.onnx), a teacher run / checkpoint or an ES snapshot, with
-    what is known of its training (the metadata's ``training``, or the run's path and arguments)."""
+    what is known of its training (the metadata's ``training``, or the run's path and arguments). From a
+    :mod:`training.mirror_side` file it is the actor inside, without the wrapper's record: what is trained
+    from it and exported is a plain policy (wrap it again with `gaprt-train mirror-side`)."""
     if is_onnx(path):
         actor, training = point_actor_from_onnx(path)
-        return actor, dict(training)
+        training = dict(training)
+        training.pop("mirror_side", None)
+        return actor, training
     ck_path = checkpoint_file(path)
     if ck_path.is_file() and torch.load(ck_path, weights_only=False, map_location="cpu").get("kind") in ("es", "point_dagger"):
         from .es import load_es_actor
