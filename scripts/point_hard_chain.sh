@@ -126,7 +126,7 @@ gaprt-train point-dagger --source "$prefix-cem.pt" --out "$prefix-14" --iteratio
     --candidates 64 --sigma 0.05 --lr 2e-4 --epochs 4 --eval-episodes 1000 --seed 5 --threads "${THREADS:-1}"
 missing "$prefix-cem2.pt" && gaprt-train average "$prefix-14"/it_0{04..20}.pt --out "$prefix-cem2.pt"
 # 15 (session 22): from that mean (seed 7), 60% of each iteration's tasks among the gaps needing >= 60 deg of bank,
-# 18 iterations, the mean of 8-18: the shipped point_hard.onnx. The shipped stages 13-15 started from the ONNX
+# 18 iterations, the mean of 8-18: session 22's point_hard.onnx (inside the shipped one since session 32). The shipped stages 13-15 started from the ONNX
 # exports of their sources and were stopped by hand (at 22 / 20 / 19 iterations): this replays the method.
 gaprt-train point-dagger --source "$prefix-cem2.pt" --out "$prefix-15" --iterations 18 --episodes 512 --expert cem \
     --candidates 64 --sigma 0.05 --lr 2e-4 --epochs 4 --eval-episodes 1000 --seed 7 --steep-fraction 0.6 \

@@ -110,6 +110,9 @@ def main(argv=None) -> int:
     from training.evaluate import run_episodes, sample_episodes
 
     teacher = OnnxPolicy(a.model)
+    if (a.mirror or a.base == "mirror-image") and (teacher.meta.get("training") or {}).get("mirror_side"):
+        p.error(f"--mirror / --base mirror-image: {a.model} already flies its mirror image on the mirror-symmetric "
+                "gaps (a mirror-side file); give the plain teacher (gaprt-train mirror-side --unwrap)")
     gs = load_gapset(a.gaps)
     cfg = CEMConfig(population=a.population, iterations=a.iterations, elites=a.elites, knots=a.knots,
                     knot_steps=a.knot_steps, sigma=a.sigma, smoothing=a.smoothing,

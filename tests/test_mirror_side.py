@@ -111,6 +111,13 @@ def test_the_cli_writes_a_graph_the_runtime_flies_and_a_distillation_can_start_f
            "is rolled > 0" in card
     assert main(["mirror-side", str(out), "--out", str(tmp_path / "twice.onnx")]) == 2
     assert "already a mirror-side policy" in capsys.readouterr().err
+    # --unwrap: the plain student back, the same actions as the source
+    back = tmp_path / "back.onnx"
+    assert main(["mirror-side", str(out), "--unwrap", "--out", str(back)]) == 0
+    b, p = OnnxPolicy(str(back)), OnnxPolicy(plain)
+    assert b.hidden == student.hidden and "mirror_side" not in b.meta["training"]
+    o = {"image": obs["image"][:8], "proprio": obs["proprio"][:8]}
+    np.testing.assert_allclose(b(o)[0], p(o)[0], atol=1e-6)
 
 
 def test_the_shipped_file_is_its_student_flown_on_the_side_it_was_wrapped_for(student):

@@ -207,8 +207,9 @@ def cmd_mirror_side(args) -> int:
         print(f"wrote {unwrap_onnx(args.source, args.out)}: the policy inside {args.source}, plain")
         return 0
     point = model_kind(args.source) == "point"
-    out = mirror_side_onnx(args.source, args.out, args.mirror, args.min_pixels, args.symmetry_tol)
-    where = ("the gap's edge points are mirror-symmetric and rolled" if point
+    out = mirror_side_onnx(args.source, args.out, args.mirror, args.min_pixels, args.symmetry_tol,
+                           args.vertical_band_deg)
+    where = ("the gap's edge points pass the symmetry tests and are rolled" if point
              else "the gap's axis at first sight is rolled")
     print(f"wrote {out}: {args.source}, or its mirror image where {where} {rolled(args.mirror)}")
     return 0
@@ -705,10 +706,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-pixels", type=int, default=8,
                    help="gap pixels a frame must show for the side to be latched (default 8; the simulator's "
                         "start states show 30-100)")
-    p.add_argument("--symmetry-tol", type=float, default=0.02,
-                   help="a point policy: the largest skew of the gap points about their principal axes that counts as "
-                        "mirror-symmetric (default 0.02; the built-in symmetric shapes reach 0.004, the "
-                        "parallelogram 0.07)")
+    p.add_argument("--symmetry-tol", type=float, default=0.02,  # training.mirror_side.SYMMETRY_TOL (a test holds them equal)
+                   help="a point policy: the largest asymmetry of the gap points about their principal axes (odd third "
+                        "moments, fourth-moment skew) that counts as mirror-symmetric (default %(default)s; the built-in "
+                        "symmetric shapes reach 0.005, the parallelogram 0.07)")
+    p.add_argument("--vertical-band-deg", type=float, default=0.0,  # training.mirror_side.VERTICAL_BAND_DEG
+                   help="a point policy: fly the policy itself where the gap's long axis is within this of vertical, "
+                        "where the side is ambiguous (default %(default)s: a 10 deg band cost 0.6 points and did not "
+                        "help with frames older than the attitude)")
     p.add_argument("--unwrap", action="store_true",
                    help="the inverse: write the plain policy inside the mirror-side graph SOURCE (e.g. the teacher "
                         "inside models/point_hard.onnx, to label a student with it as sessions 22-31 did)")

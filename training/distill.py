@@ -1134,7 +1134,6 @@ def side_switches(groups: list[Group]) -> int:
 def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
     """Run (or resume) distillation. Writes ``out/checkpoint.pt``, ``out/progress.csv``, ``out/args.json``."""
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(args.torch_threads)
     torch.manual_seed(args.seed)
     if args.drive_mean < 1:
@@ -1146,11 +1145,19 @@ def distill(args: DistillArgs, log=print, progress: bool = True) -> dict:
                          f"(got {args.aux_warmup_epochs})")
     if args.cem_mirror and not (args.teacher_cem > 2 and args.teacher_lookahead <= 1):
         raise ValueError(f"cem_mirror ({args.cem_mirror!r}) needs a CEM teacher (teacher_cem > 2, no teacher_lookahead)")
+    if args.teacher_cem > 2 and args.teacher_sees_noise:
+        raise ValueError("teacher_cem plans on the true state: not with teacher_sees_noise")
+    if args.cem_mirror:
+        for t in (args.teacher, args.teacher2):
+            if t and (load_teacher(t).meta.get("training") or {}).get("mirror_side"):
+                raise ValueError(f"cem_mirror: {t} already flies its mirror image on the mirror-symmetric gaps, so its "
+                                 "mirror image is itself there; give the plain teacher (gaprt-train mirror-side --unwrap)")
     if args.mirror_side and (args.cem_mirror or args.teacher_lookahead > 1 or args.self_reset_prob > 0
                              or args.aux_weight > 0):
         raise ValueError("mirror_side fixes the sides itself: not with cem_mirror, teacher_lookahead, self_reset or "
                          "aux_weight")
     groups = make_groups(args)
+    out.mkdir(parents=True, exist_ok=True)  # after every check, so that a refused run leaves nothing
     N, L = args.num_envs, args.chunk_len
     bc_T, it_T = args.steps_per_env(args.bc_steps), args.steps_per_env(args.steps_per_iter)
     buffer_dir = out / "buffer"

@@ -26,7 +26,7 @@ def export_point_policy(actor: PointPolicy, out: str | Path, training: dict, mod
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    model = (model or DeterministicPointPolicy(actor)).eval()
+    model = (DeterministicPointPolicy(actor) if model is None else model).eval()
     pts = torch.zeros(1, N_GAP_POINTS, 3)
     pro = torch.zeros(1, PROPRIO_DIM)
     torch.onnx.export(model, (pts, pro), str(out), input_names=["gap_points", "proprio"],

@@ -1,4 +1,5 @@
-"""A pixel student that flies each gap on its better side: itself, or its mirror image (session 31).
+"""A policy that flies each gap on its better side: itself, or its mirror image (pixel students since session 31,
+point policies since session 32).
 
 The task is symmetric under the reflection y -> -y of the wall frame (``training.symmetry``): a
 mirror-symmetric gap rolled by r reflects to the same gap rolled by -r. A learned student is not:
@@ -28,9 +29,11 @@ the body frame, and with roll and pitch they give the gap's roll in the world at
 (:class:`GapPointAxis`), the same through a flight. :class:`MirrorSidePoint` flies the mirror image
 where that roll is > 0 (``"positive"``) and the points are mirror-symmetric about a principal axis
 (the mirror image of a parallelogram is a gap the teacher never flew: the session-22 teacher passes
-79.2% of seed-1 `hard` with it flipped too, against 84.1% unwrapped and 85.1% without it).
+79.2% of seed-1 `hard` with it flipped too; plain, 84.1%; wrapped with the parallelogram left alone, 85.1%).
 """
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import nn
@@ -43,6 +46,11 @@ MIN_PIXELS = 8  # gap pixels a frame must show for the side to be latched (the s
 # the largest skew of the edge points about their principal axes (GapPointAxis) that counts as mirror-symmetric:
 # the built-in sets' symmetric shapes, sampled by arc length from a vertex, reach 0.004, the parallelogram 0.07
 SYMMETRY_TOL = 0.02
+# a point policy may fly itself where the gap's long axis is this near vertical; 0 by default: on 1000 seed-11
+# `hard` episodes a 10 deg band cost 0.6 points and did not help where the side came from points 20-40 ms
+# older than the attitude (85.1 / 84.9 / 83.7% without it, 84.5 / 83.7 / 83.0% with it; the plain teacher 83.0%)
+VERTICAL_BAND_DEG = 0.0
+MIN_ELONGATION = 0.1  # below it the long axis is too ill-defined to take a side from (the built-in gaps: 0.6-0.9)
 
 
 class GapAxis(nn.Module):
@@ -73,17 +81,22 @@ class GapAxis(nn.Module):
 
 
 class GapPointAxis(nn.Module):
-    """The gap's roll from its edge points: ``forward(gap_points [B, 32, 3] body FRD m, proprio [B, 12])``
-    -> (angle [B] rad, skew [B]).
+    """The gap's roll and shape from its edge points: ``forward(gap_points [B, 32, 3] body FRD m,
+    proprio [B, 12])`` -> (angle [B] rad, asymmetry [B], elongation [B]).
 
-    ``angle``: of the points' principal axis in the wall plane from the horizontal, in (-pi/2, pi/2],
-    signed as the gap's roll (the plane's normal by Newell's method over the edge in order, the
-    horizontal from gravity by the proprioception's roll and pitch, so it holds through a flight).
-    ``skew``: (|E[t s^3]| + |E[s t^3]|) / E[r^2]^2 in the principal axes (s, t), 0 for a shape
-    mirror-symmetric about one of them (every odd power of t or of s averages to 0), larger for a
-    sheared one (the built-in parallelogram: 0.07)."""
+    ``angle``: of the points' principal (long) axis in the wall plane from the horizontal, in
+    [-pi/2, pi/2], signed as the gap's roll for a gap whose long axis is horizontal at roll 0 (every
+    built-in one): the plane's normal by Newell's method over the edge in order, the horizontal from
+    gravity by the proprioception's roll and pitch, so it holds through a flight while the frame and
+    the attitude are of one instant. ``asymmetry``: the larger of two moment tests in the principal
+    axes (s, t), each 0 for a shape mirror-symmetric about one of them: the odd third moments about the
+    better axis, min(|E[t s^2]| + |E[t^3]|, |E[s t^2]| + |E[s^3]|) / E[r^2]^1.5, and the fourth-moment
+    skew (|E[t s^3]| + |E[s t^3]|) / E[r^2]^2, which a centrally symmetric parallelogram fails (the
+    built-in symmetric shapes, sampled by arc length from a vertex: <= 0.005; the parallelogram 0.07).
+    ``elongation``: (l1 - l2) / (l1 + l2) of the in-plane second moments (0 for a circle or a square,
+    whose axis says nothing)."""
 
-    def forward(self, gap_points: torch.Tensor, proprio: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, gap_points: torch.Tensor, proprio: torch.Tensor):
         c = gap_points - gap_points.mean(dim=1, keepdim=True)  # [B, K, 3]
         nxt = torch.cat([c[:, 1:], c[:, :1]], dim=1)
         n = _cross(c, nxt).sum(dim=1)  # Newell: along the normal, for any closed edge in order
@@ -98,13 +111,19 @@ class GapPointAxis(nn.Module):
         u = (c * right[:, None]).sum(-1)  # [B, K]
         w = (c * d[:, None]).sum(-1)
         suu, sww, suw = (u * u).mean(1), (w * w).mean(1), (u * w).mean(1)
-        a0 = 0.5 * torch.atan2(2.0 * suw, suu - sww)  # the principal axis from (right) towards (down)
+        # the long axis from (right) towards (down); its sign is suw's, so that torch and ONNX Runtime,
+        # which differ on atan2(+0, x < 0), agree on the side (MirrorSidePoint decides by suw, not angle)
+        a0 = 0.5 * torch.atan2(2.0 * suw, suu - sww)
         ca, sa = torch.cos(a0), torch.sin(a0)
         s_ = u * ca[:, None] + w * sa[:, None]
         t_ = w * ca[:, None] - u * sa[:, None]
         r2 = (suu + sww).clamp(min=1e-12)
+        odd_t = (t_ * s_ ** 2).mean(1).abs() + (t_ ** 3).mean(1).abs()  # 0 if symmetric under t -> -t
+        odd_s = (s_ * t_ ** 2).mean(1).abs() + (s_ ** 3).mean(1).abs()  # 0 if symmetric under s -> -s
+        third = torch.minimum(odd_t, odd_s) / r2 ** 1.5
         skew = ((t_ * s_ ** 3).mean(1).abs() + (s_ * t_ ** 3).mean(1).abs()) / (r2 * r2)
-        return a0, skew  # from body +y towards +z, as the gap's roll (sim_bridge.tasks) is measured
+        elongation = torch.sqrt((suu - sww) ** 2 + 4.0 * suw * suw) / r2
+        return a0, torch.maximum(third, skew), elongation  # a0 from body +y towards +z: the gap roll's sense
 
 
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -117,24 +136,39 @@ def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 class MirrorSidePoint(nn.Module):
     """A point policy (``inner``: (gap_points, proprio) -> (action, command), e.g.
     :class:`training.networks.DeterministicPointPolicy`) or, at each step, its mirror image: where the
-    gap's points are mirror-symmetric (skew < ``symmetry_tol``) and rolled > 0 (``"positive"``) or < 0."""
+    gap's points pass the symmetry tests (:class:`GapPointAxis`: asymmetry < ``symmetry_tol``, elongation
+    >= ``min_elongation``) and their long axis is rolled > 0 (``"positive"``) or < 0, but not within
+    ``vertical_band_deg`` of vertical. There the roll's sign is ambiguous (a gap at 89 deg is one at -91)
+    and the teacher and its mirror image may bank opposite ways, so a frame older than the attitude
+    (``gaprt fly`` pairs the newest of each) or noisy points can switch sides mid-flight; a band makes the
+    policy itself fly there, but measured it did not pay (:data:`VERTICAL_BAND_DEG`)."""
 
-    def __init__(self, inner: nn.Module, mirror: str = "positive", symmetry_tol: float = SYMMETRY_TOL):
+    def __init__(self, inner: nn.Module, mirror: str = "positive", symmetry_tol: float = SYMMETRY_TOL,
+                 vertical_band_deg: float = VERTICAL_BAND_DEG, min_elongation: float = MIN_ELONGATION):
         super().__init__()
         check_rule(mirror, 1)
-        if not symmetry_tol > 0:
-            raise ValueError(f"symmetry_tol must be > 0, got {symmetry_tol}")
+        if not (symmetry_tol > 0 and 0 <= vertical_band_deg < 90 and 0 <= min_elongation < 1):
+            raise ValueError(f"symmetry_tol must be > 0 (got {symmetry_tol}), vertical_band_deg in [0, 90) "
+                             f"(got {vertical_band_deg}), min_elongation in [0, 1) (got {min_elongation})")
         self.inner, self.mirror, self.symmetry_tol = inner, mirror, float(symmetry_tol)
+        self.vertical_band_deg, self.min_elongation = float(vertical_band_deg), float(min_elongation)
         self.axis = GapPointAxis()
         self.register_buffer("point_sign", torch.as_tensor(GAP_POINT_SIGN))
         self.register_buffer("proprio_sign", torch.as_tensor(PROPRIO_SIGN))
         self.register_buffer("action_sign", torch.as_tensor(ACTION_SIGN))
-        self.register_buffer("cmd_mid", inner.cmd_mid.clone())
+        if inner is not None:  # (None: only the settings, checked)
+            self.register_buffer("cmd_mid", inner.cmd_mid.clone())
+
+    def settings(self) -> dict:
+        """The rule's parameters, as the metadata records them."""
+        return {"mirror": self.mirror, "symmetry_tol": self.symmetry_tol,
+                "vertical_band_deg": self.vertical_band_deg, "min_elongation": self.min_elongation}
 
     def sides(self, gap_points: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
         """[B] bool: the rows flown by the mirror image."""
-        angle, skew = self.axis(gap_points, proprio)
-        return pick_side(angle, self.mirror) & (skew < self.symmetry_tol)
+        angle, asym, elong = self.axis(gap_points, proprio)
+        clear = angle.abs() < math.radians(90.0 - self.vertical_band_deg)
+        return pick_side(angle, self.mirror) & clear & (asym < self.symmetry_tol) & (elong >= self.min_elongation)
 
     def forward(self, gap_points: torch.Tensor, proprio: torch.Tensor):
         flip = self.sides(gap_points, proprio)
@@ -216,21 +250,20 @@ def latch(angle: torch.Tensor, n: torch.Tensor, side: torch.Tensor, latched: tor
 
 
 def mirror_side_onnx(source: str, out: str, mirror: str = "positive", min_pixels: int = MIN_PIXELS,
-                     symmetry_tol: float = SYMMETRY_TOL) -> str:
+                     symmetry_tol: float = SYMMETRY_TOL, vertical_band_deg: float = VERTICAL_BAND_DEG) -> str:
     """Write ``out``: the policy ``source`` (.onnx) wrapped, a pixel student in :class:`MirrorSideStudent`
-    (``min_pixels``), a point policy in :class:`MirrorSidePoint` (``symmetry_tol``), with the source's
-    training metadata plus ``mirror_side`` (the rule, its parameter, the source)."""
+    (``min_pixels``), a point policy in :class:`MirrorSidePoint` (``symmetry_tol``, ``vertical_band_deg``),
+    with the source's training metadata plus ``mirror_side`` (the rule, its parameters, the source)."""
     from .onnx_import import model_kind, pixel_student_from_onnx, point_actor_from_onnx
 
-    if model_kind(source) == "point":
-        actor, training = point_actor_from_onnx(source)
-        if training.get("mirror_side"):
-            raise ValueError(f"{source} is already a mirror-side policy; wrap the policy it was made from")
-        return export_mirror_side_point(actor, out, training, mirror, symmetry_tol, str(source))
-    student, training = pixel_student_from_onnx(source)
+    point = model_kind(source) == "point"
+    policy, training = (point_actor_from_onnx if point else pixel_student_from_onnx)(source)
     if training.get("mirror_side"):
-        raise ValueError(f"{source} is already a mirror-side policy; wrap the student it was made from")
-    return export_mirror_side(student, out, training, mirror, min_pixels, str(source))
+        raise ValueError(f"{source} is already a mirror-side policy; wrap the policy it was made from")
+    if point:
+        wrapped = MirrorSidePoint(None, mirror, symmetry_tol, vertical_band_deg)  # the settings checked first
+        return export_mirror_side_point(policy, out, training, wrapped.settings(), str(source))
+    return export_mirror_side(policy, out, training, mirror, min_pixels, str(source))
 
 
 def unwrap_onnx(source: str, out: str) -> str:
@@ -248,16 +281,16 @@ def unwrap_onnx(source: str, out: str) -> str:
     return str(out)
 
 
-def export_mirror_side_point(actor: nn.Module, out, training: dict, mirror: str = "positive",
-                             symmetry_tol: float = SYMMETRY_TOL, source: str = "") -> str:
+def export_mirror_side_point(actor: nn.Module, out, training: dict, settings: dict | None = None,
+                             source: str = "") -> str:
     """Export the point actor ``actor`` (:class:`training.networks.PointPolicy`) wrapped in
-    :class:`MirrorSidePoint` to ``out`` (.onnx), ``training`` plus ``mirror_side`` as its metadata."""
+    :class:`MirrorSidePoint` (``settings``: its :meth:`~MirrorSidePoint.settings`, default ones if None) to
+    ``out`` (.onnx), ``training`` plus ``mirror_side`` (the settings and the source) as its metadata."""
     from .export import export_point_policy
     from .networks import DeterministicPointPolicy
 
-    wrapped = MirrorSidePoint(DeterministicPointPolicy(actor), mirror, symmetry_tol).eval()
-    info = {"mirror": mirror, "symmetry_tol": float(symmetry_tol), "source": source}
-    export_point_policy(actor, out, {**training, "mirror_side": info}, model=wrapped)
+    wrapped = MirrorSidePoint(DeterministicPointPolicy(actor), **(settings or {})).eval()
+    export_point_policy(actor, out, {**training, "mirror_side": {**wrapped.settings(), "source": source}}, model=wrapped)
     _strip_prefix(out, "inner.")
     return str(out)
 

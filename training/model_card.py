@@ -79,8 +79,9 @@ def write_card(model: str, evals: dict[str, str], commands: list[str], notes: st
         from .mirror_side import rolled
 
         ms = tr["mirror_side"]
-        where = (f"the gap's edge points are mirror-symmetric (skew < {ms['symmetry_tol']:g}) and rolled "
-                 f"{rolled(ms['mirror'])}, at each step" if "symmetry_tol" in ms else
+        band = f", not within {ms['vertical_band_deg']:g} deg of vertical" if ms.get("vertical_band_deg") else ""
+        where = (f"the gap's edge points pass the symmetry tests (asymmetry < {ms['symmetry_tol']:g}) and are rolled "
+                 f"{rolled(ms['mirror'])}{band}, at each step" if "symmetry_tol" in ms else
                  f"the gap's axis at first sight (at least {ms['min_pixels']} gap pixels) is rolled {rolled(ms['mirror'])}")
         lines.append(f"| side | {ms['source']}, or its mirror image where {where} "
                      "(`gaprt-train mirror-side`, training/mirror_side.py) |")

@@ -143,7 +143,7 @@ def _check_against_graph(actor: PointPolicy, path: Path, wrapped: dict | None = 
     if wrapped:
         from .mirror_side import MirrorSidePoint
 
-        model = MirrorSidePoint(model, wrapped["mirror"], wrapped["symmetry_tol"])
+        model = MirrorSidePoint(model, **{k: v for k, v in wrapped.items() if k != "source"})
     with torch.no_grad():
         got = model.eval()(torch.from_numpy(pts), torch.from_numpy(pro))[0].numpy()
     err = float(np.max(np.abs(got - want)))

@@ -632,7 +632,8 @@ def load_point_actor(path: str | Path) -> tuple[PointPolicy, dict]:
     if is_onnx(path):
         actor, training = point_actor_from_onnx(path)
         training = dict(training)
-        training.pop("mirror_side", None)
+        if training.pop("mirror_side", None):
+            training["unwrapped_from"] = str(path)  # the source flew wrapped; this actor is the plain one inside
         return actor, training
     ck_path = checkpoint_file(path)
     if ck_path.is_file() and torch.load(ck_path, weights_only=False, map_location="cpu").get("kind") in ("es", "point_dagger"):
