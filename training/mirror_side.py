@@ -111,8 +111,8 @@ class GapPointAxis(nn.Module):
         u = (c * right[:, None]).sum(-1)  # [B, K]
         w = (c * d[:, None]).sum(-1)
         suu, sww, suw = (u * u).mean(1), (w * w).mean(1), (u * w).mean(1)
-        # the long axis from (right) towards (down); its sign is suw's, so that torch and ONNX Runtime,
-        # which differ on atan2(+0, x < 0), agree on the side (MirrorSidePoint decides by suw, not angle)
+        # the long axis from (right) towards (down), its sign suw's; torch and ONNX Runtime differ on
+        # atan2(+0, x < 0) (+-pi/2 here), and MirrorSidePoint never flips at |angle| = pi/2, so they agree
         a0 = 0.5 * torch.atan2(2.0 * suw, suu - sww)
         ca, sa = torch.cos(a0), torch.sin(a0)
         s_ = u * ca[:, None] + w * sa[:, None]
