@@ -43,8 +43,8 @@ from .symmetry import ACTION_SIGN, GAP_POINT_SIGN, PROPRIO_SIGN
 
 MIRROR_SIDES = ("positive", "negative")
 MIN_PIXELS = 8  # gap pixels a frame must show for the side to be latched (the simulator's start states show 30-100)
-# the largest skew of the edge points about their principal axes (GapPointAxis) that counts as mirror-symmetric:
-# the built-in sets' symmetric shapes, sampled by arc length from a vertex, reach 0.004, the parallelogram 0.07
+# the largest asymmetry of the edge points about a principal axis (GapPointAxis) that counts as mirror-symmetric:
+# the built-in sets' symmetric shapes, sampled by arc length from a vertex, reach 0.005, the parallelogram 0.07
 SYMMETRY_TOL = 0.02
 # a point policy may fly itself where the gap's long axis is this near vertical; 0 by default: on 1000 seed-11
 # `hard` episodes a 10 deg band cost 0.6 points and did not help where the side came from points 20-40 ms
@@ -156,8 +156,7 @@ class MirrorSidePoint(nn.Module):
         self.register_buffer("point_sign", torch.as_tensor(GAP_POINT_SIGN))
         self.register_buffer("proprio_sign", torch.as_tensor(PROPRIO_SIGN))
         self.register_buffer("action_sign", torch.as_tensor(ACTION_SIGN))
-        if inner is not None:  # (None: only the settings, checked)
-            self.register_buffer("cmd_mid", inner.cmd_mid.clone())
+        self.register_buffer("cmd_mid", inner.cmd_mid.clone())
 
     def settings(self) -> dict:
         """The rule's parameters, as the metadata records them."""
@@ -261,8 +260,8 @@ def mirror_side_onnx(source: str, out: str, mirror: str = "positive", min_pixels
     if training.get("mirror_side"):
         raise ValueError(f"{source} is already a mirror-side policy; wrap the policy it was made from")
     if point:
-        wrapped = MirrorSidePoint(None, mirror, symmetry_tol, vertical_band_deg)  # the settings checked first
-        return export_mirror_side_point(policy, out, training, wrapped.settings(), str(source))
+        settings = {"mirror": mirror, "symmetry_tol": symmetry_tol, "vertical_band_deg": vertical_band_deg}
+        return export_mirror_side_point(policy, out, training, settings, str(source))
     return export_mirror_side(policy, out, training, mirror, min_pixels, str(source))
 
 
